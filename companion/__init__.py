@@ -1,0 +1,1 @@
+"""The asyncio MAVLink companion daemon: links, routing, setpoint interception, control loop, CLI."""

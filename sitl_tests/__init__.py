@@ -1,0 +1,1 @@
+"""Simulated MAVLink loopback: a PX4-like vehicle, scenes with exact distances, simulated sensors."""
