@@ -1,0 +1,10 @@
+"""The SAFER-Splat control-barrier-function safety filter (paper Sections IV-V).
+
+Pure numerical code: numpy, scipy and piqp only; no I/O.
+"""
+
+from . import distance
+from .ellipsoids import EllipsoidSet, SanitiseReport
+from .safety_filter import VARIANTS, FilterConfig, FilterResult, SafetyFilter
+
+__all__ = ["EllipsoidSet", "FilterConfig", "FilterResult", "SafetyFilter", "SanitiseReport", "VARIANTS", "distance"]

@@ -1,0 +1,35 @@
+"""Barrier values and double-integrator CBF constraint rows (paper Eq. 7 and Eq. 11).
+
+For ellipsoid i and robot state (p, v), with rho = r + eps:
+
+    h_i = phi_i d_i - rho^2                                             (Eq. 7)
+    2 phi_i (p - y_i*)^T (u + (alpha + beta) v) >= -v^T H_i v - alpha beta h_i     (Eq. 11)
+
+returned as rows a_i^T u >= b_i with a_i = 2 phi_i (p - y_i*) = grad_i and
+b_i = -v^T H_i v - alpha beta h_i - (alpha + beta) a_i^T v.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .distance import PointEllipsoid
+
+
+class BarrierRows(NamedTuple):
+    """Constraint rows a (K,3), b (K,) meaning a @ u >= b, and the barrier values h (K,), m^2."""
+
+    a: np.ndarray
+    b: np.ndarray
+    h: np.ndarray
+
+
+def cbf_rows(dist: PointEllipsoid, velocity: np.ndarray, rho: float, alpha: float, beta: float) -> BarrierRows:
+    """Eq. (7) and Eq. (11) for every ellipsoid in `dist`; velocity (3,) in the same frame, m/s."""
+    h = dist.phi * dist.sq_distance - rho * rho
+    a = dist.grad
+    v_hess_v = np.einsum("i,kij,j->k", velocity, dist.hess, velocity)
+    b = -v_hess_v - alpha * beta * h - (alpha + beta) * (a @ velocity)
+    return BarrierRows(a, b, h)

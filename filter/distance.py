@@ -1,0 +1,209 @@
+"""Robot-centre to ellipsoid squared distance, closest point, gradient and Hessian (paper Eq. 3-9).
+
+Frames: the point and the ellipsoids are in the same frame (metres). Each ellipsoid is translated to
+its centre, rotated into its principal frame with the semi-axes sorted descending (S1 >= S2 >= S3) and
+reflected into the positive orthant (the paper's p_hat = F R^T (p - mu)). There the closest point is
+y_hat_i = S_i^2 p_hat_i / (lambda + S_i^2) (Eq. 6), with lambda the unique root of
+
+    q(lambda) = sum_i S_i^2 p_hat_i^2 / (lambda + S_i^2)^2 - 1 = 0
+
+in (0, inf) for a point outside and in (-S3^2, 0) for a point inside (Eberly [41]). q is convex and
+decreasing there, so Newton's method started left of the root (where q >= 0) stays left of it and
+converges monotonically: the iteration is bracketed by construction, and clamped to an upper bound
+as a second safeguard.
+
+Two things the plain bisection on lambda gets wrong, handled here:
+  * Inside, near the principal plane of the smallest axis, the root approaches -S3^2 and
+    lambda + S3^2 loses all its digits. Such roots are solved in t = lambda + S3^2 instead.
+  * Inside and exactly on that plane (p_hat_3 = 0), q may have no root in (-S3^2, 0) at all: the
+    closest point then has lambda = -S3^2 and y_hat_3 = S3 sqrt(1 - sum_{i<3} y_hat_i^2 / S_i^2)
+    (Eberly's degenerate case; the centre of the ellipsoid is one such point).
+
+The Hessian of phi * d (Eq. 9) is 2 phi [diag(lambda / (lambda + S^2)) + g g^T / D] with
+g_i = y_hat_i / (lambda + S_i^2) and D = sum_i y_hat_i^2 / (S_i^2 (lambda + S_i^2)), which is the
+paper's expression with dlambda/dq dy/dlambda dq/dp written out; no coordinate of p is divided by.
+Its entries are evaluated in an algebraically equal form that stays finite when lambda + S_i^2 -> 0.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .ellipsoids import quat_to_matrix, sort_axes_descending
+
+_MAX_NEWTON_ITERS = 100
+
+
+class PointEllipsoid(NamedTuple):
+    """Per-ellipsoid results, shapes (K,), (K,), (K,3), (K,3), (K,3,3).
+
+    sq_distance: squared Euclidean distance from the point to the ellipsoid surface, m^2.
+    phi: +1 outside, -1 inside or on the surface (Eq. 7).
+    closest: closest surface point y*, m.
+    grad: gradient of phi * sq_distance w.r.t. the point, 2 phi (p - y*) (Eq. 8), m.
+    hess: Hessian of phi * sq_distance w.r.t. the point (Eq. 9), dimensionless.
+    """
+
+    sq_distance: np.ndarray
+    phi: np.ndarray
+    closest: np.ndarray
+    grad: np.ndarray
+    hess: np.ndarray
+
+
+def point_ellipsoid(points_or_point, means, rotations, semi_axes) -> PointEllipsoid:
+    """Distance data from one point (3,) to K ellipsoids, or from K points (K,3) to K ellipsoids.
+
+    Args:
+        points_or_point: (3,) or (K,3), metres.
+        means: (K,3) ellipsoid centres, metres.
+        rotations: (K,3,3) rotation matrices (columns = principal axes) or (K,4) quaternions w,x,y,z.
+        semi_axes: (K,3) positive semi-axes in metres, in any order.
+    """
+    means = np.asarray(means, dtype=np.float64).reshape(-1, 3)
+    rot = np.asarray(rotations, dtype=np.float64)
+    if rot.ndim == 2 and rot.shape[1] == 4:
+        rot = quat_to_matrix(rot / np.linalg.norm(rot, axis=1, keepdims=True))
+    rot = rot.reshape(-1, 3, 3)
+    axes = np.asarray(semi_axes, dtype=np.float64).reshape(-1, 3)
+    rot, axes = sort_axes_descending(rot, axes)
+    return point_ellipsoid_sorted(np.asarray(points_or_point, dtype=np.float64), means, rot, axes)
+
+
+def point_ellipsoid_sorted(points, means, rot_sorted, axes_sorted) -> PointEllipsoid:
+    """`point_ellipsoid` for ellipsoids whose semi-axes are already sorted descending per row."""
+    diff = points - means
+    local = np.einsum("kji,kj->ki", rot_sorted, diff)
+    sign = np.where(local < 0.0, -1.0, 1.0)
+    p_hat = np.abs(local)
+    y_hat, lam, t = _closest_point_hat(p_hat, axes_sorted)
+    outside = np.einsum("ki,ki->k", p_hat / axes_sorted, p_hat / axes_sorted) > 1.0
+    phi = np.where(outside, 1.0, -1.0)
+
+    # p_hat - y_hat = p_hat * lambda / (lambda + S^2): no cancellation near the surface.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d_hat = np.where(t > 0.0, p_hat * lam[:, None] / np.where(t > 0.0, t, 1.0), p_hat - y_hat)
+    sq = np.einsum("ki,ki->k", d_hat, d_hat)
+
+    m_hat = _hessian_hat(y_hat, t, axes_sorted)
+    frame = rot_sorted * sign[:, None, :]  # R_s F: principal-frame vectors -> world
+    closest = means + np.einsum("kij,kj->ki", frame, y_hat)
+    grad = 2.0 * phi[:, None] * np.einsum("kij,kj->ki", frame, d_hat)
+    hess = 2.0 * phi[:, None, None] * np.einsum("kia,kab,kjb->kij", frame, m_hat, frame)
+    return PointEllipsoid(sq, phi, closest, grad, hess)
+
+
+def point_points(point, centres) -> PointEllipsoid:
+    """The same data for point obstacles (the `means` variant): d = |p - c|^2, Hessian 2 I."""
+    diff = np.asarray(point, dtype=np.float64) - centres
+    k = centres.shape[0]
+    return PointEllipsoid(
+        np.einsum("ki,ki->k", diff, diff),
+        np.ones(k),
+        np.array(centres, dtype=np.float64),
+        2.0 * diff,
+        np.broadcast_to(2.0 * np.eye(3), (k, 3, 3)).copy(),
+    )
+
+
+def _closest_point_hat(p_hat: np.ndarray, s: np.ndarray):
+    """Solve Eq. (6) in the sorted, reflected frame.
+
+    Returns y_hat (K,3), lambda (K,), and t = lambda + S^2 (K,3) computed without cancellation.
+    """
+    k = p_hat.shape[0]
+    s2 = s * s
+    s3sq = s2[:, 2]
+    num = s * p_hat  # S_i p_hat_i
+    inside = np.einsum("ki,ki->k", p_hat / s, p_hat / s) <= 1.0
+
+    # Inside: is the root in (-S3^2/2, 0) (solve in lambda) or in (-S3^2, -S3^2/2] (solve in t)?
+    t_mid = s2 - 0.5 * s3sq[:, None]
+    q_mid = np.einsum("ki,ki->k", num / t_mid, num / t_mid) - 1.0
+    use_t = inside & (q_mid <= 0.0)
+
+    # Newton variable x with per-axis offsets: lambda + S_i^2 = x + offset_i.
+    offset = np.where(use_t[:, None], (s - s[:, 2:3]) * (s + s[:, 2:3]), s2)
+    offset[use_t, 2] = 0.0
+    shift = np.where(use_t, s3sq, 0.0)  # lambda = x - shift
+
+    single_root = np.max(num - offset, axis=1)  # root of the largest single term: q >= 0 there
+    norm_sp = np.sqrt(np.einsum("ki,ki->k", num, num))
+    lo = np.where(
+        ~inside,
+        np.maximum(0.0, single_root),
+        np.where(use_t, np.maximum(0.0, single_root), np.maximum(-0.5 * s3sq, single_root)),
+    )
+    hi = np.where(~inside, np.maximum(lo, norm_sp - s3sq), np.where(use_t, 0.5 * s3sq, 0.0))
+
+    x = lo.copy()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # Degenerate inside case: q stays finite and non-positive as t -> 0 (p_hat_3 = 0 plane).
+        t0 = offset + x[:, None]
+        r0 = np.where(num == 0.0, 0.0, num / np.where(t0 == 0.0, 1.0, t0))
+        degenerate = use_t & (x == 0.0) & (np.einsum("ki,ki->k", r0, r0) - 1.0 <= 0.0)
+
+        active = ~degenerate & (hi > lo)
+        for _ in range(_MAX_NEWTON_ITERS):
+            if not active.any():
+                break
+            xa = x[active]
+            ta = offset[active] + xa[:, None]
+            na = num[active]
+            ra = np.where(na == 0.0, 0.0, na / np.where(ta == 0.0, 1.0, ta))
+            r2 = ra * ra
+            f = r2.sum(1) - 1.0
+            fp = -2.0 * np.where(na == 0.0, 0.0, r2 / np.where(ta == 0.0, 1.0, ta)).sum(1)
+            step = np.where(fp < 0.0, -f / np.where(fp < 0.0, fp, -1.0), 0.0)
+            x_new = np.minimum(np.maximum(xa + step, xa), hi[active])
+            done = (x_new <= xa) | (f <= 0.0) | (x_new - xa <= 4e-16 * np.abs(x_new))
+            x[active] = x_new
+            idx = np.flatnonzero(active)
+            active[idx[done]] = False
+
+        t = offset + x[:, None]
+        lam = x - shift
+        y_hat = np.where(num == 0.0, 0.0, s2 * p_hat / np.where(t == 0.0, 1.0, t))
+    if degenerate.any():
+        d = np.flatnonzero(degenerate)
+        y_d = np.zeros((d.size, 3))
+        wide = offset[d] > 0.0
+        y_d[wide] = (s2[d] * p_hat[d] / np.where(wide, offset[d], 1.0))[wide]
+        rest = 1.0 - np.einsum("ki,ki->k", y_d / s[d], y_d / s[d])
+        y_d[:, 2] = s[d, 2] * np.sqrt(np.maximum(rest, 0.0))
+        y_hat[d] = y_d
+        t[d] = offset[d]
+        lam[d] = -s3sq[d]
+    return y_hat, lam, t
+
+
+def _hessian_hat(y_hat: np.ndarray, t: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """M = diag(lambda/t) + g g^T / D of Eq. (9), t = lambda + S^2, in the principal frame.
+
+    With c_i = y_i^2 / (S_i^2 t_i), D = sum c_i and E_i = D - c_i (summed, not subtracted):
+      M_ii = 1 - S_i^2 / (t_i + y_i^2 / (S_i^2 E_i))   (= lambda/t_i + y_i^2/(t_i^2 D))
+      M_ij = y_i y_j / (t_i (t_j D)),  t_j D = y_j^2 / S_j^2 + t_j E_j, for t_j <= t_i.
+    Both stay finite when one t_j -> 0 (closest point at the end of the smallest axis).
+    """
+    s2 = s * s
+    k = y_hat.shape[0]
+    m = np.zeros((k, 3, 3))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.where(y_hat == 0.0, 0.0, y_hat * y_hat / (s2 * t))
+        # E_i is summed from the other terms to avoid cancellation against a huge c_i.
+        e = np.stack([c[:, 1] + c[:, 2], c[:, 0] + c[:, 2], c[:, 0] + c[:, 1]], axis=1)
+        ratio = np.where(y_hat == 0.0, 0.0, y_hat * y_hat / (s2 * e))
+        diag = 1.0 - s2 / (t + ratio)
+        tjd = y_hat * y_hat / s2 + t * e  # t_j D
+        for i, j in ((0, 1), (0, 2), (1, 2)):  # sorted descending axes: t_j <= t_i for j > i
+            num = y_hat[:, i] * y_hat[:, j]
+            off = np.where(num == 0.0, 0.0, num / (t[:, i] * tjd[:, j]))
+            m[:, i, j] = off
+            m[:, j, i] = off
+    m[:, 0, 0], m[:, 1, 1], m[:, 2, 2] = diag[:, 0], diag[:, 1], diag[:, 2]
+    # Only the centre of a sphere-like ellipsoid (two smallest axes equal, point on their axis) has
+    # an unbounded Hessian; keep it finite and large there.
+    np.nan_to_num(m, copy=False, nan=0.0, posinf=1e12, neginf=-1e12)
+    return m

@@ -1,0 +1,315 @@
+"""SafetyFilter: the SAFER-Splat CBF-QP (Eq. 2 with the rows of Eq. 11) against a splat map.
+
+Usage:
+    sf = SafetyFilter(EllipsoidSet(means, quats, scales), FilterConfig())
+    res = sf.filter(p_ned, v_ned, u_des_ned)     # res.u is the command to send, m/s^2 NED
+
+Variants (same interface, same tests):
+  * "safer_splat": the paper's ellipsoids with certified pruning (see `filter.pruning`): an active
+    set is grown from the rows violated inside the ball of (P1) until the QP's answer satisfies
+    every row that could bind, which makes it the answer of the full QP.
+  * "full": every ellipsoid every step, one QP with all rows (the reference cost model).
+  * "ball": each ellipsoid replaced by its bounding sphere; "means": by its centre point. Both pruned.
+
+Outcomes, in order (status field):
+  * "unchanged": u_des satisfies every row and the box; returned as is, bit for bit.
+  * "clipped": u_des was only outside the acceleration box; the box-clipped command satisfies every row.
+  * "filtered": the QP modified the command.
+  * "relaxed": the bounded QP is infeasible (braking needs more than the acceleration limit, or the
+    robot is already inside the barrier); the slack QP's least-violating command is returned.
+  * "braking: <why>": the filter could not decide (non-finite input, solver failure); the command
+    is u = -k v scaled into the box (Theorem 1's feasible direction), never u_des.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import qp
+from .barrier import BarrierRows, cbf_rows
+from .distance import PointEllipsoid, point_ellipsoid_sorted, point_points
+from .ellipsoids import EllipsoidSet, sort_axes_descending
+from .pruning import SpatialIndex, query_ball, static_ball
+from .robot import RobotShape
+
+VARIANTS = ("safer_splat", "full", "ball", "means")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Filter parameters, SI units, NED.
+
+    Defaults are for indoor multirotor flight at 1-3 m/s: with squared distances as the barrier,
+    alpha = beta = 3 /s starts braking about 1 m before a wall at 2 m/s and never asks for more
+    than about 2.4 m/s^2 of braking at 3 m/s (well inside the 5 m/s^2 box), while keeping the ball
+    of (P1) small. The paper's alpha = 5, beta = 1 were tuned in a normalised scene.
+
+    robot_radius_m: robot sphere radius r.
+    epsilon_m: safety buffer eps added to the radius (Eq. 7), or to every robot semi-axis.
+    alpha, beta: CBF gains of Eq. (1), 1/s.
+    accel_limit_mps2: per-axis acceleration box |u_i| <= limit, m/s^2.
+    variant: one of VARIANTS.
+    robot_semi_axes_m: robot ellipsoid semi-axes (3,) (Proposition 1); replaces the sphere if set.
+    robot_rotation_wxyz: robot ellipsoid orientation in NED (fixed).
+    brake_gain_per_s: k of the braking command u = -k v; None means alpha + beta.
+    slack_penalty: weight of the squared slacks in the infeasible fallback.
+    max_refinements: active-set rounds before falling back to the static candidate set (P2).
+    rows_per_round: most-violated rows added to the active set per round.
+    min_opacity: ellipsoids below this opacity are ignored (0 keeps every ellipsoid).
+    """
+
+    robot_radius_m: float = 0.25
+    epsilon_m: float = 0.05
+    alpha: float = 3.0
+    beta: float = 3.0
+    accel_limit_mps2: float = 5.0
+    variant: str = "safer_splat"
+    robot_semi_axes_m: tuple[float, float, float] | None = None
+    robot_rotation_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    brake_gain_per_s: float | None = None
+    slack_penalty: float = 1e6
+    max_refinements: int = 25
+    rows_per_round: int = 16
+    min_opacity: float = 0.0
+
+    def __post_init__(self):
+        def need(ok: bool, name: str, allowed: str):
+            if not ok:
+                raise ValueError(f"FilterConfig.{name}={getattr(self, name)!r} is invalid: must be {allowed}")
+
+        def positive(name):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
+
+        for name in ("alpha", "beta", "accel_limit_mps2", "slack_penalty"):
+            positive(name)
+        r, e = self.robot_radius_m, self.epsilon_m
+        need(isinstance(r, (int, float)) and math.isfinite(r) and r >= 0, "robot_radius_m", "a finite number >= 0")
+        need(isinstance(e, (int, float)) and math.isfinite(e) and e >= 0, "epsilon_m", "a finite number >= 0")
+        need(self.variant in VARIANTS, "variant", f"one of {VARIANTS}")
+        if self.robot_semi_axes_m is not None:
+            ax = np.asarray(self.robot_semi_axes_m, dtype=float)
+            need(ax.shape == (3,) and np.isfinite(ax).all() and (ax > 0).all(), "robot_semi_axes_m", "3 numbers > 0")
+        q = np.asarray(self.robot_rotation_wxyz, dtype=float)
+        need(q.shape == (4,) and np.isfinite(q).all() and np.linalg.norm(q) > 1e-9, "robot_rotation_wxyz",
+             "a non-zero quaternion w,x,y,z")
+        if self.robot_semi_axes_m is None:
+            need(r + e > 0, "robot_radius_m", "> 0 together with epsilon_m")
+        if self.brake_gain_per_s is not None:
+            positive("brake_gain_per_s")
+        need(isinstance(self.max_refinements, int) and self.max_refinements >= 1, "max_refinements", "an int >= 1")
+        need(isinstance(self.rows_per_round, int) and self.rows_per_round >= 1, "rows_per_round", "an int >= 1")
+        need(0.0 <= self.min_opacity <= 1.0, "min_opacity", "in [0, 1]")
+
+
+@dataclass
+class FilterResult:
+    """One filter step. u: command to send (3,) m/s^2 NED. h_min: smallest barrier value (m^2, in the
+    filter frame) over the ellipsoids evaluated this step, which always include the one with the nearest
+    centre in each size class; +inf for an empty map."""
+
+    u: np.ndarray
+    modified: bool
+    h_min: float
+    n_candidates: int
+    n_constraints: int
+    status: str
+    rounds: int = 0
+    active: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
+
+
+class _PreparedMap:
+    """The map in the filter frame for one variant, with its spatial index (immutable once built)."""
+
+    def __init__(self, ellipsoids: EllipsoidSet, config: FilterConfig, robot: RobotShape):
+        keep = ellipsoids.opacities >= config.min_opacity
+        means = ellipsoids.means[keep]
+        self.n = int(means.shape[0])
+        self.points_only = config.variant == "means"
+        if config.variant == "ball":
+            rmax = ellipsoids.scales[keep].max(axis=1) if self.n else np.zeros(0)
+            axes = np.repeat(rmax[:, None], 3, axis=1)
+            rots = np.broadcast_to(np.eye(3), (self.n, 3, 3)).copy()
+        else:
+            axes = ellipsoids.scales[keep]
+            rots = ellipsoids.rotations()[keep]
+        if self.points_only:
+            self.means = robot.to_filter_frame(means)
+            self.rot = self.axes = None
+            radii = np.zeros(self.n)
+        else:
+            m, r, a = robot.transform_ellipsoids(means, rots, axes)
+            self.rot, self.axes = sort_axes_descending(r, a)
+            self.means = np.ascontiguousarray(m)
+            radii = self.axes[:, 0] if self.n else np.zeros(0)
+        self.index = SpatialIndex(self.means, radii) if config.variant != "full" else None
+
+    def distances(self, idx: np.ndarray, p_f: np.ndarray) -> PointEllipsoid:
+        if self.points_only:
+            return point_points(p_f, self.means[idx])
+        return point_ellipsoid_sorted(p_f, self.means[idx], self.rot[idx], self.axes[idx])
+
+
+class _RowCache:
+    """Rows evaluated during one step, looked up by ellipsoid index (world-frame a, b; h)."""
+
+    def __init__(self):
+        self.idx = np.zeros(0, dtype=np.int64)
+        self.a = np.zeros((0, 3))
+        self.b = np.zeros(0)
+        self.h = np.zeros(0)
+
+    def add(self, idx: np.ndarray, rows: BarrierRows, a_world: np.ndarray):
+        idx_all = np.concatenate([self.idx, idx])
+        order = np.argsort(idx_all, kind="stable")
+        self.idx = idx_all[order]
+        self.a = np.concatenate([self.a, a_world])[order]
+        self.b = np.concatenate([self.b, rows.b])[order]
+        self.h = np.concatenate([self.h, rows.h])[order]
+
+    def missing(self, idx: np.ndarray) -> np.ndarray:
+        return idx[~np.isin(idx, self.idx, assume_unique=True)] if self.idx.size else idx
+
+    def lookup(self, idx: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.idx, idx)
+
+
+class SafetyFilter:
+    """The CBF safety filter. `filter` is safe to call while another thread calls `update_map`:
+    each step reads the current prepared map once, so it sees the old map or the new one, never a mix."""
+
+    def __init__(self, ellipsoids: EllipsoidSet, config: FilterConfig | None = None):
+        self.config = config or FilterConfig()
+        c = self.config
+        self.robot = RobotShape(c.robot_radius_m, c.epsilon_m, c.robot_semi_axes_m, c.robot_rotation_wxyz)
+        self._brake_gain = c.brake_gain_per_s if c.brake_gain_per_s is not None else c.alpha + c.beta
+        # Bound on |u| in the filter frame over the box, for the static candidate set (P2).
+        self._u_max_filter = self.robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2
+        self._map = _PreparedMap(ellipsoids, c, self.robot)
+        self._warm: tuple[_PreparedMap, np.ndarray] | None = None
+        self._last_velocity = np.zeros(3)
+
+    @property
+    def map_size(self) -> int:
+        return self._map.n
+
+    def update_map(self, ellipsoids: EllipsoidSet) -> None:
+        """Build the new map's index, then swap it in with one reference assignment."""
+        self._map = _PreparedMap(ellipsoids, self.config, self.robot)
+
+    def filter(self, position_ned, velocity_ned, u_des) -> FilterResult:
+        """Filter the desired acceleration u_des (m/s^2 NED) at position (m) and velocity (m/s) NED."""
+        p = np.asarray(position_ned, dtype=np.float64).reshape(-1)
+        v = np.asarray(velocity_ned, dtype=np.float64).reshape(-1)
+        ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
+        if p.shape != (3,) or v.shape != (3,) or not (np.isfinite(p).all() and np.isfinite(v).all()):
+            return self._brake(self._last_velocity, "braking: non-finite or malformed state")
+        self._last_velocity = v.copy()
+        if ud.shape != (3,) or not np.isfinite(ud).all():
+            return self._brake(v, "braking: non-finite or malformed command")
+        try:
+            return self._filter(self._map, p, v, ud)
+        except Exception as exc:  # noqa: BLE001 - the vehicle brakes; the raw command never passes
+            return self._brake(v, f"braking: filter error {type(exc).__name__}: {exc}")
+
+    # -- internals -------------------------------------------------------------------------------
+
+    def _brake(self, v: np.ndarray, status: str) -> FilterResult:
+        lim = self.config.accel_limit_mps2
+        u = -self._brake_gain * v
+        peak = float(np.abs(u).max())
+        if peak > lim:
+            u = u * (lim / peak)
+        return FilterResult(u, True, float("nan"), 0, 0, status)
+
+    def _filter(self, m: _PreparedMap, p: np.ndarray, v: np.ndarray, ud: np.ndarray) -> FilterResult:
+        c = self.config
+        lim = c.accel_limit_mps2
+        u_box = np.clip(ud, -lim, lim)
+        box_status = "unchanged" if np.array_equal(u_box, ud) else "clipped"
+        if m.n == 0:
+            return FilterResult(ud if box_status == "unchanged" else u_box, box_status != "unchanged",
+                                math.inf, 0, 0, box_status)
+        p_f = self.robot.to_filter_frame(p)
+        v_f = self.robot.to_filter_frame(v)
+        cache = _RowCache()
+
+        def evaluate(idx: np.ndarray) -> np.ndarray:
+            new = cache.missing(idx)
+            if new.size:
+                rows = cbf_rows(m.distances(new, p_f), v_f, self.robot.rho, c.alpha, c.beta)
+                cache.add(new, rows, self.robot.rows_to_world(rows.a))
+            return cache.lookup(idx)
+
+        if m.index is None:
+            return self._solve_all(np.arange(m.n), evaluate, cache, ud, u_box, box_status, v)
+
+        evaluate(m.index.nearest(p_f))  # for h_min
+        active = np.zeros(0, dtype=np.int64)
+        if self._warm is not None and self._warm[0] is m:
+            active = self._warm[1]
+            evaluate(active)
+        u, relaxed = u_box, False
+        for rounds in range(1, c.max_refinements + 1):
+            if active.size:
+                u, relaxed, failed = self._solve_rows(cache.lookup(active), cache, u_box)
+                if failed:
+                    return self._brake(v, f"braking: {failed}")
+            q_centre, q_radius = query_ball(p_f, v_f, self.robot.to_filter_frame(u), self.robot.rho, c.alpha, c.beta)
+            cand = m.index.query(q_centre, q_radius)
+            pos = evaluate(cand)
+            slack = qp.row_slack(cache.a[pos], cache.b[pos], u)
+            violated = slack < -1.0
+            if violated.any():
+                viol_idx = cand[violated]
+                fresh = ~np.isin(viol_idx, active)
+                if fresh.any():
+                    # Most violated first, by distance to the row's half-space in command space.
+                    depth = (cache.b[pos][violated] - cache.a[pos][violated] @ u) / (
+                        np.linalg.norm(cache.a[pos][violated], axis=1) + 1e-300)
+                    order = np.argsort(-depth[fresh], kind="stable")[: c.rows_per_round]
+                    active = np.union1d(active, viol_idx[fresh][order])
+                    continue
+            self._warm = (m, active)
+            return self._result(u, ud, u_box, box_status, relaxed, cache, active.size, rounds, active)
+        # Active set did not settle: use every ellipsoid that can ever bind at this state (P2).
+        centre, radius = static_ball(p_f, v_f, self._u_max_filter, self.robot.rho, c.alpha, c.beta)
+        return self._solve_all(m.index.query(centre, radius), evaluate, cache, ud, u_box, box_status, v)
+
+    def _solve_all(self, idx, evaluate, cache, ud, u_box, box_status, v) -> FilterResult:
+        pos = evaluate(idx)
+        if qp.row_slack(cache.a[pos], cache.b[pos], u_box).min(initial=np.inf) >= -1.0:
+            return self._result(u_box, ud, u_box, box_status, False, cache, 0, 1, np.zeros(0, np.int64))
+        u, relaxed, failed = self._solve_rows(pos, cache, u_box)
+        if failed:
+            return self._brake(v, f"braking: {failed}")
+        return self._result(u, ud, u_box, box_status, relaxed, cache, idx.size, 1, idx)
+
+    def _solve_rows(self, pos: np.ndarray, cache: _RowCache, u_box: np.ndarray):
+        """QP over the cached rows at `pos`; returns (u, relaxed, failure reason or '')."""
+        a, b = cache.a[pos], cache.b[pos]
+        if qp.row_slack(a, b, u_box).min(initial=np.inf) >= -1.0:
+            return u_box, False, ""
+        lim = self.config.accel_limit_mps2
+        hard = qp.solve_hard(u_box, a, b, lim)
+        if hard.status == "optimal":
+            return hard.u, False, ""
+        soft = qp.solve_slack(u_box, a, b, lim, self.config.slack_penalty)
+        if soft.status == "optimal":
+            return soft.u, True, ""
+        return None, False, f"QP {hard.status}; slack QP {soft.status}"
+
+    def _result(self, u, ud, u_box, box_status, relaxed, cache, n_constraints, rounds, active) -> FilterResult:
+        if u is u_box:
+            status = box_status
+            out = ud if box_status == "unchanged" else u_box
+        else:
+            status = "relaxed" if relaxed else "filtered"
+            out = u
+        h_min = float(cache.h.min()) if cache.h.size else math.inf
+        return FilterResult(np.array(out, dtype=np.float64), status != "unchanged", h_min, int(cache.idx.size),
+                            int(n_constraints) if status != "unchanged" and status != "clipped" else 0,
+                            status, rounds, active)
