@@ -1,0 +1,195 @@
+"""The telemetry streams the simulated vehicle sends, encoded as PX4 sends them.
+
+Each stream is a function ``(mav, sample, status) -> None`` that sends one message; the vehicle
+schedules them at the rates in ``DEFAULT_RATES_HZ`` (changeable by MAV_CMD_SET_MESSAGE_INTERVAL).
+
+Frames: LOCAL_POSITION_NED is local NED position / velocity. ODOMETRY is sent with
+``frame_id = MAV_FRAME_LOCAL_NED`` (pose in local NED, quaternion body FRD -> NED) and
+``child_frame_id = MAV_FRAME_BODY_FRD``: its velocity is in the body FRD frame, as PX4's ODOMETRY
+stream sends it and as the MAVLink spec defines (velocity in the child frame). Consumers wanting NED
+velocity rotate it by ``q`` or read LOCAL_POSITION_NED. ``estimator_type`` is VIO (configurable).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_tests.dynamics import quat_wxyz_from_euler
+
+EARTH_RADIUS_M = 6371000.0
+
+#: PX4 SITL's default home (Zurich), used for GLOBAL_POSITION_INT / HOME_POSITION.
+HOME_LAT_DEG = 47.397742
+HOME_LON_DEG = 8.545594
+HOME_ALT_AMSL_M = 488.0
+
+
+@dataclass(frozen=True)
+class TelemetrySample:
+    """What the estimator reports at one instant (noise and latency already applied)."""
+
+    t_s: float
+    p_ned: np.ndarray
+    v_ned: np.ndarray
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+    rates_frd_rps: tuple[float, float, float]
+
+
+@dataclass
+class VehicleStatus:
+    """Commander state that telemetry reports."""
+
+    sysid: int
+    base_mode: int
+    custom_mode: int
+    system_status: int
+    landed_state: int
+    home_ned: np.ndarray
+    boot_time_s: float
+    estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_VIO
+
+
+def _ms(t_s: float) -> int:
+    return int(t_s * 1000.0) & 0xFFFFFFFF
+
+
+def _us(t_s: float) -> int:
+    return int(t_s * 1e6)
+
+
+def ned_to_global(p_ned) -> tuple[float, float, float]:
+    """Flat-earth (lat_deg, lon_deg, alt_amsl_m) of a local NED point around the home origin."""
+    lat = HOME_LAT_DEG + math.degrees(p_ned[0] / EARTH_RADIUS_M)
+    lon = HOME_LON_DEG + math.degrees(p_ned[1] / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+    return lat, lon, HOME_ALT_AMSL_M - p_ned[2]
+
+
+def send_heartbeat(mav, sample, st: VehicleStatus) -> None:
+    mav.heartbeat_send(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, st.base_mode, st.custom_mode,
+        st.system_status,
+    )
+
+
+_SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_AHRS
+    | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+)
+
+
+def send_sys_status(mav, sample, st: VehicleStatus) -> None:
+    # Everything present, enabled and healthy: MAVSDK's Health reads gyro/accel/mag calibration,
+    # local/global position and armability (PREARM_CHECK) from these bits.
+    mav.sys_status_send(_SENSORS, _SENSORS, _SENSORS, 100, 16200, 500, 90, 0, 0, 0, 0, 0, 0)
+
+
+def send_extended_sys_state(mav, sample, st: VehicleStatus) -> None:
+    mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_UNDEFINED, st.landed_state)
+
+
+def send_attitude(mav, s: TelemetrySample, st: VehicleStatus) -> None:
+    mav.attitude_send(_ms(s.t_s), s.roll_rad, s.pitch_rad, s.yaw_rad, *s.rates_frd_rps)
+
+
+def send_attitude_quaternion(mav, s: TelemetrySample, st: VehicleStatus) -> None:
+    q = quat_wxyz_from_euler(s.roll_rad, s.pitch_rad, s.yaw_rad)
+    mav.attitude_quaternion_send(_ms(s.t_s), *q, *s.rates_frd_rps, [0.0, 0.0, 0.0, 0.0])
+
+
+def send_local_position_ned(mav, s: TelemetrySample, st: VehicleStatus) -> None:
+    mav.local_position_ned_send(_ms(s.t_s), *map(float, s.p_ned), *map(float, s.v_ned))
+
+
+def send_odometry(mav, s: TelemetrySample, st: VehicleStatus) -> None:
+    q = quat_wxyz_from_euler(s.roll_rad, s.pitch_rad, s.yaw_rad)
+    v_frd = _ned_to_body(q, s.v_ned)
+    nan_cov = [math.nan] + [0.0] * 20
+    mav.odometry_send(
+        _us(s.t_s), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+        *map(float, s.p_ned), list(q), *v_frd, *s.rates_frd_rps, nan_cov, nan_cov, 0,
+        st.estimator_type, 100,
+    )
+
+
+def _ned_to_body(q_wxyz, v):
+    w, x, y, z = q_wxyz
+    # R^T v for the body->NED rotation of q.
+    r = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+    return tuple(float(c) for c in r.T @ np.asarray(v, float))
+
+
+def send_global_position_int(mav, s: TelemetrySample, st: VehicleStatus) -> None:
+    lat, lon, alt = ned_to_global(s.p_ned)
+    hdg = int(round(math.degrees(s.yaw_rad) % 360.0 * 100)) % 36000
+    mav.global_position_int_send(
+        _ms(s.t_s), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+        int(round((st.home_ned[2] - s.p_ned[2]) * 1000)),
+        int(round(s.v_ned[0] * 100)), int(round(s.v_ned[1] * 100)), int(round(s.v_ned[2] * 100)), hdg,
+    )
+
+
+def send_altitude(mav, s: TelemetrySample, st: VehicleStatus) -> None:
+    amsl = HOME_ALT_AMSL_M - float(s.p_ned[2])
+    rel = float(st.home_ned[2] - s.p_ned[2])
+    mav.altitude_send(_us(s.t_s), amsl, amsl, -float(s.p_ned[2]), rel, math.nan, -float(s.p_ned[2]))
+
+
+def send_home_position(mav, s, st: VehicleStatus) -> None:
+    lat, lon, alt = ned_to_global(st.home_ned)
+    mav.home_position_send(
+        int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+        *map(float, st.home_ned), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, _us(s.t_s),
+    )
+
+
+def send_gps_global_origin(mav, s, st: VehicleStatus) -> None:
+    mav.gps_global_origin_send(
+        int(HOME_LAT_DEG * 1e7), int(HOME_LON_DEG * 1e7), int(HOME_ALT_AMSL_M * 1000), _us(s.t_s)
+    )
+
+
+def send_battery_status(mav, s, st: VehicleStatus) -> None:
+    mav.battery_status_send(
+        0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
+        [4050, 4050, 4050, 4050] + [65535] * 6, 500, -1, -1, 90, 0,
+    )
+
+
+#: msg id -> (sender, default rate Hz). Rate 0 means "only on request".
+STREAMS = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: (send_heartbeat, 1.0),
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: (send_sys_status, 2.0),
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: (send_extended_sys_state, 5.0),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: (send_attitude, 50.0),
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: (send_attitude_quaternion, 50.0),
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: (send_local_position_ned, 30.0),
+    mavlink.MAVLINK_MSG_ID_ODOMETRY: (send_odometry, 50.0),
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: (send_global_position_int, 10.0),
+    mavlink.MAVLINK_MSG_ID_ALTITUDE: (send_altitude, 10.0),
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: (send_home_position, 0.5),
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: (send_gps_global_origin, 0.0),
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: (send_battery_status, 1.0),
+}
