@@ -1,0 +1,149 @@
+"""Test helpers for the simulated vehicle: a raw pymavlink client and condition waits.
+
+``RawClient`` talks MAVLink 2 to the vehicle from its own UDP port and system/component id,
+keeps every message it receives (a reader thread), and can stream setpoints in the background at
+a fixed rate, like a teleop would. Waits poll a condition until a generous deadline; nothing here
+asserts on wall-clock speed.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_tests import px4_protocol as px4
+from sitl_tests.mavlink_link import UdpLink
+
+
+def wait_until(cond: Callable[[], object], timeout_s: float = 20.0, poll_s: float = 0.02,
+               what: str = "condition"):
+    """Poll cond() until it is truthy; return its value or raise AssertionError at the deadline."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(poll_s)
+
+
+class RawClient:
+    """A pymavlink client of the vehicle (udpout to its port)."""
+
+    def __init__(self, port: int, sysid: int = 245, compid: int = 190, host: str = "127.0.0.1"):
+        self.link = UdpLink(f"udpout:{host}:{port}")
+        self.mav = mavlink.MAVLink(self.link, srcSystem=sysid, srcComponent=compid)
+        self.sysid, self.compid = sysid, compid
+        self._msgs: list = []
+        self._lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._stream: tuple[threading.Thread, threading.Event] | None = None
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self.send(lambda m: m.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                got = self.link.recv(0.05)
+            except OSError:
+                return
+            if got:
+                with self._lock:
+                    self._msgs.extend(m for m, _ in got)
+
+    def close(self) -> None:
+        self.stop_stream()
+        self._stop.set()
+        self._reader.join(2.0)
+        self.link.close()
+
+    def send(self, fn: Callable[[mavlink.MAVLink], None]) -> None:
+        with self._send_lock:
+            fn(self.mav)
+
+    # --- receiving --------------------------------------------------------------------------
+
+    def mark(self) -> int:
+        """Index to pass as ``since`` to only see messages received from now on."""
+        with self._lock:
+            return len(self._msgs)
+
+    def messages(self, kind: str, since: int = 0) -> list:
+        with self._lock:
+            return [m for m in self._msgs[since:] if m.get_type() == kind]
+
+    def wait_msg(self, kind: str, cond: Callable = lambda m: True, since: int = 0,
+                 timeout_s: float = 20.0):
+        def find():
+            for m in self.messages(kind, since):
+                if cond(m):
+                    return m
+            return None
+
+        return wait_until(find, timeout_s, what=kind)
+
+    def latest(self, kind: str):
+        ms = self.messages(kind)
+        return ms[-1] if ms else None
+
+    # --- commands ---------------------------------------------------------------------------
+
+    def command(self, cmd: int, *params: float, target=(1, 1), timeout_s: float = 20.0):
+        p = list(params) + [0.0] * (7 - len(params))
+        since = self.mark()
+        self.send(lambda m: m.command_long_send(target[0], target[1], cmd, 0, *p))
+        return self.wait_msg("COMMAND_ACK", lambda a: a.command == cmd, since, timeout_s)
+
+    def arm(self, force: bool = False):
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0)
+
+    def disarm(self, force: bool = False):
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 if force else 0)
+
+    def set_mode(self, main: int, sub: int = 0):
+        return self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+
+    def set_offboard(self):
+        return self.set_mode(px4.MainMode.OFFBOARD)
+
+    # --- setpoints --------------------------------------------------------------------------
+
+    def setpoint(self, type_mask: int, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0),
+                 yaw: float = 0.0, yaw_rate: float = 0.0, frame: int = mavlink.MAV_FRAME_LOCAL_NED,
+                 target=(1, 1)) -> None:
+        self.send(lambda m: m.set_position_target_local_ned_send(
+            0, target[0], target[1], frame, type_mask, *pos, *vel, *acc, yaw, yaw_rate))
+
+    def stream(self, send_one: Callable[[], None], rate_hz: float = 20.0) -> None:
+        """Call send_one at rate_hz in the background until stop_stream (replaces any stream)."""
+        self.stop_stream()
+        stop = threading.Event()
+
+        def loop():
+            period = 1.0 / rate_hz
+            while not stop.is_set():
+                send_one()
+                stop.wait(period)
+
+        t = threading.Thread(target=loop, daemon=True)
+        t.start()
+        self._stream = (t, stop)
+
+    def stop_stream(self) -> None:
+        if self._stream is not None:
+            t, stop = self._stream
+            stop.set()
+            t.join(2.0)
+            self._stream = None
+
+    def __enter__(self) -> "RawClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
