@@ -156,7 +156,7 @@ def test_offboard_is_refused_without_a_setpoint_stream(tmp_path):
         assert (ack.target_system, ack.target_component) == (245, 190)
         # One setpoint is not a stream.
         c.setpoint(px4.TYPEMASK_ACCEL_ONLY)
-        wait_until(lambda: vehicle.stats.get("setpoints", 0) >= 1)
+        wait_until(lambda: vehicle.counters().get("setpoints", 0) >= 1)
         assert c.set_offboard().result == R.MAV_RESULT_TEMPORARILY_REJECTED
         assert vehicle.truth().mode == "AUTO.LOITER"
         start_offboard(c, lambda: c.setpoint(px4.TYPEMASK_ACCEL_ONLY))
@@ -218,8 +218,8 @@ def test_offboard_loss_holds_within_timeout_and_brakes(tmp_path):
         start_offboard(c, lambda: c.setpoint(px4.TYPEMASK_VEL_ONLY, vel=(2.0, 0.0, 0.0)))
         wait_until(lambda: vehicle.truth().v_ned[0] > 1.9, what="cruise")
         c.stop_stream()
-        last = vehicle.monitor.last_s()
         wait_until(lambda: vehicle.truth().mode == "AUTO.LOITER", what="hold")
+        last = vehicle.monitor.last_s()  # no setpoint can still be in flight now
         wait_until(lambda: np.linalg.norm(vehicle.truth().v_ned) < 0.02, 20.0, what="stopped")
         log = read_log(vehicle.config.log_path)
         t_hold = log["t_s"][np.argmax((log["t_s"] > last) & (log["mode"] == "AUTO.LOITER"))]
@@ -242,14 +242,14 @@ def test_force_bit_and_wrong_targets_are_ignored(tmp_path):
             ("component", lambda: c.setpoint(px4.TYPEMASK_ACCEL_ONLY, acc=(3.0, 0, 0), target=(1, 191))),
             ("frame", lambda: c.setpoint(px4.TYPEMASK_ACCEL_ONLY, acc=(3.0, 0, 0), frame=R.MAV_FRAME_LOCAL_ENU)),
         ):
-            before = dict(vehicle.stats)
+            before = vehicle.counters()
             c.stream(send, 20.0)
             key = {"force": "setpoint_force_not_supported", "system": "setpoint_wrong_target",
                    "component": "setpoint_wrong_target", "frame": "setpoint_frame_4_unsupported"}[label]
-            wait_until(lambda: vehicle.stats.get(key, 0) >= before.get(key, 0) + 10, what=label)
+            wait_until(lambda: vehicle.counters().get(key, 0) >= before.get(key, 0) + 10, what=label)
             assert c.set_offboard().result == R.MAV_RESULT_TEMPORARILY_REJECTED, label
             c.stop_stream()
-            assert vehicle.stats.get("setpoints", 0) == 0, label
+            assert vehicle.counters().get("setpoints", 0) == 0, label
         assert np.linalg.norm(vehicle.truth().v_ned) < 0.05
         # Broadcast targets (0, 0) are accepted, as PX4 does.
         start_offboard(c, lambda: c.setpoint(px4.TYPEMASK_ACCEL_ONLY, acc=(0.5, 0, 0), target=(0, 0)))
@@ -301,7 +301,7 @@ def test_takeoff_land_and_auto_disarm(tmp_path):
 def test_ground_stops_descent_and_disarmed_vehicle_does_not_move(tmp_path):
     with vehicle_and_client(tmp_path) as (vehicle, c):
         c.stream(lambda: c.setpoint(px4.TYPEMASK_ACCEL_ONLY, acc=(2.0, 0.0, 2.0)))
-        wait_until(lambda: vehicle.stats.get("setpoints", 0) > 5)
+        wait_until(lambda: vehicle.counters().get("setpoints", 0) > 5)
         assert c.set_offboard().result == R.MAV_RESULT_ACCEPTED  # allowed on the ground, disarmed
         t0 = vehicle.truth().t_s
         wait_until(lambda: vehicle.truth().t_s > t0 + 0.5)

@@ -307,7 +307,13 @@ class SimVehicle:
     # --- message handling -------------------------------------------------------------------
 
     def _count(self, key: str) -> None:
-        self.stats[key] = self.stats.get(key, 0) + 1
+        with self._lock:
+            self.stats[key] = self.stats.get(key, 0) + 1
+
+    def counters(self) -> dict[str, int]:
+        """A copy of the event counters (setpoints accepted / ignored and why, commands, ...)."""
+        with self._lock:
+            return dict(self.stats)
 
     def _for_us(self, target_system: int, target_component: int) -> bool:
         return px4.addressed_to_us(target_system, target_component, self.config.sysid, self.config.compid)
