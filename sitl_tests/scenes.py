@@ -93,11 +93,39 @@ def yaw_matrix(yaw_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _col_max(a: np.ndarray) -> np.ndarray:
+    """Row-wise max of an (N,k) array, column by column (numpy's axis=1 reductions are slow for
+    small k, and these functions run per pixel)."""
+    out = a[:, 0].copy()
+    for k in range(1, a.shape[1]):
+        np.maximum(out, a[:, k], out=out)
+    return out
+
+
+def _col_min(a: np.ndarray) -> np.ndarray:
+    out = a[:, 0].copy()
+    for k in range(1, a.shape[1]):
+        np.minimum(out, a[:, k], out=out)
+    return out
+
+
+def _col_norm(a: np.ndarray) -> np.ndarray:
+    out = a[:, 0] * a[:, 0]
+    for k in range(1, a.shape[1]):
+        out += a[:, k] * a[:, k]
+    return np.sqrt(out)
+
+
+def _col_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (N,3) arrays (either may be (1,3), broadcast)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
 def _box_sdf_local(q: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Exact signed distance of local points q (N,k) to an axis-aligned box of half extents (k,)."""
     d = np.abs(q) - half
-    outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
-    inside = np.minimum(d.max(axis=1), 0.0)
+    outside = _col_norm(np.maximum(d, 0.0))
+    inside = np.minimum(_col_max(d), 0.0)
     return outside + inside
 
 
@@ -123,26 +151,39 @@ def _slab_interval(o: np.ndarray, d: np.ndarray, lo, hi):
 
 
 def _aabb_interval(o_l: np.ndarray, d_l: np.ndarray, lo: np.ndarray, hi: np.ndarray):
-    """Slab test of rays (local frame) against an axis-aligned box [lo, hi]."""
-    t0 = np.full(len(o_l), -np.inf)
-    t1 = np.full(len(o_l), np.inf)
-    for k in range(3):
-        a, b = _slab_interval(o_l[:, k], d_l[:, k], lo[k], hi[k])
-        t0 = np.maximum(t0, a)
-        t1 = np.minimum(t1, b)
-    return t0, t1
+    """Slab test of rays (local frame) against an axis-aligned box [lo, hi]: (t_in, t_out)."""
+    if np.any(d_l == 0.0):  # rays parallel to a face: the careful per-axis path
+        t0 = np.full(len(d_l), -np.inf)
+        t1 = np.full(len(d_l), np.inf)
+        for k in range(3):
+            a, b = _slab_interval(o_l[:, k], d_l[:, k], lo[k], hi[k])
+            t0 = np.maximum(t0, a)
+            t1 = np.minimum(t1, b)
+        return t0, t1
+    inv = 1.0 / d_l
+    ta = (lo - o_l) * inv
+    tb = (hi - o_l) * inv
+    return _col_max(np.minimum(ta, tb)), _col_min(np.maximum(ta, tb))
 
 
-def _texture_factor(local: np.ndarray, kind: str, size_m: float) -> np.ndarray:
-    """Brightness factor (N,) of a solid texture evaluated in primitive-local coordinates."""
+def _texture_factor(local: np.ndarray, normal_local: np.ndarray, kind: str, size_m: float
+                    ) -> np.ndarray:
+    """Brightness factor (N,) of a texture at surface points, primitive-local coordinates.
+
+    The pattern is painted on the surface: the local axis most aligned with the surface normal is
+    dropped, so a face lying on a cell boundary of a solid 3-D pattern cannot flicker.
+    checker: squares of size_m on the two tangential axes; stripes: horizontal bands of size_m
+    (along z) on non-horizontal surfaces.
+    """
     if kind == "none":
         return np.ones(len(local))
-    # A quarter-cell offset keeps face planes at round coordinates off the cell boundaries.
-    cells = np.floor(local / size_m + 0.25).astype(np.int64)
+    a = np.abs(normal_local)
+    k = np.where((a[:, 0] >= a[:, 1]) & (a[:, 0] >= a[:, 2]), 0, np.where(a[:, 1] >= a[:, 2], 1, 2))
+    cells = np.floor(local / size_m).astype(np.int64)
     if kind == "checker":
-        parity = cells.sum(axis=1) & 1
-    else:  # stripes: horizontal bands (along NED z)
-        parity = cells[:, 2] & 1
+        parity = (cells[:, 0] + cells[:, 1] + cells[:, 2] - cells[np.arange(len(k)), k]) & 1
+    else:
+        parity = np.where(k == 2, 0, cells[:, 2] & 1)
     return np.where(parity == 1, 0.55, 1.0)
 
 
@@ -172,8 +213,31 @@ class Primitive:
     def aabb(self) -> tuple[np.ndarray, np.ndarray] | None:
         raise NotImplementedError  # pragma: no cover
 
+    def normal(self, p: np.ndarray, eps_m: float = 1e-5) -> np.ndarray:
+        """Outward unit normals (N,3) NED at surface points: the normalised central-difference
+        gradient of the exact distance (overridden in closed form where that is simple)."""
+        g = np.empty_like(p)
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = eps_m
+            g[:, k] = self.signed_distance(p + e) - self.signed_distance(p - e)
+        return g / np.maximum(_col_norm(g), 1e-12)[:, None]
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float] | None:
+        """(centre (3,), radius m) enclosing the primitive, for ray culling; None if unbounded."""
+        box = self.aabb()
+        if box is None:
+            return None
+        return 0.5 * (box[0] + box[1]), 0.5 * float(np.linalg.norm(box[1] - box[0]))
+
+    def to_local_dir(self, v: np.ndarray) -> np.ndarray:
+        """NED directions (N,3) in the primitive's own axes."""
+        return v
+
     def colour_at(self, p: np.ndarray) -> np.ndarray:
-        f = _texture_factor(self.to_local(p), self.texture, self.texture_size_m)
+        """Textured colour (N,3) RGB in [0,1] at surface points (N,3) NED."""
+        n_local = self.to_local_dir(self.normal(p))
+        f = _texture_factor(self.to_local(p), n_local, self.texture, self.texture_size_m)
         return np.clip(f[:, None] * self.colour[None, :], 0.0, 1.0)
 
 
@@ -192,11 +256,24 @@ class Box(Primitive):
     def to_local(self, p):
         return (p - self.centre) @ self.R
 
+    def to_local_dir(self, v):
+        return v @ self.R
+
     def signed_distance(self, p):
         return _box_sdf_local(self.to_local(p), self.half)
 
     def ray_intervals(self, o, d):
         yield _aabb_interval(self.to_local(o), d @ self.R, -self.half, self.half)
+
+    def normal(self, p, eps_m: float = 1e-5):
+        q = self.to_local(p)
+        d = np.abs(q) - self.half
+        # the face a surface point lies on is the axis with the largest d (ties: lowest axis)
+        x = (d[:, 0] >= d[:, 1]) & (d[:, 0] >= d[:, 2])
+        y = ~x & (d[:, 1] >= d[:, 2])
+        z = ~x & ~y
+        n_local = np.stack([x, y, z], axis=1) * np.where(q >= 0, 1.0, -1.0)
+        return n_local @ np.ascontiguousarray(self.R.T)
 
     def corners(self) -> np.ndarray:
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
@@ -248,9 +325,21 @@ class Cylinder(Primitive):
         z0, z1 = _slab_interval(q[:, 2], d[:, 2], -h, h)
         yield np.maximum(t0, z0), np.minimum(t1, z1)
 
+    def normal(self, p, eps_m: float = 1e-5):
+        q = p - self.centre
+        rho = np.hypot(q[:, 0], q[:, 1])
+        on_cap = np.abs(q[:, 2]) - 0.5 * self.height > rho - self.radius
+        radial = np.stack([q[:, 0], q[:, 1], np.zeros(len(q))], 1) / np.maximum(rho, 1e-12)[:, None]
+        cap = np.zeros_like(q)
+        cap[:, 2] = np.sign(q[:, 2])
+        return np.where(on_cap[:, None], cap, radial)
+
     def aabb(self):
         e = np.array([self.radius, self.radius, 0.5 * self.height])
         return self.centre - e, self.centre + e
+
+    def bounding_sphere(self):
+        return self.centre, float(np.hypot(self.radius, 0.5 * self.height))
 
 
 @dataclass
@@ -267,19 +356,26 @@ class Sphere(Primitive):
         return p - self.centre
 
     def signed_distance(self, p):
-        return np.linalg.norm(p - self.centre, axis=1) - self.radius
+        return _col_norm(p - self.centre) - self.radius
 
     def ray_intervals(self, o, d):
         q = o - self.centre
-        b = np.einsum("ij,ij->i", q, d)  # d is unit, so the quadratic is t^2 + 2 b t + c
-        c = np.einsum("ij,ij->i", q, q) - self.radius ** 2
+        b = _col_dot(q, d)  # d is unit, so the quadratic is t^2 + 2 b t + c
+        c = _col_dot(q, q) - self.radius ** 2
         disc = b * b - c
         sq = np.sqrt(np.maximum(disc, 0.0))
         miss = disc < 0.0
         yield np.where(miss, np.inf, -b - sq), np.where(miss, -np.inf, -b + sq)
 
+    def normal(self, p, eps_m: float = 1e-5):
+        q = p - self.centre
+        return q / np.maximum(_col_norm(q), 1e-12)[:, None]
+
     def aabb(self):
         return self.centre - self.radius, self.centre + self.radius
+
+    def bounding_sphere(self):
+        return self.centre, self.radius
 
 
 @dataclass
@@ -312,6 +408,9 @@ class Wall(Primitive):
 
     def to_local(self, p):
         return (p - self.centre) @ self.R
+
+    def to_local_dir(self, v):
+        return v @ self.R
 
     def face_sdf_2d(self, yz: np.ndarray) -> np.ndarray:
         """Exact signed distance in the wall plane (wall-local y, z) to the face region S."""
@@ -369,6 +468,9 @@ class Ground(Primitive):
     def ray_intervals(self, o, d):
         yield _slab_interval(o[:, 2], d[:, 2], self.z_m, np.inf)
 
+    def normal(self, p, eps_m: float = 1e-5):
+        return np.broadcast_to([0.0, 0.0, -1.0], p.shape).copy()
+
     def aabb(self):
         return None
 
@@ -405,50 +507,80 @@ class Scene:
         """
         o = np.asarray(origins_ned, dtype=float).reshape(-1, 3)
         d = np.asarray(dirs_ned, dtype=float).reshape(-1, 3)
-        if len(o) == 1 and len(d) > 1:
-            o = np.broadcast_to(o, d.shape)
+        shared = len(o) == 1  # one origin for all rays (a camera): keep it (1,3) and broadcast
         best = np.full(len(d), np.inf)
         index = np.full(len(d), -1, dtype=np.int64)
-        for i, prim in enumerate(self.primitives):
-            for t_in, t_out in prim.ray_intervals(o, d):
+        # Nearest primitives first, so that the bounding-sphere test culls most later rays.
+        spheres = [prim.bounding_sphere() for prim in self.primitives]
+        o_mean = o.mean(axis=0)
+        order = sorted(range(len(self.primitives)), key=lambda i: 0.0 if spheres[i] is None
+                       else float(np.linalg.norm(spheres[i][0] - o_mean)) - spheres[i][1])
+        everything = np.arange(len(d))
+        for i in order:
+            if spheres[i] is None:
+                rays = everything
+            else:
+                c, rad = spheres[i]
+                oc = c - o
+                if shared:
+                    tca = d @ oc[0]
+                    d2 = oc[0] @ oc[0] - tca * tca
+                else:
+                    tca = _col_dot(oc, d)
+                    d2 = _col_dot(oc, oc) - tca * tca
+                t_enter = tca - np.sqrt(np.maximum(rad * rad - d2, 0.0))
+                cand = ((d2 <= rad * rad) & (tca + rad >= 0.0) & (t_enter < best)
+                        & (t_enter <= max_range_m))
+                count = np.count_nonzero(cand)
+                if count == 0:
+                    continue
+                # gathering costs more than it saves when most rays are candidates
+                rays = everything if count > 0.6 * len(d) else np.flatnonzero(cand)
+            full = rays is everything
+            o_i = o if (shared or full) else o[rays]
+            d_i = d if full else d[rays]
+            for t_in, t_out in self.primitives[i].ray_intervals(o_i, d_i):
                 t_hit = np.maximum(t_in, 0.0)
-                closer = (t_out >= t_hit) & (t_hit < best) & (t_hit <= max_range_m)
-                best = np.where(closer, t_hit, best)
-                index = np.where(closer, i, index)
+                best_i = best if full else best[rays]
+                closer = (t_out >= t_hit) & (t_hit < best_i) & (t_hit <= max_range_m)
+                if full:
+                    np.copyto(best, t_hit, where=closer)
+                    np.copyto(index, i, where=closer)
+                else:
+                    sel = rays[closer]
+                    best[sel] = t_hit[closer]
+                    index[sel] = i
         return best, index
+
+    def _per_primitive(self, points_ned, primitive_index, method: str, missing) -> np.ndarray:
+        """Apply primitive.<method> to the points of each primitive (one sort instead of a boolean
+        mask per primitive); rows with index -1 get `missing`."""
+        p = np.asarray(points_ned, dtype=float).reshape(-1, 3)
+        idx = np.asarray(primitive_index).reshape(-1)
+        out = np.empty_like(p)
+        out[:] = missing
+        order = np.argsort(idx, kind="stable")
+        sorted_idx = idx[order]
+        starts = np.flatnonzero(np.r_[True, sorted_idx[1:] != sorted_idx[:-1]])
+        ends = np.r_[starts[1:], len(idx)]
+        p_sorted = p[order]
+        res = np.empty_like(p)
+        res[:] = missing
+        for a, b in zip(starts, ends):
+            i = sorted_idx[a]
+            if i >= 0:
+                res[a:b] = getattr(self.primitives[i], method)(p_sorted[a:b])
+        out[order] = res
+        return out
 
     def colour_at(self, points_ned, primitive_index) -> np.ndarray:
         """Surface colour (N,3) RGB in [0,1] with texture; background colour where index is -1."""
-        p = np.asarray(points_ned, dtype=float).reshape(-1, 3)
-        idx = np.asarray(primitive_index).reshape(-1)
-        out = np.tile(BACKGROUND_RGB, (len(p), 1))
-        for i in np.unique(idx):
-            if i < 0:
-                continue
-            m = idx == i
-            out[m] = self.primitives[i].colour_at(p[m])
-        return out
+        return self._per_primitive(points_ned, primitive_index, "colour_at", BACKGROUND_RGB)
 
-    def normal_at(self, points_ned, primitive_index, eps_m: float = 1e-5) -> np.ndarray:
-        """Outward unit normal (N,3) NED of the hit primitive (central-difference gradient of its
-        exact distance function); zeros where index is -1."""
-        p = np.asarray(points_ned, dtype=float).reshape(-1, 3)
-        idx = np.asarray(primitive_index).reshape(-1)
-        out = np.zeros_like(p)
-        for i in np.unique(idx):
-            if i < 0:
-                continue
-            m = idx == i
-            q = p[m]
-            prim = self.primitives[i]
-            g = np.empty_like(q)
-            for k in range(3):
-                e = np.zeros(3)
-                e[k] = eps_m
-                g[:, k] = prim.signed_distance(q + e) - prim.signed_distance(q - e)
-            n = np.linalg.norm(g, axis=1, keepdims=True)
-            out[m] = g / np.maximum(n, 1e-12)
-        return out
+    def normal_at(self, points_ned, primitive_index) -> np.ndarray:
+        """Outward unit normals (N,3) NED of the hit primitives at surface points; zeros where
+        the index is -1."""
+        return self._per_primitive(points_ned, primitive_index, "normal", 0.0)
 
     @property
     def bounds_ned(self) -> tuple[np.ndarray, np.ndarray]:
