@@ -406,6 +406,10 @@ class Wall(Primitive):
         self.holes = np.asarray(self.holes, dtype=float).reshape(-1, 4)
         self._pieces = self._decompose()
 
+    def solid_boxes_local(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The slab minus its holes as disjoint wall-local boxes (lo (3,), hi (3,)), m."""
+        return list(self._pieces)
+
     def to_local(self, p):
         return (p - self.centre) @ self.R
 

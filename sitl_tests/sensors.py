@@ -13,8 +13,8 @@ Pixel (u, v) = (column, row) has its centre at integer coordinates (OpenCV), so 
 the camera frame is ((u - cx) / fx, (v - cy) / fy, 1).
 
 Depth is z-depth along the optical axis (the cam-frame z of the hit point), as real depth cameras
-report it, not the range along the ray. Invalid ToF pixels (no return, beyond ``max_range_m`` or
-closer than ``min_range_m``) are 0.
+report it, not the range along the ray. Invalid ToF pixels (no return within ``max_range_m`` or a
+return closer than ``min_range_m``, both measured as range along the ray) are 0.
 
 Timing (prints ms per render of both sensors)::
 
@@ -139,7 +139,7 @@ class SensorRig:
 
     def _unit_rays(self, sensor: SensorModel):
         """Cached unit rays in the camera frame and the z component of each (depth per metre)."""
-        key = id(sensor)
+        key = sensor.intrinsics
         if key not in self._rays:
             r = sensor.intrinsics.pixel_rays_cam()
             n = np.linalg.norm(r, axis=1)

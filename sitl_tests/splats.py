@@ -231,7 +231,7 @@ def _wall(col: _Collector, wall: Wall, a_max: float, i: int):
     t, W, H = 0.5 * wall.thickness, 0.5 * wall.width, 0.5 * wall.height
     ex, ey, ez = np.eye(3)
     kw = dict(R=wall.R, origin=wall.centre)
-    for lo, hi in wall._pieces:  # front and back faces, one rectangle per face cell
+    for lo, hi in wall.solid_boxes_local():  # front and back faces, one rectangle per cell
         c, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         for sign in (-1.0, 1.0):
             col.rect(np.array([sign * t, c[1], c[2]]), ey, sign * ez, half[1], half[2], a_max, i,
@@ -419,9 +419,10 @@ def benchmark_world(n_gaussians: int, spacing_m: float = 0.03, seed: int = 0
     Identical 2 m x 2 m cells (``benchmark_cell_primitives``) are tiled row-major on a near-square
     grid: cell k sits at (ci, cj) = (k // cols, k % cols), centred at (2 ci, 2 cj) NED, so cell
     (0, 0) is centred on the origin and its geometry and splats are the same for every n. The
-    number of cells is round(n / per_cell) (at least 1), so the count is within half a cell of n
-    (one cell is about 16K splats at 3 cm; the actual count is ``len(cloud)``). For n below one
-    cell, one cell is subsampled deterministically to exactly n.
+    number of cells is round(n / per_cell) (at least 1), so the count is within half a cell of n:
+    one cell is 13,992 splats at 3 cm, so n = 15K gives 13,992 (-7%) and n = 1M gives 71 cells,
+    993,432 (-0.7%); between about 1.05 and 5 cells the error can exceed 10%. The actual count is
+    ``len(cloud)``. For n below one cell, one cell is subsampled deterministically to exactly n.
     """
     if n_gaussians < 1:
         raise ValueError("n_gaussians must be >= 1")

@@ -369,3 +369,16 @@ def test_invalid_pole_and_gate_report_key_and_value():
 def test_unknown_scene_name_lists_the_library():
     with pytest.raises(SceneError, match="pillars"):
         load_scene("no_such_scene")
+
+
+def test_scene_loads_from_a_yaml_path_and_reports_bad_yaml(tmp_path):
+    good = tmp_path / "mine.yaml"
+    good.write_text("name: mine\nspawn: [0, 0, -1]\nprimitives:\n"
+                    "  - {type: sphere, centre: [2, 0, -1], radius: 0.5, colour: [1, 0, 0]}\n")
+    scene = load_scene(str(good))
+    assert scene.name == "mine"
+    assert scene.signed_distance(np.array([[0.0, 0.0, -1.0]]))[0] == pytest.approx(1.5)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: [unclosed\n")
+    with pytest.raises(SceneError, match="not valid YAML"):
+        load_scene(str(bad))

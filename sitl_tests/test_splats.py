@@ -262,3 +262,26 @@ def test_benchmark_world_smaller_than_a_cell_is_an_exact_subsample():
     assert len(cloud) == 1234
     np.testing.assert_array_equal(cloud.means, again.means)
     np.testing.assert_allclose(scene.signed_distance(cloud.means), 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["gate", "room"])
+def test_library_scene_maps_cover_what_a_camera_sees_and_do_not_stick_out(name):
+    scene = load_scene(name)
+    cloud = scene_splats(scene)
+    rng = np.random.default_rng(9)
+    d = rng.normal(size=(3000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = scene.spawn_ned + rng.normal(scale=0.3, size=d.shape)
+    t, _ = scene.raycast(o, d, 8.0)
+    hit = np.isfinite(t) & (scene.signed_distance(o) > 0.05)  # rays from free space only
+    pts = (o + t[:, None] * d)[hit]
+    lo, hi = scene.bounds_ned
+    pts = pts[np.all((pts[:, :2] >= lo[:2]) & (pts[:, :2] <= hi[:2]), axis=1)]  # ground extent
+    assert len(pts) > 500
+    assert _mahalanobis_min(cloud, pts).max() <= 1.0
+    idx = rng.choice(len(cloud), 50_000, replace=False)
+    R = cloud.rotations()[idx]
+    for axis in np.eye(3):
+        for sign in (-1, 1):
+            tips = cloud.means[idx] + np.einsum("kij,kj->ki", R, cloud.scales[idx] * axis * sign)
+            assert scene.signed_distance(tips).max() <= 0.0035
