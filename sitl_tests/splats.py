@@ -26,7 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scenes import Box, Cylinder, Ground, Scene, Sphere, Wall, scene_from_dict
+from .primitives import Box, Cylinder, Ground, Sphere, Wall
+from .scenes import Scene, scene_from_dict
 
 COVER_FRACTION = 2.0 / 3.0   # a grid centre covers +- this fraction of its semi-axis, per axis
 INTERIOR_SEMI_AXIS = 0.75    # tangential semi-axis / grid spacing in the interior of a face
