@@ -77,8 +77,8 @@ def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
 def mode_from_px4(main_mode: int, sub_mode: int) -> FlightMode | None:
     """The simulated mode a DO_SET_MODE request names, or None where the sim has no such mode.
 
-    MANUAL / ALTCTL / STABILIZED / ACRO need a pilot's sticks, which this vehicle does not have, so
-    they are refused like PX4 refuses them without manual control.
+    POSCTL is flown from MANUAL_CONTROL sticks. MANUAL / ALTCTL / STABILIZED / ACRO (attitude-level
+    stick modes) are not simulated and are refused.
     """
     if main_mode == MainMode.AUTO:
         return {
@@ -231,6 +231,46 @@ def decode_position_target(msg, q_body_to_ned_wxyz) -> tuple[Setpoint | None, st
     return sp, ""
 
 
+GLOBAL_INT_FRAMES = (
+    mavlink.MAV_FRAME_GLOBAL_INT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+)
+
+
+def decode_position_target_global(msg, global_to_ned) -> tuple[Setpoint | None, str]:
+    """SET_POSITION_TARGET_GLOBAL_INT -> Setpoint, as PX4's mavlink_receiver does it.
+
+    The position is used only when none of x/y/z is ignored; lat/lon are projected into the local
+    frame by ``global_to_ned(lat_deg, lon_deg, alt_m, frame) -> (n, e, d)`` (the caller knows the
+    origin and what altitude each frame means). Velocity and acceleration are NED.
+    """
+    if msg.coordinate_frame not in GLOBAL_INT_FRAMES:
+        return None, f"frame_{msg.coordinate_frame}_unsupported"
+    mask = msg.type_mask
+    if not all(math.isfinite(v) for v in (msg.alt, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz)):
+        return None, "non_finite"
+    pos = (NAN, NAN, NAN)
+    if not mask & TYPEMASK_POSITION:
+        pos = tuple(global_to_ned(msg.lat_int * 1e-7, msg.lon_int * 1e-7, msg.alt, msg.coordinate_frame))
+
+    def pick(bit, value):
+        return NAN if mask & bit else value
+
+    sp = Setpoint(
+        position_ned=pos,
+        velocity_ned=(pick(8, msg.vx), pick(16, msg.vy), pick(32, msg.vz)),
+        accel_ned=(pick(64, msg.afx), pick(128, msg.afy), pick(256, msg.afz)),
+        yaw_rad=pick(TYPEMASK_YAW, msg.yaw),
+        yaw_rate_rps=pick(TYPEMASK_YAW_RATE, msg.yaw_rate),
+    )
+    if sp.has_acceleration and mask & TYPEMASK_FORCE:
+        return None, "force_not_supported"
+    if not (sp.has_position or sp.has_velocity or sp.has_acceleration):
+        return None, "invalid_mask"
+    return sp, ""
+
+
 def decode_attitude_target(msg) -> tuple[Setpoint | None, str]:
     """SET_ATTITUDE_TARGET -> Setpoint, minimally: the attitude quaternion and collective thrust.
 
@@ -301,6 +341,12 @@ def default_params() -> dict[str, Param]:
         "MIS_TAKEOFF_ALT": Param(2.5, False),
         "MPC_LAND_SPEED": Param(0.7, False),
         "MPC_TKO_SPEED": Param(1.5, False),
+        "MPC_VEL_MANUAL": Param(10.0, False),
+        "MPC_Z_VEL_MAX_UP": Param(3.0, False),
+        "MPC_Z_VEL_MAX_DN": Param(1.5, False),
+        "MPC_MAN_Y_MAX": Param(150.0, False),
+        "MPC_HOLD_DZ": Param(0.1, False),
+        "COM_RC_LOSS_T": Param(0.5, False),
         "SYS_HITL": Param(0, True),
         "MAV_SYS_ID": Param(1, True),
         "MAV_TYPE": Param(mavlink.MAV_TYPE_QUADROTOR, True),

@@ -70,6 +70,13 @@ def ned_to_global(p_ned) -> tuple[float, float, float]:
     return lat, lon, HOME_ALT_AMSL_M - p_ned[2]
 
 
+def global_to_ned(lat_deg: float, lon_deg: float, alt_amsl_m: float) -> tuple[float, float, float]:
+    """Inverse of ned_to_global."""
+    n = math.radians(lat_deg - HOME_LAT_DEG) * EARTH_RADIUS_M
+    e = math.radians(lon_deg - HOME_LON_DEG) * EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))
+    return n, e, HOME_ALT_AMSL_M - alt_amsl_m
+
+
 def send_heartbeat(mav, sample, st: VehicleStatus) -> None:
     mav.heartbeat_send(
         mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, st.base_mode, st.custom_mode,

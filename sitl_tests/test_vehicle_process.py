@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -99,3 +100,20 @@ def test_latency_delays_reported_state(tmp_path):
         log = wait_until(lambda: (lg := read_log(cfg.log_path))["t_s"][-1] >= odo.time_usec * 1e-6 and lg)
         i = int(abs(log["t_s"] - odo.time_usec * 1e-6).argmin())
         assert abs(log["z_m"][i] - odo.z) < 1e-4
+
+
+def test_cli_scene_sets_spawn_and_logs_clearance(tmp_path):
+    pytest.importorskip("sitl_tests.scenes")
+    from sitl_tests.vehicle import SimVehicle, build_parser, config_from_args
+
+    args = build_parser().parse_args(
+        ["--mavlink", "udpin:127.0.0.1:0", "--scene", "wall", "--start-armed",
+         "--log", str(tmp_path / "t.csv"), "--radius", "0.25"])
+    cfg = config_from_args(args)
+    assert cfg.scene is not None
+    spawn = np.asarray(cfg.scene.spawn_ned, float)
+    with SimVehicle(cfg) as v:
+        wait_until(lambda: v.truth().min_clearance_m is not None, what="clearance")
+        expected = float(cfg.scene.signed_distance(spawn.reshape(1, 3))[0]) - 0.25
+        assert np.allclose(v.truth().p_ned, spawn)
+        assert v.truth().clearance_m == pytest.approx(expected)

@@ -329,3 +329,36 @@ def test_clearance_is_logged_against_a_scene(tmp_path):
         assert np.allclose(log["min_clearance_m"], np.minimum.accumulate(log["clearance_m"]), atol=1e-6)
         assert (log["clearance_m"] < 0).any()
         assert vehicle.clearance.collision_ticks > 0
+
+
+def test_global_int_setpoint_is_projected_and_flown(tmp_path):
+    from sitl_tests.px4_telemetry import ned_to_global
+
+    with hovering(tmp_path) as (vehicle, c):
+        target = (2.0, -1.0, -4.0)
+        lat, lon, _ = ned_to_global(target)
+        mask = px4.TYPEMASK_VELOCITY | px4.TYPEMASK_ACCELERATION | px4.TYPEMASK_YAW_RATE
+
+        def send():
+            c.send(lambda m: m.set_position_target_global_int_send(
+                0, 1, 1, R.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask, int(round(lat * 1e7)),
+                int(round(lon * 1e7)), 4.0, 0, 0, 0, 0, 0, 0, 0, 0))
+
+        start_offboard(c, send)
+        wait_until(lambda: np.allclose(vehicle.truth().p_ned, target, atol=0.05), 30.0,
+                   what="global target reached")
+
+
+def test_position_mode_flies_manual_control_sticks_and_holds_on_loss(tmp_path):
+    with hovering(tmp_path) as (vehicle, c):
+        # No sticks yet: POSCTL is not available.
+        assert c.set_mode(px4.MainMode.POSCTL).result == R.MAV_RESULT_TEMPORARILY_REJECTED
+        c.stream(lambda: c.send(lambda m: m.manual_control_send(1, 200, 0, 500, 0, 0)), 20.0)
+        wait_until(lambda: c.set_mode(px4.MainMode.POSCTL).result == R.MAV_RESULT_ACCEPTED,
+                   poll_s=0.2, what="POSCTL accepted")
+        # Forward stick 20 % of MPC_VEL_MANUAL (10 m/s): 2 m/s north, altitude held.
+        wait_until(lambda: abs(vehicle.truth().v_ned[0] - 2.0) < 0.02, what="2 m/s forward")
+        assert abs(vehicle.truth().p_ned[2] + 3.0) < 0.05
+        c.stop_stream()
+        wait_until(lambda: vehicle.truth().mode == "AUTO.LOITER", what="hold on manual loss")
+        wait_until(lambda: np.linalg.norm(vehicle.truth().v_ned) < 0.02, what="braked")

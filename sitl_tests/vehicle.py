@@ -14,8 +14,11 @@ or in-process::
 What it implements of PX4 (see ``px4_protocol`` for the encodings):
 
 - HEARTBEAT 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, custom mode in PX4's encoding); modes
-  OFFBOARD, AUTO.LOITER (hold), AUTO.TAKEOFF, AUTO.LAND and POSCTL (no sticks: behaves like hold).
-  MANUAL / ALTCTL / STABILIZED / ACRO are refused (TEMPORARILY_REJECTED): there is no RC.
+  OFFBOARD, AUTO.LOITER (hold), AUTO.TAKEOFF, AUTO.LAND and POSCTL (flown from MANUAL_CONTROL
+  sticks, a GCS joystick: x forward, y right, z throttle 0..1000 with 500 = hold altitude, r yaw;
+  refused without a recent MANUAL_CONTROL, and manual-control loss for COM_RC_LOSS_T in POSCTL
+  falls back to AUTO.LOITER). MANUAL / ALTCTL / STABILIZED / ACRO are refused
+  (TEMPORARILY_REJECTED): attitude-level stick modes are not simulated.
 - Commands (COMMAND_LONG and COMMAND_INT, addressed to our system or 0 and our component or 0):
   ARM_DISARM (400; arming only on the ground unless forced with 21196, disarming only when landed
   unless forced; forced disarm in the air free-falls), DO_SET_MODE (176), NAV_TAKEOFF (22, armed
@@ -25,11 +28,12 @@ What it implements of PX4 (see ``px4_protocol`` for the encodings):
 - PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET on a small PX4-named set (COM_OF_LOSS_T,
   COM_DISARM_LAND, COM_DISARM_PRFLT, MIS_TAKEOFF_ALT, ...), integers byte-wise encoded like PX4.
   COM_OF_LOSS_T, COM_DISARM_* and MIS_TAKEOFF_ALT take effect when set.
-- PING and TIMESYNC answered. MANUAL_CONTROL, RC_CHANNELS_OVERRIDE and
-  SET_POSITION_TARGET_GLOBAL_INT are ignored (counted in ``stats``).
+- PING and TIMESYNC answered. RC_CHANNELS_OVERRIDE is ignored (counted in ``counters()``).
 - Offboard: SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED and MAV_FRAME_BODY_NED (position,
   velocity, acceleration and mixed masks, yaw / yaw rate), decoded as PX4's mavlink_receiver does;
-  the force bit, other frames, non-finite values and other targets are ignored. SET_ATTITUDE_TARGET
+  the force bit, other frames, non-finite values and other targets are ignored.
+  SET_POSITION_TARGET_GLOBAL_INT (GLOBAL_INT / RELATIVE_ALT_INT / TERRAIN_ALT_INT frames) is
+  projected flat-earth around the home origin and flown the same way. SET_ATTITUDE_TARGET
   is accepted minimally (attitude quaternion + thrust, turned into an acceleration; body-rate
   targets are ignored). Entering OFFBOARD needs a setpoint stream (>= 2 Hz over the last 1 s);
   otherwise TEMPORARILY_REJECTED. Losing the stream for COM_OF_LOSS_T (default 1 s) switches to
@@ -139,6 +143,7 @@ class SimVehicle:
         if not self.dyn.state.on_ground:
             self.home_ned[2] = 0.0
         self.setpoint: px4.Setpoint | None = None
+        self._manual: tuple[float, int, int, int, int] | None = None  # (t_s, x, y, z, r)
         self._hold_p: np.ndarray | None = np.array(self.dyn.state.p_ned) if self.armed else None
         self._land_xy = self.dyn.state.p_ned[:2].copy()
         self._armed_at_s = 0.0
@@ -254,6 +259,10 @@ class SimVehicle:
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: offboard control lost, Hold")
             self._set_mode(FlightMode.HOLD, t_s, "offboard_loss")
             self._count("offboard_loss")
+        if self.mode == FlightMode.POSCTL and not self._manual_available(t_s):
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Failsafe: manual control lost, Hold")
+            self._set_mode(FlightMode.HOLD, t_s, "manual_control_loss")
+            self._count("manual_control_loss")
         self._auto_disarm(t_s)
         demand, yaw_rate = self._demand(t_s)
         self.dyn.step(demand, yaw_rate, self.armed)
@@ -299,10 +308,32 @@ class SimVehicle:
                 return d.vertical_speed(self._land_xy, -self._param("MPC_TKO_SPEED"))
         if self.mode == FlightMode.LAND:
             return d.vertical_speed(self._land_xy, self._param("MPC_LAND_SPEED"))
-        # HOLD / POSCTL (and OFFBOARD before any setpoint): brake, then hold where it stopped.
+        if self.mode == FlightMode.POSCTL and self._manual is not None:
+            sticks = self._posctl_setpoint()
+            if sticks is not None:
+                self._hold_p = None
+                return d.track_setpoint(sticks)
+        # HOLD / POSCTL with centred sticks (and OFFBOARD before any setpoint): brake, then hold.
         if self._hold_p is None and float(np.linalg.norm(s.v_ned)) < HOLD_LATCH_SPEED_MPS:
             self._hold_p = s.p_ned.copy()
         return d.hold(self._hold_p)
+
+    def _posctl_setpoint(self) -> px4.Setpoint | None:
+        """PX4 POSCTL: sticks -> velocity setpoint in the yaw frame; None when all are centred."""
+        _, x, y, z, r = self._manual
+        dz = self._param("MPC_HOLD_DZ")
+        sx, sy, sr = x / 1000.0, y / 1000.0, r / 1000.0
+        sz = (z - 500.0) / 500.0  # throttle: 0..1000, 500 = hold altitude
+        sx, sy, sz, sr = (0.0 if abs(v) < dz else max(-1.0, min(1.0, v)) for v in (sx, sy, sz, sr))
+        if sx == sy == sz == sr == 0.0:
+            return None
+        vmax = self._param("MPC_VEL_MANUAL")
+        yaw = self.dyn.state.yaw_rad
+        vn = vmax * (math.cos(yaw) * sx - math.sin(yaw) * sy)
+        ve = vmax * (math.sin(yaw) * sx + math.cos(yaw) * sy)
+        vd = -sz * (self._param("MPC_Z_VEL_MAX_UP") if sz > 0 else self._param("MPC_Z_VEL_MAX_DN"))
+        return px4.Setpoint(velocity_ned=(vn, ve, vd),
+                            yaw_rate_rps=sr * math.radians(self._param("MPC_MAN_Y_MAX")))
 
     # --- message handling -------------------------------------------------------------------
 
@@ -325,6 +356,8 @@ class SimVehicle:
         handler = {
             "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
             "SET_ATTITUDE_TARGET": self._on_attitude_target,
+            "SET_POSITION_TARGET_GLOBAL_INT": self._on_position_target_global,
+            "MANUAL_CONTROL": self._on_manual_control,
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
             "PARAM_REQUEST_LIST": self._on_param_request_list,
@@ -339,7 +372,7 @@ class SimVehicle:
             except Exception:  # a malformed message must never stop the vehicle
                 self._count(f"handler_error_{kind.lower()}")
                 log.exception("message_handler_failed", type=kind)
-        elif kind in ("MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE", "SET_POSITION_TARGET_GLOBAL_INT"):
+        elif kind == "RC_CHANNELS_OVERRIDE":
             self._count(f"ignored_{kind.lower()}")
 
     def _accept_setpoint(self, sp: px4.Setpoint, t_s: float) -> None:
@@ -357,6 +390,35 @@ class SimVehicle:
             self._count(f"setpoint_{why}")
             return
         self._accept_setpoint(sp, t_s)
+
+    def _on_position_target_global(self, msg, t_s: float) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            self._count("setpoint_wrong_target")
+            return
+
+        def to_ned(lat, lon, alt, frame):
+            n, e, d_amsl = tel.global_to_ned(lat, lon, alt)
+            if frame == mavlink.MAV_FRAME_GLOBAL_INT:
+                return n, e, d_amsl
+            if frame == mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:
+                return n, e, float(self.home_ned[2]) - alt
+            return n, e, -alt  # terrain: the ground is z = 0 everywhere
+
+        sp, why = px4.decode_position_target_global(msg, to_ned)
+        if sp is None:
+            self._count(f"setpoint_global_{why}")
+            return
+        self._accept_setpoint(sp, t_s)
+
+    def _on_manual_control(self, msg, t_s: float) -> None:
+        if msg.target not in (0, self.config.sysid):
+            self._count("manual_control_wrong_target")
+            return
+        self._manual = (t_s, msg.x, msg.y, msg.z, msg.r)
+        self._count("manual_control")
+
+    def _manual_available(self, t_s: float) -> bool:
+        return self._manual is not None and t_s - self._manual[0] <= self._param("COM_RC_LOSS_T")
 
     def _on_attitude_target(self, msg, t_s: float) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
@@ -447,6 +509,9 @@ class SimVehicle:
         if mode == FlightMode.OFFBOARD and not self.monitor.streaming(t_s, self._param("COM_OF_LOSS_T")):
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
             log.info("offboard_refused", why="no_setpoint_stream", t_s=round(t_s, 3))
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        if mode == FlightMode.POSCTL and not self._manual_available(t_s):
+            self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Position is currently not available")
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         if mode == FlightMode.TAKEOFF and not self.armed:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -653,8 +718,9 @@ def build_parser() -> argparse.ArgumentParser:
     a = argparse.ArgumentParser(prog="python -m sitl_tests.vehicle", description=__doc__.split("\n")[0])
     a.add_argument("--mavlink", default=d.mavlink_url, help="udpin:HOST:PORT or udpout:HOST:PORT")
     a.add_argument("--sysid", type=int, default=d.sysid, help="MAVLink system id (component is 1)")
-    a.add_argument("--position", type=_triple, default=d.initial_position_ned_m, metavar="N,E,D",
-                   help="initial position NED in m (D < 0 is in the air)")
+    a.add_argument("--position", type=_triple, default=None, metavar="N,E,D",
+                   help="initial position NED in m (D < 0 is in the air); default: the scene's "
+                        "spawn point with --scene, else 0,0,0")
     a.add_argument("--yaw-deg", type=float, default=0.0, help="initial yaw in degrees")
     a.add_argument("--start-armed", action="store_true", help="start armed in hold (in the air)")
     a.add_argument("--physics-rate", type=float, default=dc.physics_rate_hz, help="Hz, >= 200")
@@ -673,7 +739,9 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--disarm-preflight", type=float, default=d.disarm_preflight_s,
                    help="COM_DISARM_PRFLT, s (<= 0 disables)")
     a.add_argument("--log", default=None, help="ground-truth CSV path")
-    a.add_argument("--scene", default=None, help="scene name for clearance logging")
+    a.add_argument("--scene", default=None,
+                   help="scene name or YAML path (sitl_tests.scenes.load_scene) for clearance logging; "
+                        "a scene with a ground primitive makes a landed vehicle read clearance = -radius")
     a.add_argument("--radius", type=float, default=d.vehicle_radius_m, help="vehicle radius, m")
     return a
 
@@ -685,13 +753,21 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         velocity_limit_z_mps=args.vel_limit_z, process_noise_mps_sqrt_s=args.process_noise,
         seed=args.seed,
     )
+    scene, position = None, args.position
+    if args.scene:
+        from sitl_tests.scenes import load_scene  # lazy: only when a scene is asked for
+
+        scene = load_scene(args.scene)
+        if position is None and getattr(scene, "spawn_ned", None) is not None:
+            position = tuple(float(c) for c in scene.spawn_ned)
     return VehicleConfig(
-        mavlink_url=args.mavlink, sysid=args.sysid, initial_position_ned_m=args.position,
+        mavlink_url=args.mavlink, sysid=args.sysid,
+        initial_position_ned_m=position if position is not None else (0.0, 0.0, 0.0),
         initial_yaw_rad=math.radians(args.yaw_deg), start_armed=args.start_armed, dynamics=dyn,
         offboard_loss_timeout_s=args.offboard_loss_timeout, disarm_preflight_s=args.disarm_preflight,
         pos_noise_m=args.pos_noise, vel_noise_mps=args.vel_noise, att_noise_rad=args.att_noise,
         sensor_seed=None if args.seed is None else args.seed + 1, telemetry_latency_s=args.latency,
-        log_path=args.log, scene_name=args.scene, vehicle_radius_m=args.radius,
+        log_path=args.log, scene=scene, scene_name=args.scene, vehicle_radius_m=args.radius,
     )
 
 
