@@ -183,11 +183,16 @@ class Primitive:
         """NED directions (N,3) in the primitive's own axes."""
         return v
 
+    def surface(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Textured colour (N,3) RGB in [0,1] and outward unit normal (N,3) NED at surface points."""
+        n = self.normal(p)
+        f = _texture_factor(self.to_local(p), self.to_local_dir(n), self.texture,
+                            self.texture_size_m)
+        return np.clip(f[:, None] * self.colour[None, :], 0.0, 1.0), n
+
     def colour_at(self, p: np.ndarray) -> np.ndarray:
         """Textured colour (N,3) RGB in [0,1] at surface points (N,3) NED."""
-        n_local = self.to_local_dir(self.normal(p))
-        f = _texture_factor(self.to_local(p), n_local, self.texture, self.texture_size_m)
-        return np.clip(f[:, None] * self.colour[None, :], 0.0, 1.0)
+        return self.surface(p)[0]
 
 
 @dataclass

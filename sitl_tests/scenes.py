@@ -152,35 +152,37 @@ class Scene:
                     index[sel] = i
         return best, index
 
-    def _per_primitive(self, points_ned, primitive_index, method: str, missing) -> np.ndarray:
-        """Apply primitive.<method> to the points of each primitive (one sort instead of a boolean
-        mask per primitive); rows with index -1 get `missing`."""
+    def surface_at(self, points_ned, primitive_index) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (N,3) RGB in [0,1] with texture and outward unit normal (N,3) NED of the hit
+        primitives at surface points; background colour and a zero normal where index is -1."""
         p = np.asarray(points_ned, dtype=float).reshape(-1, 3)
         idx = np.asarray(primitive_index).reshape(-1)
-        out = np.empty_like(p)
-        out[:] = missing
+        # one sort, then contiguous runs per primitive: cheaper than a boolean mask per primitive
         order = np.argsort(idx, kind="stable")
         sorted_idx = idx[order]
         starts = np.flatnonzero(np.r_[True, sorted_idx[1:] != sorted_idx[:-1]])
         ends = np.r_[starts[1:], len(idx)]
         p_sorted = p[order]
-        res = np.empty_like(p)
-        res[:] = missing
+        colour = np.empty_like(p)
+        normal = np.zeros_like(p)
         for a, b in zip(starts, ends):
             i = sorted_idx[a]
-            if i >= 0:
-                res[a:b] = getattr(self.primitives[i], method)(p_sorted[a:b])
-        out[order] = res
-        return out
+            if i < 0:
+                colour[a:b] = BACKGROUND_RGB
+            else:
+                colour[a:b], normal[a:b] = self.primitives[i].surface(p_sorted[a:b])
+        colour_out, normal_out = np.empty_like(p), np.empty_like(p)
+        colour_out[order], normal_out[order] = colour, normal
+        return colour_out, normal_out
 
     def colour_at(self, points_ned, primitive_index) -> np.ndarray:
         """Surface colour (N,3) RGB in [0,1] with texture; background colour where index is -1."""
-        return self._per_primitive(points_ned, primitive_index, "colour_at", BACKGROUND_RGB)
+        return self.surface_at(points_ned, primitive_index)[0]
 
     def normal_at(self, points_ned, primitive_index) -> np.ndarray:
         """Outward unit normals (N,3) NED of the hit primitives at surface points; zeros where
         the index is -1."""
-        return self._per_primitive(points_ned, primitive_index, "normal", 0.0)
+        return self.surface_at(points_ned, primitive_index)[1]
 
     @property
     def bounds_ned(self) -> tuple[np.ndarray, np.ndarray]:

@@ -175,12 +175,10 @@ class SensorRig:
         origin, dirs, t, idx, _ = self.cast(self.rgb, position_ned, quat_wxyz)
         hit = idx >= 0
         pts = origin + np.where(hit, t, 0.0)[:, None] * dirs
-        colour = self.scene.colour_at(pts, idx)
-        if hit.any():
-            n = self.scene.normal_at(pts[hit], idx[hit])
-            sun = np.maximum(0.0, -(n @ SUN_DIRECTION_NED))
-            head = np.abs(np.einsum("ij,ij->i", n, dirs[hit]))
-            colour[hit] *= (0.25 + 0.45 * sun + 0.3 * head)[:, None]
+        colour, n = self.scene.surface_at(pts, idx)
+        sun = np.maximum(0.0, -(n @ SUN_DIRECTION_NED))
+        head = np.abs(n[:, 0] * dirs[:, 0] + n[:, 1] * dirs[:, 1] + n[:, 2] * dirs[:, 2])
+        colour *= np.where(hit, 0.25 + 0.45 * sun + 0.3 * head, 1.0)[:, None]
         k = self.rgb.intrinsics
         return (np.clip(colour, 0, 1) * 255.0 + 0.5).astype(np.uint8).reshape(k.height, k.width, 3)
 
