@@ -87,6 +87,9 @@ class Scene:
     primitives: list
     spawn_ned: np.ndarray
 
+    def __post_init__(self):
+        self.spawn_ned = np.asarray(self.spawn_ned, dtype=float).reshape(3)
+
     def signed_distance(self, points_ned: np.ndarray) -> np.ndarray:
         """Signed Euclidean distance (N,) in m of points (N,3) NED to the union; negative inside.
 
