@@ -19,6 +19,7 @@ mavsdk = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync  # noqa: E402
+from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
 from sitl_tests.ground_truth import read_log  # noqa: E402
@@ -94,6 +95,11 @@ async def _box_flight(vehicle: SimVehicle) -> None:
             h = await tele.health()
             return h.is_local_position_ok and h.is_armable
         await wait_for(healthy, what="health ok")
+
+        # Parameters: PX4 names, integers byte-wise encoded; MAVSDK reads and writes them.
+        param = ParamAsync(system)
+        assert await param.get_param_float("COM_OF_LOSS_T") == pytest.approx(1.0)
+        assert await param.get_param_int("SYS_HITL") == 0
 
         await action.arm()
         await wait_for(tele.armed, what="armed telemetry")
