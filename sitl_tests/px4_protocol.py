@@ -9,7 +9,6 @@ switch into OFFBOARD and to detect stream loss, and the small parameter set the 
 from __future__ import annotations
 
 import math
-import struct
 from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
@@ -321,58 +320,3 @@ class OffboardStreamMonitor:
     def lost(self, t_s: float, loss_timeout_s: float) -> bool:
         last = self.last_s()
         return last is None or t_s - last > loss_timeout_s
-
-
-# --- parameters -----------------------------------------------------------------------------------
-
-
-@dataclass
-class Param:
-    value: float
-    is_int: bool
-
-
-def default_params() -> dict[str, Param]:
-    """A small PX4-like parameter set; names are PX4's, values its defaults or the sim's."""
-    return {
-        "COM_OF_LOSS_T": Param(1.0, False),
-        "COM_DISARM_LAND": Param(2.0, False),
-        "COM_DISARM_PRFLT": Param(10.0, False),
-        "MIS_TAKEOFF_ALT": Param(2.5, False),
-        "MPC_LAND_SPEED": Param(0.7, False),
-        "MPC_TKO_SPEED": Param(1.5, False),
-        "MPC_VEL_MANUAL": Param(10.0, False),
-        "MPC_Z_VEL_MAX_UP": Param(3.0, False),
-        "MPC_Z_VEL_MAX_DN": Param(1.5, False),
-        "MPC_MAN_Y_MAX": Param(150.0, False),
-        "MPC_HOLD_DZ": Param(0.1, False),
-        "COM_RC_LOSS_T": Param(0.5, False),
-        "SYS_HITL": Param(0, True),
-        "MAV_SYS_ID": Param(1, True),
-        "MAV_TYPE": Param(mavlink.MAV_TYPE_QUADROTOR, True),
-        "SYS_AUTOSTART": Param(10016, True),
-        "CAL_GYRO0_ID": Param(1, True),
-        "CAL_ACC0_ID": Param(1, True),
-        "CAL_MAG0_ID": Param(1, True),
-    }
-
-
-def encode_param_value(p: Param) -> tuple[float, int]:
-    """(param_value, param_type) with PX4's byte-wise encoding of integers into the float field."""
-    if p.is_int:
-        as_float = struct.unpack("<f", struct.pack("<i", int(p.value)))[0]
-        return as_float, mavlink.MAV_PARAM_TYPE_INT32
-    return float(p.value), mavlink.MAV_PARAM_TYPE_REAL32
-
-
-def decode_param_value(p: Param, param_value: float, param_type: int) -> float:
-    if p.is_int and param_type in (
-        mavlink.MAV_PARAM_TYPE_INT32,
-        mavlink.MAV_PARAM_TYPE_UINT32,
-        mavlink.MAV_PARAM_TYPE_INT16,
-        mavlink.MAV_PARAM_TYPE_UINT16,
-        mavlink.MAV_PARAM_TYPE_INT8,
-        mavlink.MAV_PARAM_TYPE_UINT8,
-    ):
-        return struct.unpack("<i", struct.pack("<f", param_value))[0]
-    return float(param_value)

@@ -13,6 +13,7 @@ velocity rotate it by ``q`` or read LOCAL_POSITION_NED. ``estimator_type`` is VI
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,3 +201,87 @@ STREAMS = {
     mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: (send_gps_global_origin, 0.0),
     mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: (send_battery_status, 1.0),
 }
+
+
+class SensorModel:
+    """What the estimator reports: ground truth ``latency_s`` ago plus white noise.
+
+    ``record`` is called every physics tick with the true state; ``sample`` returns the newest
+    recorded state at least ``latency_s`` old, with independent Gaussian noise on position (m),
+    velocity (m/s) and attitude angles (rad).
+    """
+
+    def __init__(self, latency_s: float = 0.0, pos_noise_m: float = 0.0, vel_noise_mps: float = 0.0,
+                 att_noise_rad: float = 0.0, seed: int | None = None, physics_rate_hz: float = 250.0):
+        self.latency_s = latency_s
+        self.pos_noise_m, self.vel_noise_mps, self.att_noise_rad = pos_noise_m, vel_noise_mps, att_noise_rad
+        self._rng = np.random.default_rng(seed)
+        self._history: deque = deque(maxlen=max(4, int((latency_s + 1.0) * physics_rate_hz) + 4))
+
+    def record(self, t_s: float, p_ned, v_ned, roll_pitch_yaw, yaw_rate_rps: float) -> None:
+        self._history.append((t_s, np.array(p_ned), np.array(v_ned), roll_pitch_yaw, yaw_rate_rps))
+
+    def sample(self, now_s: float) -> TelemetrySample | None:
+        target = now_s - self.latency_s
+        chosen = None
+        for item in reversed(self._history):
+            if item[0] <= target + 1e-9:
+                chosen = item
+                break
+        if chosen is None:
+            if not self._history:
+                return None
+            chosen = self._history[0]
+        t, p, v, (roll, pitch, yaw), yaw_rate = chosen
+        rng = self._rng
+        if self.pos_noise_m > 0:
+            p = p + rng.normal(0.0, self.pos_noise_m, 3)
+        if self.vel_noise_mps > 0:
+            v = v + rng.normal(0.0, self.vel_noise_mps, 3)
+        if self.att_noise_rad > 0:
+            roll, pitch, yaw = (a + rng.normal(0.0, self.att_noise_rad) for a in (roll, pitch, yaw))
+        return TelemetrySample(t, p, v, roll, pitch, yaw, (0.0, 0.0, yaw_rate))
+
+
+class StreamScheduler:
+    """Per-message send intervals (MAV_CMD_SET_MESSAGE_INTERVAL semantics) and due times."""
+
+    MIN_INTERVAL_S = 0.002  # 500 Hz at most
+
+    def __init__(self):
+        self._interval_s = {mid: (1.0 / r if r > 0 else None) for mid, (_, r) in STREAMS.items()}
+        self._next_s = {mid: 0.0 for mid in STREAMS}
+
+    def knows(self, mid: int) -> bool:
+        return mid in STREAMS
+
+    def interval_s(self, mid: int) -> float | None:
+        """Current interval, None when the stream is off."""
+        return self._interval_s[mid]
+
+    def set_interval(self, mid: int, interval_us: float, now_s: float) -> bool:
+        """-1 disables, 0 restores the default; False for a message the vehicle cannot stream."""
+        if mid not in STREAMS:
+            return False
+        if interval_us < 0:
+            self._interval_s[mid] = None
+        elif interval_us == 0:
+            rate = STREAMS[mid][1]
+            self._interval_s[mid] = 1.0 / rate if rate > 0 else None
+        else:
+            self._interval_s[mid] = max(interval_us * 1e-6, self.MIN_INTERVAL_S)
+        self._next_s[mid] = now_s
+        return True
+
+    def next_due_s(self, now_s: float) -> float:
+        due = [t for mid, t in self._next_s.items() if self._interval_s[mid] is not None]
+        return min(due) if due else now_s + 1.0
+
+    def due(self, now_s: float) -> list[int]:
+        """Messages to send now; keeps each stream's phase but never bursts after a stall."""
+        out = []
+        for mid, iv in self._interval_s.items():
+            if iv is not None and self._next_s[mid] <= now_s:
+                out.append(mid)
+                self._next_s[mid] = max(self._next_s[mid] + iv, now_s + 0.5 * iv)
+        return out

@@ -6,7 +6,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -104,7 +103,8 @@ def test_latency_delays_reported_state(tmp_path):
 
 def test_cli_scene_sets_spawn_and_logs_clearance(tmp_path):
     pytest.importorskip("sitl_tests.scenes")
-    from sitl_tests.vehicle import SimVehicle, build_parser, config_from_args
+    from sitl_tests.vehicle import SimVehicle
+    from sitl_tests.vehicle_cli import build_parser, config_from_args
 
     args = build_parser().parse_args(
         ["--mavlink", "udpin:127.0.0.1:0", "--scene", "wall", "--start-armed",

@@ -102,7 +102,7 @@ def test_connect_requests_are_answered(tmp_path):
         assert c.command(R.MAV_CMD_REQUEST_MESSAGE, 397).result == R.MAV_RESULT_UNSUPPORTED
         # Message intervals: ODOMETRY off, then back to default.
         assert c.command(R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_ODOMETRY, -1).result == 0
-        assert vehicle._intervals_s[R.MAVLINK_MSG_ID_ODOMETRY] is None
+        assert vehicle.streams.interval_s(R.MAVLINK_MSG_ID_ODOMETRY) is None
         assert c.command(R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_ODOMETRY, 0).result == 0
         since = c.mark()
         c.wait_msg("ODOMETRY", since=since)
@@ -143,7 +143,7 @@ def test_params_list_read_and_set_take_effect(tmp_path):
         c.send(lambda m: m.param_set_send(1, 1, b"COM_OF_LOSS_T", 0.5, R.MAV_PARAM_TYPE_REAL32))
         pv = c.wait_msg("PARAM_VALUE", lambda p: p.param_id == "COM_OF_LOSS_T", since)
         assert pv.param_value == pytest.approx(0.5)
-        assert vehicle._param("COM_OF_LOSS_T") == pytest.approx(0.5)
+        assert vehicle.params.value("COM_OF_LOSS_T") == pytest.approx(0.5)
         c.send(lambda m: m.param_request_read_send(1, 1, b"SYS_HITL", -1))
         hitl = c.wait_msg("PARAM_VALUE", lambda p: p.param_id == "SYS_HITL", since)
         assert hitl.param_type == R.MAV_PARAM_TYPE_INT32

@@ -44,14 +44,11 @@ What it implements of PX4 (see ``px4_protocol`` for the encodings):
 
 from __future__ import annotations
 
-import argparse
 import math
-import signal
 import sys
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 import structlog
@@ -62,6 +59,7 @@ from sitl_tests import px4_telemetry as tel
 from sitl_tests.dynamics import Dynamics, DynamicsConfig, quat_wxyz_from_euler
 from sitl_tests.ground_truth import ClearanceMonitor, GroundTruthLog
 from sitl_tests.mavlink_link import UdpLink
+from sitl_tests.px4_params import ParamServer
 from sitl_tests.px4_protocol import FlightMode
 
 log = structlog.get_logger("sitl_tests.vehicle")
@@ -134,7 +132,7 @@ class SimVehicle:
         self.link = UdpLink(config.mavlink_url)
         self.mav = mavlink.MAVLink(self.link, srcSystem=config.sysid, srcComponent=config.compid)
         self.dyn = Dynamics(config.dynamics, config.initial_position_ned_m, config.initial_yaw_rad)
-        self.params = px4.default_params()
+        self.params = ParamServer()
         self._seed_params()
         self.monitor = px4.OffboardStreamMonitor()
         self.mode = FlightMode.HOLD
@@ -149,10 +147,10 @@ class SimVehicle:
         self._armed_at_s = 0.0
         self._took_off = self.armed
         self._landed_since_s: float | None = 0.0 if self.dyn.state.on_ground else None
-        self._sensor_rng = np.random.default_rng(config.sensor_seed)
-        self._history: deque = deque(maxlen=max(4, int((config.telemetry_latency_s + 1.0) * 400)))
-        self._intervals_s = {mid: (1.0 / r if r > 0 else None) for mid, (_, r) in tel.STREAMS.items()}
-        self._next_send_s = {mid: 0.0 for mid in tel.STREAMS}
+        self.sensors = tel.SensorModel(
+            config.telemetry_latency_s, config.pos_noise_m, config.vel_noise_mps, config.att_noise_rad,
+            config.sensor_seed, config.dynamics.physics_rate_hz)
+        self.streams = tel.StreamScheduler()
         self.stats: dict[str, int] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -200,7 +198,7 @@ class SimVehicle:
         try:
             while not self._stop.is_set():
                 now = time.monotonic() - self._t0
-                wait = min(self._sim_t_s + dt - now, min(self._next_send_s.values()) - now, 0.02)
+                wait = min(self._sim_t_s + dt - now, self.streams.next_due_s(now) - now, 0.02)
                 for msg, addr in self.link.recv(wait):
                     self._handle(msg, time.monotonic() - self._t0)
                 now = time.monotonic() - self._t0
@@ -217,14 +215,14 @@ class SimVehicle:
 
     def _seed_params(self) -> None:
         c, p = self.config, self.params
-        p["COM_OF_LOSS_T"].value = c.offboard_loss_timeout_s
-        p["COM_DISARM_PRFLT"].value = c.disarm_preflight_s
-        p["COM_DISARM_LAND"].value = c.disarm_land_s
-        p["MIS_TAKEOFF_ALT"].value = c.takeoff_alt_m
-        p["MAV_SYS_ID"].value = c.sysid
+        p.set("COM_OF_LOSS_T", c.offboard_loss_timeout_s)
+        p.set("COM_DISARM_PRFLT", c.disarm_preflight_s)
+        p.set("COM_DISARM_LAND", c.disarm_land_s)
+        p.set("MIS_TAKEOFF_ALT", c.takeoff_alt_m)
+        p.set("MAV_SYS_ID", c.sysid)
 
     def _param(self, name: str) -> float:
-        return float(self.params[name].value)
+        return self.params.value(name)
 
     def _set_mode(self, mode: FlightMode, t_s: float, why: str) -> None:
         if mode == self.mode:
@@ -270,7 +268,7 @@ class SimVehicle:
             self._took_off = True
         if self.clearance is not None:
             self._clearance_m = self.clearance.update(s.p_ned)
-        self._history.append((t_s, s.p_ned.copy(), s.v_ned.copy(), self.dyn.attitude(), s.yaw_rate_rps))
+        self.sensors.record(t_s, s.p_ned, s.v_ned, self.dyn.attitude(), s.yaw_rate_rps)
         if self.gt_log is not None:
             mcl = self.clearance.min_clearance_m if self.clearance is not None else None
             self.gt_log.write(t_s, s.p_ned, s.v_ned, s.a_cmd_ned, s.a_applied_ned, s.yaw_rad,
@@ -360,9 +358,9 @@ class SimVehicle:
             "MANUAL_CONTROL": self._on_manual_control,
             "COMMAND_LONG": self._on_command,
             "COMMAND_INT": self._on_command,
-            "PARAM_REQUEST_LIST": self._on_param_request_list,
-            "PARAM_REQUEST_READ": self._on_param_request_read,
-            "PARAM_SET": self._on_param_set,
+            "PARAM_REQUEST_LIST": self._on_param,
+            "PARAM_REQUEST_READ": self._on_param,
+            "PARAM_SET": self._on_param,
             "PING": self._on_ping,
             "TIMESYNC": self._on_timesync,
         }.get(kind)
@@ -462,8 +460,8 @@ class SimVehicle:
             result = self._cmd_set_interval(_rint(p[0]), p[1], t_s)
         elif cmd == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = _rint(p[0])
-            if mid in tel.STREAMS:
-                iv = self._intervals_s[mid]
+            if self.streams.knows(mid):
+                iv = self.streams.interval_s(mid)
                 result = mavlink.MAV_RESULT_ACCEPTED
                 after = lambda: self.mav.message_interval_send(mid, -1 if iv is None else int(iv * 1e6))  # noqa: E731
             else:
@@ -523,22 +521,14 @@ class SimVehicle:
     def _cmd_request_message(self, mid: int):
         if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return mavlink.MAV_RESULT_ACCEPTED, self._send_autopilot_version
-        if mid in tel.STREAMS:
+        if self.streams.knows(mid):
             return mavlink.MAV_RESULT_ACCEPTED, lambda: self._send_stream(mid, time.monotonic() - self._t0)
         return mavlink.MAV_RESULT_UNSUPPORTED, None
 
     def _cmd_set_interval(self, mid: int, interval_us: float, t_s: float) -> int:
-        if mid not in tel.STREAMS:
-            return mavlink.MAV_RESULT_UNSUPPORTED
-        if interval_us < 0:
-            self._intervals_s[mid] = None
-        elif interval_us == 0:
-            rate = tel.STREAMS[mid][1]
-            self._intervals_s[mid] = 1.0 / rate if rate > 0 else None
-        else:
-            self._intervals_s[mid] = max(interval_us * 1e-6, 0.002)  # at most 500 Hz
-        self._next_send_s[mid] = t_s
-        return mavlink.MAV_RESULT_ACCEPTED
+        if self.streams.set_interval(mid, interval_us, t_s):
+            return mavlink.MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_UNSUPPORTED
 
     def _send_autopilot_version(self) -> None:
         uid2 = [0] * 18
@@ -547,39 +537,10 @@ class SimVehicle:
             0, 0, 0x5349_4D00 + self.config.sysid, uid2,
         )
 
-    def _on_param_request_list(self, msg, t_s: float) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        for i, name in enumerate(self.params):
-            self._send_param(name, i)
-
-    def _on_param_request_read(self, msg, t_s: float) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        names = list(self.params)
-        if msg.param_index >= 0:
-            if msg.param_index < len(names):
-                self._send_param(names[msg.param_index], msg.param_index)
-            return
-        name = _param_name(msg.param_id)
-        if name in self.params:
-            self._send_param(name, names.index(name))
-        # Unknown names get no answer, like PX4.
-
-    def _on_param_set(self, msg, t_s: float) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        name = _param_name(msg.param_id)
-        if name not in self.params:
-            return
-        p = self.params[name]
-        p.value = px4.decode_param_value(p, msg.param_value, msg.param_type)
-        log.info("param_set", name=name, value=p.value)
-        self._send_param(name, list(self.params).index(name))
-
-    def _send_param(self, name: str, index: int) -> None:
-        value, ptype = px4.encode_param_value(self.params[name])
-        self.mav.param_value_send(name.encode(), value, ptype, len(self.params), index)
+    def _on_param(self, msg, t_s: float) -> None:
+        name = self.params.handle(msg, self.mav, self._for_us)
+        if name is not None:
+            log.info("param_set", name=name, value=self.params.value(name))
 
     def _on_ping(self, msg, t_s: float) -> None:
         if msg.target_system == 0 and msg.target_component == 0:
@@ -621,43 +582,23 @@ class SimVehicle:
         )
 
     def _sample(self, now_s: float) -> tel.TelemetrySample:
-        """The reported state: ground truth telemetry_latency_s ago, plus sensor noise."""
-        c = self.config
-        target = now_s - c.telemetry_latency_s
-        chosen = None
-        for item in reversed(self._history):
-            if item[0] <= target:
-                chosen = item
-                break
-        if chosen is None:
-            s = self.dyn.state
-            chosen = (now_s, s.p_ned.copy(), s.v_ned.copy(), self.dyn.attitude(), s.yaw_rate_rps)
-        t, p, v, (roll, pitch, yaw), yaw_rate = chosen
-        rng = self._sensor_rng
-        if c.pos_noise_m > 0:
-            p = p + rng.normal(0.0, c.pos_noise_m, 3)
-        if c.vel_noise_mps > 0:
-            v = v + rng.normal(0.0, c.vel_noise_mps, 3)
-        if c.att_noise_rad > 0:
-            roll, pitch, yaw = (a + rng.normal(0.0, c.att_noise_rad) for a in (roll, pitch, yaw))
-        return tel.TelemetrySample(t, p, v, roll, pitch, yaw, (0.0, 0.0, yaw_rate))
+        sample = self.sensors.sample(now_s)
+        if sample is None:  # before the first physics tick
+            st = self.dyn.state
+            roll, pitch, yaw = self.dyn.attitude()
+            sample = tel.TelemetrySample(now_s, st.p_ned.copy(), st.v_ned.copy(), roll, pitch, yaw,
+                                         (0.0, 0.0, 0.0))
+        return sample
 
     def _send_stream(self, mid: int, now_s: float) -> None:
-        sender = tel.STREAMS[mid][0]
-        sender(self.mav, self._sample(now_s), self._status())
+        tel.STREAMS[mid][0](self.mav, self._sample(now_s), self._status())
 
     def _send_due(self, now_s: float) -> None:
-        sample = status = None
-        for mid, iv in self._intervals_s.items():
-            if iv is None:
-                self._next_send_s[mid] = now_s + 1.0
-                continue
-            if self._next_send_s[mid] <= now_s:
-                if sample is None:
-                    sample, status = self._sample(now_s), self._status()
+        due = self.streams.due(now_s)
+        if due:
+            sample, status = self._sample(now_s), self._status()
+            for mid in due:
                 tel.STREAMS[mid][0](self.mav, sample, status)
-                # Keep the phase, but do not burst to catch up after a stall.
-                self._next_send_s[mid] = max(self._next_send_s[mid] + iv, now_s + 0.5 * iv)
 
     # --- snapshots, clearance, shutdown -----------------------------------------------------
 
@@ -697,100 +638,7 @@ def _rint(x: float, default: int = 0) -> int:
     return int(round(x)) if math.isfinite(x) else default
 
 
-def _param_name(param_id) -> str:
-    if isinstance(param_id, bytes):
-        param_id = param_id.decode(errors="replace")
-    return param_id.split("\x00", 1)[0]
-
-
-# --- CLI ----------------------------------------------------------------------------------------
-
-
-def _triple(text: str) -> tuple[float, float, float]:
-    parts = [float(x) for x in text.split(",")]
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected N,E,D")
-    return tuple(parts)  # type: ignore[return-value]
-
-
-def build_parser() -> argparse.ArgumentParser:
-    d, dc = VehicleConfig(), DynamicsConfig()
-    a = argparse.ArgumentParser(prog="python -m sitl_tests.vehicle", description=__doc__.split("\n")[0])
-    a.add_argument("--mavlink", default=d.mavlink_url, help="udpin:HOST:PORT or udpout:HOST:PORT")
-    a.add_argument("--sysid", type=int, default=d.sysid, help="MAVLink system id (component is 1)")
-    a.add_argument("--position", type=_triple, default=None, metavar="N,E,D",
-                   help="initial position NED in m (D < 0 is in the air); default: the scene's "
-                        "spawn point with --scene, else 0,0,0")
-    a.add_argument("--yaw-deg", type=float, default=0.0, help="initial yaw in degrees")
-    a.add_argument("--start-armed", action="store_true", help="start armed in hold (in the air)")
-    a.add_argument("--physics-rate", type=float, default=dc.physics_rate_hz, help="Hz, >= 200")
-    a.add_argument("--accel-tau", type=float, default=dc.accel_time_constant_s, help="s")
-    a.add_argument("--accel-limit", type=float, default=dc.accel_limit_mps2, help="m/s^2")
-    a.add_argument("--vel-limit-xy", type=float, default=dc.velocity_limit_xy_mps, help="m/s")
-    a.add_argument("--vel-limit-z", type=float, default=dc.velocity_limit_z_mps, help="m/s")
-    a.add_argument("--process-noise", type=float, default=0.0, help="velocity random walk, m/s/sqrt(s)")
-    a.add_argument("--pos-noise", type=float, default=0.0, help="reported position noise sigma, m")
-    a.add_argument("--vel-noise", type=float, default=0.0, help="reported velocity noise sigma, m/s")
-    a.add_argument("--att-noise", type=float, default=0.0, help="reported attitude noise sigma, rad")
-    a.add_argument("--seed", type=int, default=None, help="seed for process and sensor noise")
-    a.add_argument("--latency", type=float, default=0.0, help="telemetry latency, s")
-    a.add_argument("--offboard-loss-timeout", type=float, default=d.offboard_loss_timeout_s,
-                   help="COM_OF_LOSS_T, s")
-    a.add_argument("--disarm-preflight", type=float, default=d.disarm_preflight_s,
-                   help="COM_DISARM_PRFLT, s (<= 0 disables)")
-    a.add_argument("--log", default=None, help="ground-truth CSV path")
-    a.add_argument("--scene", default=None,
-                   help="scene name or YAML path (sitl_tests.scenes.load_scene) for clearance logging; "
-                        "a scene with a ground primitive makes a landed vehicle read clearance = -radius")
-    a.add_argument("--radius", type=float, default=d.vehicle_radius_m, help="vehicle radius, m")
-    return a
-
-
-def config_from_args(args: argparse.Namespace) -> VehicleConfig:
-    dyn = replace(
-        DynamicsConfig(), physics_rate_hz=args.physics_rate, accel_time_constant_s=args.accel_tau,
-        accel_limit_mps2=args.accel_limit, velocity_limit_xy_mps=args.vel_limit_xy,
-        velocity_limit_z_mps=args.vel_limit_z, process_noise_mps_sqrt_s=args.process_noise,
-        seed=args.seed,
-    )
-    scene, position = None, args.position
-    if args.scene:
-        from sitl_tests.scenes import load_scene  # lazy: only when a scene is asked for
-
-        scene = load_scene(args.scene)
-        if position is None and getattr(scene, "spawn_ned", None) is not None:
-            position = tuple(float(c) for c in scene.spawn_ned)
-    return VehicleConfig(
-        mavlink_url=args.mavlink, sysid=args.sysid,
-        initial_position_ned_m=position if position is not None else (0.0, 0.0, 0.0),
-        initial_yaw_rad=math.radians(args.yaw_deg), start_armed=args.start_armed, dynamics=dyn,
-        offboard_loss_timeout_s=args.offboard_loss_timeout, disarm_preflight_s=args.disarm_preflight,
-        pos_noise_m=args.pos_noise, vel_noise_mps=args.vel_noise, att_noise_rad=args.att_noise,
-        sensor_seed=None if args.seed is None else args.seed + 1, telemetry_latency_s=args.latency,
-        log_path=args.log, scene=scene, scene_name=args.scene, vehicle_radius_m=args.radius,
-    )
-
-
-def main(argv: list[str] | None = None) -> int:
-    structlog.configure(
-        processors=[
-            structlog.processors.add_log_level,
-            structlog.processors.TimeStamper(fmt="iso"),
-            structlog.processors.JSONRenderer(),
-        ],
-        logger_factory=structlog.PrintLoggerFactory(sys.stdout),
-    )
-    args = build_parser().parse_args(argv)
-    vehicle = SimVehicle(config_from_args(args))
-
-    def on_signal(signum, frame):
-        vehicle.stop(timeout_s=0)
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    vehicle.run()
-    return 0
-
-
 if __name__ == "__main__":
+    from sitl_tests.vehicle_cli import main
+
     sys.exit(main())

@@ -1,0 +1,106 @@
+"""Command line of the simulated vehicle: ``python -m sitl_tests.vehicle --mavlink URL ...``.
+
+One option per ``VehicleConfig`` field that a person would set; ``--help`` lists them. Logs are
+structlog JSON lines on stdout; SIGTERM and SIGINT stop the vehicle cleanly (the ground-truth log
+is flushed and closed, exit status 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+from dataclasses import replace
+
+import structlog
+
+from sitl_tests.dynamics import DynamicsConfig
+from sitl_tests.vehicle import SimVehicle, VehicleConfig
+
+def _triple(text: str) -> tuple[float, float, float]:
+    parts = [float(x) for x in text.split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected N,E,D")
+    return tuple(parts)  # type: ignore[return-value]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d, dc = VehicleConfig(), DynamicsConfig()
+    a = argparse.ArgumentParser(prog="python -m sitl_tests.vehicle",
+                                description="A simulated PX4 multicopter on MAVLink 2 / UDP.")
+    a.add_argument("--mavlink", default=d.mavlink_url, help="udpin:HOST:PORT or udpout:HOST:PORT")
+    a.add_argument("--sysid", type=int, default=d.sysid, help="MAVLink system id (component is 1)")
+    a.add_argument("--position", type=_triple, default=None, metavar="N,E,D",
+                   help="initial position NED in m (D < 0 is in the air); default: the scene's "
+                        "spawn point with --scene, else 0,0,0")
+    a.add_argument("--yaw-deg", type=float, default=0.0, help="initial yaw in degrees")
+    a.add_argument("--start-armed", action="store_true", help="start armed in hold (in the air)")
+    a.add_argument("--physics-rate", type=float, default=dc.physics_rate_hz, help="Hz, >= 200")
+    a.add_argument("--accel-tau", type=float, default=dc.accel_time_constant_s, help="s")
+    a.add_argument("--accel-limit", type=float, default=dc.accel_limit_mps2, help="m/s^2")
+    a.add_argument("--vel-limit-xy", type=float, default=dc.velocity_limit_xy_mps, help="m/s")
+    a.add_argument("--vel-limit-z", type=float, default=dc.velocity_limit_z_mps, help="m/s")
+    a.add_argument("--process-noise", type=float, default=0.0, help="velocity random walk, m/s/sqrt(s)")
+    a.add_argument("--pos-noise", type=float, default=0.0, help="reported position noise sigma, m")
+    a.add_argument("--vel-noise", type=float, default=0.0, help="reported velocity noise sigma, m/s")
+    a.add_argument("--att-noise", type=float, default=0.0, help="reported attitude noise sigma, rad")
+    a.add_argument("--seed", type=int, default=None, help="seed for process and sensor noise")
+    a.add_argument("--latency", type=float, default=0.0, help="telemetry latency, s")
+    a.add_argument("--offboard-loss-timeout", type=float, default=d.offboard_loss_timeout_s,
+                   help="COM_OF_LOSS_T, s")
+    a.add_argument("--disarm-preflight", type=float, default=d.disarm_preflight_s,
+                   help="COM_DISARM_PRFLT, s (<= 0 disables)")
+    a.add_argument("--log", default=None, help="ground-truth CSV path")
+    a.add_argument("--scene", default=None,
+                   help="scene name or YAML path (sitl_tests.scenes.load_scene) for clearance logging; "
+                        "a scene with a ground primitive makes a landed vehicle read clearance = -radius")
+    a.add_argument("--radius", type=float, default=d.vehicle_radius_m, help="vehicle radius, m")
+    return a
+
+
+def config_from_args(args: argparse.Namespace) -> VehicleConfig:
+    dyn = replace(
+        DynamicsConfig(), physics_rate_hz=args.physics_rate, accel_time_constant_s=args.accel_tau,
+        accel_limit_mps2=args.accel_limit, velocity_limit_xy_mps=args.vel_limit_xy,
+        velocity_limit_z_mps=args.vel_limit_z, process_noise_mps_sqrt_s=args.process_noise,
+        seed=args.seed,
+    )
+    scene, position = None, args.position
+    if args.scene:
+        from sitl_tests.scenes import load_scene  # lazy: only when a scene is asked for
+
+        scene = load_scene(args.scene)
+        if position is None and getattr(scene, "spawn_ned", None) is not None:
+            position = tuple(float(c) for c in scene.spawn_ned)
+    return VehicleConfig(
+        mavlink_url=args.mavlink, sysid=args.sysid,
+        initial_position_ned_m=position if position is not None else (0.0, 0.0, 0.0),
+        initial_yaw_rad=math.radians(args.yaw_deg), start_armed=args.start_armed, dynamics=dyn,
+        offboard_loss_timeout_s=args.offboard_loss_timeout, disarm_preflight_s=args.disarm_preflight,
+        pos_noise_m=args.pos_noise, vel_noise_mps=args.vel_noise, att_noise_rad=args.att_noise,
+        sensor_seed=None if args.seed is None else args.seed + 1, telemetry_latency_s=args.latency,
+        log_path=args.log, scene=scene, scene_name=args.scene, vehicle_radius_m=args.radius,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    structlog.configure(
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso"),
+            structlog.processors.JSONRenderer(),
+        ],
+        logger_factory=structlog.PrintLoggerFactory(sys.stdout),
+    )
+    args = build_parser().parse_args(argv)
+    vehicle = SimVehicle(config_from_args(args))
+
+    def on_signal(signum, frame):
+        vehicle.stop(timeout_s=0)
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    vehicle.run()
+    return 0
+
