@@ -2,9 +2,9 @@
 
     minimise ||u - u_des||^2  subject to  a_i^T u >= b_i (kept CBF rows),  -u_max <= u <= u_max.
 
-`solve_slack` is the first fallback when that is infeasible: each row gets a slack s_i >= 0 with
-cost `penalty * s_i^2`, which is always feasible and returns the command that violates the barrier
-rows least (in the weighted least-squares sense) within the box.
+`solve_slack` is the first fallback when that is infeasible: each row gets a slack s_i >= 0 at cost
+`penalty * s_i^2`; it is always feasible and returns the command that violates the barrier rows
+least (weighted least squares) within the box.
 
 Inputs are checked before they reach the solver (piqp crashes the process on some malformed input),
 and the solver's answer is checked after: a result is returned only if it is finite, inside the box
@@ -17,10 +17,12 @@ from typing import NamedTuple
 
 import numpy as np
 import piqp
+from scipy import sparse
 
 #: Relative tolerance on a row a^T u >= b: satisfied if a^T u - b >= -ROW_TOLERANCE * (1 + |b| + |a||u|).
 ROW_TOLERANCE = 1e-7
-_BOX_TOLERANCE = 1e-9
+_DENSE_MAX_ROWS = 200  # larger slack QPs (the `full` variant) use piqp's sparse solver
+_BOX_TOLERANCE = 1e-6  # interior-point solutions sit up to ~1e-8 outside; they are clipped
 
 
 class QPOutcome(NamedTuple):
@@ -46,30 +48,65 @@ def solve_hard(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float) ->
     )
     if outcome.status != "optimal":
         return outcome
-    u = outcome.u
+    u = _polish(u_des, a, b, u_max, outcome.u)
     if a.shape[0] and row_slack(a, b, u).min() < -1.0:
         return QPOutcome(None, "failed: solution violates a row")
-    return outcome
+    return QPOutcome(u, "optimal")
+
+
+def _polish(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, u: np.ndarray) -> np.ndarray:
+    """Refine the interior-point answer by solving the KKT system of its active set exactly.
+
+    With at most 3 active constraints g_j u >= d_j (rows, or box faces written the same way), the
+    optimum is u = u_des + G^T lam with lam = (G G^T)^-1 (d - G u_des). It is accepted only if lam >= 0
+    and it satisfies every row and the box; otherwise the solver's answer stands.
+    """
+    scale = 1.0 + np.abs(b) + np.linalg.norm(a, axis=1) * float(np.linalg.norm(u))
+    rows = np.flatnonzero(a @ u - b <= 1e-6 * scale)
+    upper, lower = np.flatnonzero(u >= u_max * (1 - 1e-9)), np.flatnonzero(u <= -u_max * (1 - 1e-9))
+    if rows.size + upper.size + lower.size == 0:
+        return u
+    if rows.size + upper.size + lower.size > 3:
+        return u
+    eye = np.eye(3)
+    g = np.vstack([a[rows], -eye[upper], eye[lower]])
+    d = np.concatenate([b[rows], np.full(upper.size, -u_max), np.full(lower.size, -u_max)])
+    gram = g @ g.T
+    if np.linalg.cond(gram) > 1e10:
+        return u
+    lam = np.linalg.solve(gram, d - g @ u_des)
+    polished = u_des + g.T @ lam
+    if lam.min() < -1e-9 or np.abs(polished).max() > u_max * (1 + 1e-12):
+        return u
+    if a.shape[0] and row_slack(a, b, polished).min() < -1.0:
+        return u
+    return np.clip(polished, -u_max, u_max)
 
 
 def solve_slack(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, penalty: float) -> QPOutcome:
-    """Eq. (2) with a squared-penalty slack per row; always feasible."""
+    """Eq. (2) with a slack s_i >= 0 per row at cost penalty * s_i^2; always feasible.
+
+        minimise ||u - u_des||^2 + penalty sum_i s_i^2  s.t.  a_i^T u + s_i >= b_i,  |u_j| <= u_max.
+
+    A row u cannot influence (a_i ~ 0: the robot centre on an ellipsoid's surface) only takes its
+    own slack and does not distort the command. Returns u (3,).
+    """
     bad = _check_inputs(u_des, a, b, u_max)
     if bad:
         return QPOutcome(None, f"failed: {bad}")
     m = a.shape[0]
-    n = 3 + m
-    p = np.zeros((n, n))
-    p[:3, :3] = 2.0 * np.eye(3)
-    p[3:, 3:] = 2.0 * penalty * np.eye(m)
+    p_diag = np.concatenate([np.full(3, 2.0), np.full(m, 2.0 * penalty)])
     c = np.concatenate([-2.0 * u_des, np.zeros(m)])
-    g = np.hstack([a, np.eye(m)])
     lower = np.concatenate([np.full(3, -u_max), np.zeros(m)])
     upper = np.concatenate([np.full(3, u_max), np.full(m, np.inf)])
-    outcome = _run(np.asfortranarray(p), c, np.asfortranarray(g), b, lower, upper)
-    if outcome.status != "optimal":
-        return outcome
-    return QPOutcome(outcome.u[:3].copy(), "optimal")
+    if m <= _DENSE_MAX_ROWS:
+        p = np.asfortranarray(np.diag(p_diag))
+        g = np.asfortranarray(np.hstack([a, np.eye(m)]))
+    else:
+        p = sparse.diags(p_diag).tocsc()
+        g = sparse.hstack([sparse.csc_matrix(a), sparse.identity(m)]).tocsc()
+    outcome = _run(p, c, g, b, lower, upper)
+    return outcome if outcome.u is None else QPOutcome(outcome.u[:3].copy(), outcome.status)
 
 
 def _check_inputs(u_des, a, b, u_max) -> str:
@@ -83,7 +120,7 @@ def _check_inputs(u_des, a, b, u_max) -> str:
 
 
 def _run(p, c, g, h_lower, x_lower, x_upper) -> QPOutcome:
-    solver = piqp.DenseSolver()
+    solver = piqp.SparseSolver() if sparse.issparse(p) else piqp.DenseSolver()
     solver.settings.verbose = False
     solver.settings.eps_abs = 1e-10
     solver.settings.eps_rel = 1e-11
@@ -100,7 +137,6 @@ def _run(p, c, g, h_lower, x_lower, x_upper) -> QPOutcome:
     if status != piqp.PIQP_SOLVED:
         return QPOutcome(None, f"failed: {status}")
     x = np.array(solver.result.x, dtype=np.float64)
-    u = x[:3]
-    if not np.isfinite(x).all() or np.abs(u).max() > x_upper[0] * (1 + _BOX_TOLERANCE) + _BOX_TOLERANCE:
+    if not np.isfinite(x).all() or np.abs(x[:3]).max() > x_upper[0] * (1 + _BOX_TOLERANCE) + _BOX_TOLERANCE:
         return QPOutcome(None, "failed: solution outside the box")
     return QPOutcome(np.clip(x, x_lower, x_upper), "optimal")

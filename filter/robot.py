@@ -34,8 +34,10 @@ class RobotShape:
             self.psi = np.diag(1.0 / axes) @ rot.T
             self.rho = 1.0
             self.is_identity = False
-        #: Largest stretch of psi: |psi u| <= stretch |u|.
-        self.stretch = float(np.linalg.norm(self.psi, 2))
+        #: Largest and smallest stretch of psi: min_stretch |u| <= |psi u| <= stretch |u|.
+        sv = np.linalg.svd(self.psi, compute_uv=False)
+        self.stretch = float(sv.max())
+        self.min_stretch = float(sv.min())
 
     def to_filter_frame(self, x: np.ndarray) -> np.ndarray:
         """Points or vectors (...,3) from NED into the filter frame."""

@@ -17,6 +17,8 @@ Outcomes, in order (status field):
   * "filtered": the QP modified the command.
   * "relaxed": the bounded QP is infeasible (braking needs more than the acceleration limit, or the
     robot is already inside the barrier); the slack QP's least-violating command is returned.
+  * "braking: cannot stop before the barrier": the state has left the barrier's invariant set (see
+    `_beyond_recovery`); the command is full braking against the velocity, at the box limit.
   * "braking: <why>": the filter could not decide (non-finite input, solver failure); the command
     is u = -k v scaled into the box (Theorem 1's feasible direction), never u_des.
 """
@@ -59,6 +61,8 @@ class FilterConfig:
     max_refinements: active-set rounds before falling back to the static candidate set (P2).
     rows_per_round: most-violated rows added to the active set per round.
     min_opacity: ellipsoids below this opacity are ignored (0 keeps every ellipsoid).
+    stop_speed_tolerance_mps: closing speed allowed beyond the stopping bound before the
+        "cannot stop before the barrier" braking takes over (absorbs discretisation at the barrier).
     """
 
     robot_radius_m: float = 0.25
@@ -74,6 +78,7 @@ class FilterConfig:
     max_refinements: int = 25
     rows_per_round: int = 16
     min_opacity: float = 0.0
+    stop_speed_tolerance_mps: float = 0.1
 
     def __post_init__(self):
         def need(ok: bool, name: str, allowed: str):
@@ -84,7 +89,7 @@ class FilterConfig:
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
 
-        for name in ("alpha", "beta", "accel_limit_mps2", "slack_penalty"):
+        for name in ("alpha", "beta", "accel_limit_mps2", "slack_penalty", "stop_speed_tolerance_mps"):
             positive(name)
         r, e = self.robot_radius_m, self.epsilon_m
         need(isinstance(r, (int, float)) and math.isfinite(r) and r >= 0, "robot_radius_m", "a finite number >= 0")
@@ -145,6 +150,7 @@ class _PreparedMap:
             self.rot, self.axes = sort_axes_descending(r, a)
             self.means = np.ascontiguousarray(m)
             radii = self.axes[:, 0] if self.n else np.zeros(0)
+        self.radii = radii
         self.index = SpatialIndex(self.means, radii) if config.variant != "full" else None
 
     def distances(self, idx: np.ndarray, p_f: np.ndarray) -> PointEllipsoid:
@@ -154,21 +160,26 @@ class _PreparedMap:
 
 
 class _RowCache:
-    """Rows evaluated during one step, looked up by ellipsoid index (world-frame a, b; h)."""
+    """Rows evaluated during one step, looked up by ellipsoid index: world-frame a, b; h; and the
+    filter-frame gradient with phi for the recovery check."""
 
     def __init__(self):
         self.idx = np.zeros(0, dtype=np.int64)
         self.a = np.zeros((0, 3))
         self.b = np.zeros(0)
         self.h = np.zeros(0)
+        self.a_filter = np.zeros((0, 3))
+        self.phi = np.zeros(0)
 
-    def add(self, idx: np.ndarray, rows: BarrierRows, a_world: np.ndarray):
+    def add(self, idx: np.ndarray, rows: BarrierRows, a_world: np.ndarray, phi: np.ndarray):
         idx_all = np.concatenate([self.idx, idx])
         order = np.argsort(idx_all, kind="stable")
         self.idx = idx_all[order]
         self.a = np.concatenate([self.a, a_world])[order]
         self.b = np.concatenate([self.b, rows.b])[order]
         self.h = np.concatenate([self.h, rows.h])[order]
+        self.a_filter = np.concatenate([self.a_filter, rows.a])[order]
+        self.phi = np.concatenate([self.phi, phi])[order]
 
     def missing(self, idx: np.ndarray) -> np.ndarray:
         return idx[~np.isin(idx, self.idx, assume_unique=True)] if self.idx.size else idx
@@ -185,9 +196,6 @@ class SafetyFilter:
         self.config = config or FilterConfig()
         c = self.config
         self.robot = RobotShape(c.robot_radius_m, c.epsilon_m, c.robot_semi_axes_m, c.robot_rotation_wxyz)
-        self._brake_gain = c.brake_gain_per_s if c.brake_gain_per_s is not None else c.alpha + c.beta
-        # Bound on |u| in the filter frame over the box, for the static candidate set (P2).
-        self._u_max_filter = self.robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2
         self._map = _PreparedMap(ellipsoids, c, self.robot)
         self._warm: tuple[_PreparedMap, np.ndarray] | None = None
         self._last_velocity = np.zeros(3)
@@ -206,110 +214,170 @@ class SafetyFilter:
         v = np.asarray(velocity_ned, dtype=np.float64).reshape(-1)
         ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
         if p.shape != (3,) or v.shape != (3,) or not (np.isfinite(p).all() and np.isfinite(v).all()):
-            return self._brake(self._last_velocity, "braking: non-finite or malformed state")
+            return self.brake(self._last_velocity, "braking: non-finite or malformed state")
         self._last_velocity = v.copy()
         if ud.shape != (3,) or not np.isfinite(ud).all():
-            return self._brake(v, "braking: non-finite or malformed command")
+            return self.brake(v, "braking: non-finite or malformed command")
         try:
-            return self._filter(self._map, p, v, ud)
+            m = self._map
+            warm = self._warm[1] if self._warm is not None and self._warm[0] is m else None
+            result = _Step(self, m, p, v, ud).run(warm)
+            if result.status in ("filtered", "relaxed", "unchanged", "clipped"):
+                self._warm = (m, result.active)
+            return result
         except Exception as exc:  # noqa: BLE001 - the vehicle brakes; the raw command never passes
-            return self._brake(v, f"braking: filter error {type(exc).__name__}: {exc}")
+            return self.brake(v, f"braking: filter error {type(exc).__name__}: {exc}")
 
-    # -- internals -------------------------------------------------------------------------------
-
-    def _brake(self, v: np.ndarray, status: str) -> FilterResult:
-        lim = self.config.accel_limit_mps2
-        u = -self._brake_gain * v
+    def brake(self, velocity_ned, status: str, at_limit: bool = False) -> FilterResult:
+        """Braking command: u = -k v scaled into the box, or (at_limit) the box's full deceleration."""
+        c = self.config
+        v = np.asarray(velocity_ned, dtype=np.float64)
+        gain = c.brake_gain_per_s if c.brake_gain_per_s is not None else c.alpha + c.beta
+        u = -gain * v
         peak = float(np.abs(u).max())
-        if peak > lim:
-            u = u * (lim / peak)
+        if peak > c.accel_limit_mps2 or (at_limit and peak > 0):
+            u = u * (c.accel_limit_mps2 / peak)
         return FilterResult(u, True, float("nan"), 0, 0, status)
 
-    def _filter(self, m: _PreparedMap, p: np.ndarray, v: np.ndarray, ud: np.ndarray) -> FilterResult:
-        c = self.config
-        lim = c.accel_limit_mps2
-        u_box = np.clip(ud, -lim, lim)
-        box_status = "unchanged" if np.array_equal(u_box, ud) else "clipped"
+
+class _Step:
+    """One filter step: the state in the filter frame, the rows evaluated so far, and the solve."""
+
+    def __init__(self, sf: SafetyFilter, m: _PreparedMap, p: np.ndarray, v: np.ndarray, ud: np.ndarray):
+        self.sf, self.m, self.c, self.robot = sf, m, sf.config, sf.robot
+        self.v, self.ud = v, ud
+        lim = self.c.accel_limit_mps2
+        self.u_box = np.clip(ud, -lim, lim)
+        self.box_status = "unchanged" if np.array_equal(self.u_box, ud) else "clipped"
+        self.p_f = self.robot.to_filter_frame(p)
+        self.v_f = self.robot.to_filter_frame(v)
+        self.cache = _RowCache()
+
+    def run(self, warm: np.ndarray | None) -> FilterResult:
+        m, c, robot = self.m, self.c, self.robot
         if m.n == 0:
-            return FilterResult(ud if box_status == "unchanged" else u_box, box_status != "unchanged",
-                                math.inf, 0, 0, box_status)
-        p_f = self.robot.to_filter_frame(p)
-        v_f = self.robot.to_filter_frame(v)
-        cache = _RowCache()
-
-        def evaluate(idx: np.ndarray) -> np.ndarray:
-            new = cache.missing(idx)
-            if new.size:
-                rows = cbf_rows(m.distances(new, p_f), v_f, self.robot.rho, c.alpha, c.beta)
-                cache.add(new, rows, self.robot.rows_to_world(rows.a))
-            return cache.lookup(idx)
-
+            return self.result(self.u_box, False, np.zeros(0, np.int64), 0)
         if m.index is None:
-            return self._solve_all(np.arange(m.n), evaluate, cache, ud, u_box, box_status, v)
-
-        evaluate(m.index.nearest(p_f))  # for h_min
-        active = np.zeros(0, dtype=np.int64)
-        if self._warm is not None and self._warm[0] is m:
-            active = self._warm[1]
-            evaluate(active)
-        u, relaxed = u_box, False
+            return self.solve_all(np.arange(m.n))
+        self.evaluate(m.index.nearest(self.p_f))  # so h_min covers the closest obstacle
+        active = np.zeros(0, dtype=np.int64) if warm is None else warm
+        self.evaluate(active)
+        u, relaxed = self.u_box, False
         for rounds in range(1, c.max_refinements + 1):
             if active.size:
-                u, relaxed, failed = self._solve_rows(cache.lookup(active), cache, u_box)
+                u, relaxed, failed = self.solve_rows(self.cache.lookup(active))
                 if failed:
-                    return self._brake(v, f"braking: {failed}")
-            q_centre, q_radius = query_ball(p_f, v_f, self.robot.to_filter_frame(u), self.robot.rho, c.alpha, c.beta)
-            cand = m.index.query(q_centre, q_radius)
-            pos = evaluate(cand)
-            slack = qp.row_slack(cache.a[pos], cache.b[pos], u)
-            violated = slack < -1.0
-            if violated.any():
-                viol_idx = cand[violated]
-                fresh = ~np.isin(viol_idx, active)
-                if fresh.any():
-                    # Most violated first, by distance to the row's half-space in command space.
-                    depth = (cache.b[pos][violated] - cache.a[pos][violated] @ u) / (
-                        np.linalg.norm(cache.a[pos][violated], axis=1) + 1e-300)
-                    order = np.argsort(-depth[fresh], kind="stable")[: c.rows_per_round]
-                    active = np.union1d(active, viol_idx[fresh][order])
-                    continue
-            self._warm = (m, active)
-            return self._result(u, ud, u_box, box_status, relaxed, cache, active.size, rounds, active)
-        # Active set did not settle: use every ellipsoid that can ever bind at this state (P2).
-        centre, radius = static_ball(p_f, v_f, self._u_max_filter, self.robot.rho, c.alpha, c.beta)
-        return self._solve_all(m.index.query(centre, radius), evaluate, cache, ud, u_box, box_status, v)
+                    return self.sf.brake(self.v, f"braking: {failed}")
+            centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u), robot.rho, c.alpha, c.beta)
+            cand = m.index.query(centre, radius)
+            pos = self.evaluate(cand)
+            a, b = self.cache.a[pos], self.cache.b[pos]
+            violated = qp.row_slack(a, b, u) < -1.0
+            fresh = violated & ~np.isin(cand, active)
+            if not fresh.any():
+                return self.result(u, relaxed, active, rounds)
+            # Most violated first, by distance to the row's half-space in command space.
+            depth = (b[fresh] - a[fresh] @ u) / (np.linalg.norm(a[fresh], axis=1) + 1e-300)
+            order = np.argsort(-depth, kind="stable")[: c.rows_per_round]
+            active = np.union1d(active, cand[fresh][order])
+        # The active set did not settle: use every ellipsoid that can ever bind at this state (P2).
+        u_max_filter = robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2
+        centre, radius = static_ball(self.p_f, self.v_f, u_max_filter, robot.rho, c.alpha, c.beta)
+        return self.solve_all(m.index.query(centre, radius))
 
-    def _solve_all(self, idx, evaluate, cache, ud, u_box, box_status, v) -> FilterResult:
-        pos = evaluate(idx)
-        if qp.row_slack(cache.a[pos], cache.b[pos], u_box).min(initial=np.inf) >= -1.0:
-            return self._result(u_box, ud, u_box, box_status, False, cache, 0, 1, np.zeros(0, np.int64))
-        u, relaxed, failed = self._solve_rows(pos, cache, u_box)
+    def evaluate(self, idx: np.ndarray) -> np.ndarray:
+        """Rows for `idx` (computed once per step); returns their positions in the cache."""
+        new = self.cache.missing(idx)
+        if new.size:
+            dist = self.m.distances(new, self.p_f)
+            rows = cbf_rows(dist, self.v_f, self.robot.rho, self.c.alpha, self.c.beta)
+            self.cache.add(new, rows, self.robot.rows_to_world(rows.a), dist.phi)
+        return self.cache.lookup(idx)
+
+    def solve_all(self, idx: np.ndarray) -> FilterResult:
+        u, relaxed, failed = self.solve_rows(self.evaluate(idx))
         if failed:
-            return self._brake(v, f"braking: {failed}")
-        return self._result(u, ud, u_box, box_status, relaxed, cache, idx.size, 1, idx)
+            return self.sf.brake(self.v, f"braking: {failed}")
+        return self.result(u, relaxed, idx, 1)
 
-    def _solve_rows(self, pos: np.ndarray, cache: _RowCache, u_box: np.ndarray):
-        """QP over the cached rows at `pos`; returns (u, relaxed, failure reason or '')."""
-        a, b = cache.a[pos], cache.b[pos]
-        if qp.row_slack(a, b, u_box).min(initial=np.inf) >= -1.0:
-            return u_box, False, ""
-        lim = self.config.accel_limit_mps2
-        hard = qp.solve_hard(u_box, a, b, lim)
+    def solve_rows(self, pos: np.ndarray):
+        """QP over the cached rows at `pos`; returns (u, relaxed, failure reason or '').
+
+        u is `self.u_box` itself (not a copy) when that already satisfies the rows."""
+        a, b = self.cache.a[pos], self.cache.b[pos]
+        if qp.row_slack(a, b, self.u_box).min(initial=np.inf) >= -1.0:
+            return self.u_box, False, ""
+        lim = self.c.accel_limit_mps2
+        hard = qp.solve_hard(self.u_box, a, b, lim)
         if hard.status == "optimal":
             return hard.u, False, ""
-        soft = qp.solve_slack(u_box, a, b, lim, self.config.slack_penalty)
+        soft = qp.solve_slack(self.u_box, a, b, lim, self.c.slack_penalty)
         if soft.status == "optimal":
             return soft.u, True, ""
         return None, False, f"QP {hard.status}; slack QP {soft.status}"
 
-    def _result(self, u, ud, u_box, box_status, relaxed, cache, n_constraints, rounds, active) -> FilterResult:
-        if u is u_box:
-            status = box_status
-            out = ud if box_status == "unchanged" else u_box
+    def result(self, u, relaxed: bool, active: np.ndarray, rounds: int) -> FilterResult:
+        cache = self.cache
+        if self.m.n and self.beyond_recovery():
+            res = self.sf.brake(self.v, "braking: cannot stop before the barrier", at_limit=True)
+            res.h_min, res.n_candidates = float(cache.h.min()), int(cache.idx.size)
+            return res
+        h_min = float(cache.h.min()) if cache.h.size else math.inf
+        if u is self.u_box:
+            status = self.box_status
+            out = self.ud if status == "unchanged" else self.u_box
+            n_rows = 0
         else:
             status = "relaxed" if relaxed else "filtered"
             out = u
-        h_min = float(cache.h.min()) if cache.h.size else math.inf
+            n_rows = int(active.size)
         return FilterResult(np.array(out, dtype=np.float64), status != "unchanged", h_min, int(cache.idx.size),
-                            int(n_constraints) if status != "unchanged" and status != "clipped" else 0,
-                            status, rounds, active)
+                            n_rows, status, rounds, active)
+
+    def beyond_recovery(self) -> bool:
+        """True if the robot cannot stop before the barrier of an ellipsoid it is outside of.
+
+        Eq. (11) protects states in the invariant set of the second-order barrier; there the closing
+        speed c towards an ellipsoid obeys c <= beta (d - rho^2) / (2 sqrt(d)), below the stopping
+        bound sqrt(2 a gap) (gap = sqrt(d) - rho) at indoor speeds (< ~6 m/s for the defaults).
+        Outside that set (an obstacle that appears close ahead, a vehicle that did not track the
+        command), the v^T H v term of Eq. (11) can leave every row satisfied right up to impact.
+        Then the filter brakes at the limit, beyond the paper, when for some ellipsoid
+
+            c^2 > 2 a_brake max(gap, 0) + tol^2,
+
+        a_brake being the deceleration the box guarantees in any direction. Only ellipsoids within
+        rho + (|v|^2 - tol^2) / (2 a_brake) can qualify; among those, a bounding-sphere bound
+        (gap >= |p - mu| - R - rho, and the direction to the closest point lies within
+        asin(R / |p - mu|) of the direction to mu) discards most before the exact test, so every
+        variant applies the same exact rule.
+        """
+        m, robot, c = self.m, self.robot, self.c
+        speed = float(np.linalg.norm(self.v_f))
+        a_brake = c.accel_limit_mps2 * robot.min_stretch
+        tol = c.stop_speed_tolerance_mps * robot.min_stretch
+        if speed <= tol:
+            return False
+        reach = robot.rho + (speed * speed - tol * tol) / (2.0 * a_brake)
+        idx = np.arange(m.n) if m.index is None else m.index.query(self.p_f, reach)
+        if idx.size == 0:
+            return False
+        to_centre = m.means[idx] - self.p_f
+        dist_c = np.linalg.norm(to_centre, axis=1)
+        radii = m.radii[idx]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cos_to_centre = np.clip((to_centre @ self.v_f) / (dist_c * speed), -1.0, 1.0)
+            spread = np.arcsin(np.clip(radii / dist_c, 0.0, 1.0))
+        angle = np.where(dist_c > radii, np.maximum(np.arccos(cos_to_centre) - spread, 0.0), 0.0)
+        closing_bound = speed * np.cos(angle)
+        gap_bound = np.maximum(dist_c - radii - robot.rho, 0.0)
+        maybe = idx[closing_bound * closing_bound > 2.0 * a_brake * gap_bound + tol * tol]
+        if maybe.size == 0:
+            return False
+        pos = self.evaluate(maybe)
+        outside = self.cache.phi[pos] > 0
+        a_f = self.cache.a_filter[pos][outside]  # 2 (p - y*) in the filter frame
+        dist = 0.5 * np.linalg.norm(a_f, axis=1)
+        closing = -(a_f @ self.v_f) / np.maximum(2.0 * dist, 1e-300)
+        gap = np.maximum(dist - robot.rho, 0.0)
+        return bool(np.any((closing > 0) & (closing * closing > 2.0 * a_brake * gap + tol * tol)))

@@ -1,0 +1,64 @@
+"""Map sanitation: nothing degenerate reaches the distance math, and every repair is counted."""
+
+import numpy as np
+import pytest
+
+from filter import EllipsoidSet
+from filter.ellipsoids import MIN_SEMI_AXIS_M
+
+
+def _good(n):
+    return np.zeros((n, 3)) + np.arange(n)[:, None], np.tile([1.0, 0, 0, 0], (n, 1)), np.full((n, 3), 0.1)
+
+
+def test_bad_entries_are_dropped_and_counted():
+    means, quats, scales = _good(8)
+    means[0, 1] = np.nan
+    scales[1, 2] = np.inf
+    scales[2, 0] = 0.0
+    scales[3, 1] = -0.2
+    quats[4] = 0.0
+    quats[5] = [2.0, 0, 0, 0]  # not unit: repaired
+    scales[6, 2] = 1e-12  # too thin: raised
+    op = np.full(8, 0.5)
+    op[7] = 1.7  # clipped
+    e = EllipsoidSet(means, quats, scales, op)
+    assert len(e) == 3
+    r = e.report
+    assert (r.n_dropped_nonfinite, r.n_dropped_bad_scale, r.n_dropped_zero_quat) == (2, 2, 1)
+    assert r.n_raised_thin_axis == 1 and r.n_clipped_opacity == 1 and e.n_dropped == 5
+    np.testing.assert_allclose(np.linalg.norm(e.quats, axis=1), 1.0)
+    assert e.scales.min() == MIN_SEMI_AXIS_M
+    assert e.opacities.max() == 1.0
+    np.testing.assert_array_equal(e.means[:, 0], [5.0, 6.0, 7.0])
+
+
+def test_kept_rows_are_the_good_ones_in_order():
+    means, quats, scales = _good(5)
+    scales[1, 0] = np.nan
+    scales[3, 0] = 0.0
+    e = EllipsoidSet(means, quats, scales)
+    np.testing.assert_array_equal(e.means[:, 0], [0.0, 2.0, 4.0])
+
+
+def test_map_arrays_are_read_only():
+    e = EllipsoidSet(*_good(3))
+    with pytest.raises(ValueError):
+        e.means[0, 0] = 1.0
+
+
+@pytest.mark.parametrize(
+    "means, quats, scales",
+    [
+        (np.zeros((3, 2)), np.zeros((3, 4)), np.ones((3, 3))),
+        (np.zeros((3, 3)), np.zeros((2, 4)), np.ones((3, 3))),
+        (np.zeros((3, 3)), np.zeros((3, 4)), np.ones(3)),
+    ],
+)
+def test_wrong_shapes_raise_a_clear_error(means, quats, scales):
+    with pytest.raises(ValueError, match="shape|length"):
+        EllipsoidSet(means, quats, scales)
+
+
+def test_empty_map_is_valid():
+    assert len(EllipsoidSet.empty()) == 0

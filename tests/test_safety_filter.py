@@ -1,0 +1,304 @@
+"""SafetyFilter: minimally invasive, pruned == full, closed-loop safety, and safe failure."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from filter import EllipsoidSet, FilterConfig, SafetyFilter, qp
+from filter.barrier import cbf_rows
+from filter.distance import point_ellipsoid
+
+from .maps import clutter, combine, cylinder, wall
+
+
+def _cluttered_scene(seed):
+    return combine(
+        wall(1.2, (-1.2, 1.2), (-1.8, -0.2), spacing=0.12),
+        cylinder(0.0, 1.0, 0.25, (-1.8, -0.2), spacing=0.12),
+        cylinder(-0.8, -0.8, 0.015, (-1.8, -0.2), spacing=0.06),
+        clutter(100, (0.0, 0.0, -1.0), 1.2, seed),
+    )
+
+
+def _all_rows(emap: EllipsoidSet, cfg: FilterConfig, p, v):
+    d = point_ellipsoid(p, emap.means, emap.quats, emap.scales)
+    return cbf_rows(d, v, cfg.robot_radius_m + cfg.epsilon_m, cfg.alpha, cfg.beta)
+
+
+def test_far_from_obstacles_command_is_returned_bit_for_bit():
+    emap = combine(wall(5.0, (-1, 1), (-2, 0)))
+    sf = SafetyFilter(emap, FilterConfig())
+    u_des = np.array([0.1234567890123, -0.3, 1.0 / 3.0])
+    res = sf.filter([0.0, 0.0, -1.0], [0.5, 0.0, 0.0], u_des)
+    assert res.status == "unchanged" and not res.modified
+    assert res.u.tobytes() == u_des.tobytes()
+    assert res.n_constraints == 0
+
+
+def test_safe_command_outside_the_box_is_only_clipped():
+    sf = SafetyFilter(combine(wall(5.0, (-1, 1), (-2, 0))), FilterConfig(accel_limit_mps2=4.0))
+    res = sf.filter([0.0, 0.0, -1.0], [0.0, 0.0, 0.0], [0.0, -9.0, 1.0])
+    assert res.status == "clipped" and res.modified
+    np.testing.assert_array_equal(res.u, [0.0, -4.0, 1.0])
+
+
+def test_command_into_a_wall_is_modified_to_satisfy_every_row():
+    emap = combine(wall(1.0, (-1, 1), (-2, 0)))
+    cfg = FilterConfig()
+    sf = SafetyFilter(emap, cfg)
+    p, v = np.array([0.3, 0.0, -1.0]), np.array([1.5, 0.0, 0.0])
+    res = sf.filter(p, v, [3.0, 0.0, 0.0])
+    assert res.status == "filtered" and res.modified
+    rows = _all_rows(emap, cfg, p, v)
+    assert qp.row_slack(rows.a, rows.b, res.u).min() >= -1.0
+    assert res.u[0] < 0.0  # it brakes
+    assert res.n_constraints >= 1 and res.n_candidates >= res.n_constraints
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_pruned_filter_equals_full_filter_on_random_states(seed):
+    emap = _cluttered_scene(seed)
+    cfg = FilterConfig()
+    pruned = SafetyFilter(emap, cfg)
+    full = SafetyFilter(emap, FilterConfig(variant="full"))
+    rng = np.random.default_rng(100 + seed)
+    n_states, n_modified, n_relaxed = 2600, 0, 0
+    for _ in range(n_states):
+        # Positions near surfaces (some within the barrier), random velocities and commands.
+        anchor = emap.means[rng.integers(len(emap))]
+        p = anchor + rng.normal(size=3) * rng.choice([0.15, 0.4, 1.0])
+        v = rng.normal(size=3) * rng.uniform(0, 1.5)
+        u_des = rng.normal(size=3) * 3.0
+        a, b = pruned.filter(p, v, u_des), full.filter(p, v, u_des)
+        assert a.status == b.status, (p, v, u_des, a.status, b.status)
+        # Interior-point answers with thousands of rows agree to ~1e-6 m/s^2 at the box faces.
+        np.testing.assert_allclose(a.u, b.u, atol=1e-5, rtol=0, err_msg=a.status)
+        if a.status in ("unchanged", "clipped", "filtered"):
+            rows = _all_rows(emap, cfg, p, v)
+            assert qp.row_slack(rows.a, rows.b, a.u).min() >= -1.0
+        n_modified += a.status == "filtered"
+        n_relaxed += a.status == "relaxed"
+    # The sample must exercise the interesting cases, not only free space.
+    assert n_modified > 300 and n_relaxed > 10
+
+
+def _fly(sf: SafetyFilter, surface_distance, p0, goal, dt, seconds, v_max=3.0, kp=2.0, kd=2.0):
+    """Double integrator (exact zero-order hold) with a PD pilot towards `goal` through the filter.
+
+    Returns the smallest distance from the robot centre to the true surface the splats lie on."""
+    p, v = np.array(p0, float), np.zeros(3)
+    lim = sf.config.accel_limit_mps2
+    min_clear, unchanged = np.inf, 0
+    steps = int(seconds / dt)
+    for _ in range(steps):
+        v_cmd = kp * (np.asarray(goal) - p)
+        speed = np.linalg.norm(v_cmd)
+        if speed > v_max:
+            v_cmd *= v_max / speed
+        u_des = np.clip(kd * (v_cmd - v) * 3.0, -lim, lim)
+        res = sf.filter(p, v, u_des)
+        assert np.isfinite(res.u).all() and np.abs(res.u).max() <= lim + 1e-9
+        unchanged += res.status == "unchanged"
+        p = p + v * dt + 0.5 * res.u * dt * dt
+        v = v + res.u * dt
+        min_clear = min(min_clear, surface_distance(p))
+    return min_clear, unchanged / steps, p
+
+
+def _plane_x(x0):
+    return lambda p: abs(x0 - p[0])
+
+
+def _vertical_cylinder(cx, cy, r):
+    return lambda p: abs(np.hypot(p[0] - cx, p[1] - cy) - r)
+
+
+# name: (splat map, true surface distance, start, goal). The pilot flies through the middle of each
+# surface, so the distance to the unbounded plane / cylinder is the distance to the obstacle.
+OBSTACLES = {
+    "wall": (combine(wall(1.5, (-1.5, 1.5), (-2.5, 0.0))), _plane_x(1.5), (-1.0, 0.0, -1.0), (4.0, 0.0, -1.0)),
+    "pillar": (combine(cylinder(1.5, 0.0, 0.3, (-2.5, 0.0))), _vertical_cylinder(1.5, 0.0, 0.3),
+               (-1.0, 0.02, -1.0), (4.0, 0.02, -1.0)),
+    "thin_pole": (combine(cylinder(1.5, 0.0, 0.015, (-2.5, 0.0), spacing=0.02)), _vertical_cylinder(1.5, 0.0, 0.015),
+                  (-1.0, 0.0, -1.0), (4.0, 0.0, -1.0)),
+    "wall_oblique": (combine(wall(1.5, (-3.0, 3.0), (-2.5, 0.0))), _plane_x(1.5), (-1.0, -1.5, -1.0), (4.0, 1.5, -1.0)),
+}
+
+
+@pytest.mark.parametrize("dt", [0.005, 0.02, 0.05])
+@pytest.mark.parametrize("name", sorted(OBSTACLES))
+def test_closed_loop_pilot_aimed_at_obstacles_never_breaches_the_barrier(name, dt):
+    emap, surface_distance, start, goal = OBSTACLES[name]
+    cfg = FilterConfig()
+    sf = SafetyFilter(emap, cfg)
+    min_clear, _, p_end = _fly(sf, surface_distance, start, goal, dt, seconds=4.0)
+    rho = cfg.robot_radius_m + cfg.epsilon_m
+    # Zero-order hold: within one step the command is constant where the continuous-time filter would
+    # adapt; the position can drift from the continuous closed loop by at most (1/2)|du| dt^2 with
+    # |du| <= 2 sqrt(3) a_max (box diagonal). The filter re-plans from the true state every step, so
+    # the error does not accumulate. The splats are 2 mm thick on the true surface.
+    tol = np.sqrt(3.0) * cfg.accel_limit_mps2 * dt * dt + 0.002
+    assert min_clear >= rho - tol, (name, dt, min_clear)
+    assert min_clear >= cfg.robot_radius_m  # never touches the robot body
+    assert p_end[0] < 1.5  # it did not pass through
+
+
+def test_far_from_everything_the_closed_loop_is_untouched():
+    emap = combine(wall(8.0, (-1.5, 1.5), (-2.5, 0.0)))
+    sf = SafetyFilter(emap, FilterConfig())
+    _, share_unchanged, _ = _fly(sf, _plane_x(8.0), (0.0, 0.0, -1.0), (2.0, 1.0, -1.5), 0.02, seconds=3.0)
+    assert share_unchanged == 1.0
+
+
+@pytest.mark.parametrize(
+    "p, v, u",
+    [
+        ([np.nan, 0, -1], [1, 0, 0], [1, 0, 0]),
+        ([0, 0, -1], [np.inf, 0, 0], [1, 0, 0]),
+        ([0, 0, -1], [1, 0, 0], [np.nan, 0, 0]),
+        ([0, 0, -1], [1, 0, 0], [1, 0]),
+    ],
+)
+def test_non_finite_inputs_give_a_finite_braking_command(p, v, u):
+    sf = SafetyFilter(combine(wall(1.0, (-1, 1), (-2, 0))), FilterConfig())
+    sf.filter([0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0])  # a good state first
+    res = sf.filter(p, v, u)
+    assert res.status.startswith("braking")
+    assert np.isfinite(res.u).all() and res.modified
+    assert res.u[0] < 0.0  # opposes the last good velocity
+
+
+def test_unsafe_setpoint_never_passes_when_the_solver_fails(monkeypatch):
+    sf = SafetyFilter(combine(wall(1.0, (-1, 1), (-2, 0))), FilterConfig())
+    failed = qp.QPOutcome(None, "failed: injected")
+    monkeypatch.setattr(qp, "solve_hard", lambda *a, **k: failed)
+    monkeypatch.setattr(qp, "solve_slack", lambda *a, **k: failed)
+    v = np.array([2.0, 0.0, 0.0])
+    u_des = np.array([4.0, 0.0, 0.0])
+    res = sf.filter([0.4, 0.0, -1.0], v, u_des)
+    assert res.status.startswith("braking") and "injected" in res.status
+    assert not np.array_equal(res.u, u_des)
+    np.testing.assert_allclose(res.u, [-5.0, 0.0, 0.0])  # -(alpha+beta) v, scaled into the box
+
+
+def test_unsafe_setpoint_never_passes_when_the_filter_raises(monkeypatch):
+    sf = SafetyFilter(combine(wall(1.0, (-1, 1), (-2, 0))), FilterConfig())
+
+    def boom(*a, **k):
+        raise FloatingPointError("injected")
+
+    monkeypatch.setattr("filter.safety_filter.cbf_rows", boom)
+    res = sf.filter([0.4, 0.0, -1.0], [1.0, 0.0, 0.0], [4.0, 0.0, 0.0])
+    assert res.status.startswith("braking") and "injected" in res.status
+    assert res.u[0] < 0.0
+
+
+def test_infeasible_bounded_qp_falls_back_to_least_violation_braking():
+    emap = combine(wall(1.0, (-1, 1), (-2, 0)))
+    sf = SafetyFilter(emap, FilterConfig())
+    # 3.5 m/s, 2 m from the wall: Eq. (11) asks for more braking than the 5 m/s^2 box, though the
+    # robot can still stop (3.5^2 / (2 * 5) = 1.2 m < 1.7 m to the barrier).
+    res = sf.filter([-1.0, 0.0, -1.0], [3.5, 0.0, 0.0], [2.0, 0.0, 0.0])
+    assert res.status == "relaxed"
+    assert res.u[0] == pytest.approx(-5.0, abs=1e-6)  # full braking along the approach
+
+
+def test_state_beyond_recovery_brakes_at_the_limit_and_never_passes_the_command():
+    # 4 m/s, 1 m from a wall: it cannot stop before the barrier (1.6 m needed, 0.7 m left), and
+    # close to impact Eq. (11) alone would be satisfied by the pilot's push (its v^T H v term).
+    emap = combine(wall(1.0, (-1, 1), (-2, 0)))
+    cfg = FilterConfig()
+    sf = SafetyFilter(emap, cfg)
+    p, v, dt = np.array([0.0, 0.0, -1.0]), np.array([4.0, 0.0, 0.0]), 0.01
+    rho = cfg.robot_radius_m + cfg.epsilon_m
+    checked = 0
+    while p[0] < 1.0 - cfg.robot_radius_m:
+        res = sf.filter(p, v, [2.0, 0.0, 0.0])
+        gap = 1.0 - p[0] - rho
+        if v[0] ** 2 > 2 * cfg.accel_limit_mps2 * max(gap, 0.0) + 0.1**2:
+            assert res.status == "braking: cannot stop before the barrier"
+            np.testing.assert_allclose(res.u, [-cfg.accel_limit_mps2, 0.0, 0.0])
+            checked += 1
+        p, v = p + v * dt + 0.5 * res.u * dt * dt, v + res.u * dt
+    assert checked > 20
+
+
+def test_within_the_invariant_set_the_recovery_braking_never_triggers():
+    # Approaches flown under the filter from rest stay inside the barrier's invariant set.
+    for name in ("wall", "pillar", "thin_pole"):
+        emap, _, start, goal = OBSTACLES[name]
+        sf = SafetyFilter(emap, FilterConfig())
+        p, v = np.array(start, float), np.zeros(3)
+        for _ in range(300):
+            u_des = np.clip(3.0 * (3.0 * (np.asarray(goal) - p) / max(1.0, np.linalg.norm(goal - p)) - v), -5, 5)
+            res = sf.filter(p, v, u_des)
+            assert not res.status.startswith("braking"), (name, res.status)
+            p, v = p + v * 0.02 + 0.5 * res.u * 0.02**2, v + res.u * 0.02
+
+
+def test_empty_map_passes_commands_unchanged():
+    sf = SafetyFilter(EllipsoidSet.empty(), FilterConfig())
+    res = sf.filter([0, 0, 0], [1, 0, 0], [1.0, 2.0, 3.0])
+    assert res.status == "unchanged" and res.h_min == np.inf
+
+
+def test_update_map_is_atomic_under_concurrent_filtering():
+    map_a = combine(wall(0.8, (-1, 1), (-2, 0)))
+    map_b = combine(wall(-0.8, (-1, 1), (-2, 0)))
+    cfg = FilterConfig()
+    p, v, u_des = np.array([0.0, 0.0, -1.0]), np.array([0.5, 0.0, 0.0]), np.array([3.0, 0.0, 0.0])
+    ref_a = SafetyFilter(map_a, cfg).filter(p, v, u_des).u
+    ref_b = SafetyFilter(map_b, cfg).filter(p, v, u_des).u
+    assert not np.allclose(ref_a, ref_b)
+    sf = SafetyFilter(map_a, cfg)
+    stop = threading.Event()
+
+    def swapper():
+        while not stop.is_set():
+            sf.update_map(map_b)
+            sf.update_map(map_a)
+
+    t = threading.Thread(target=swapper)
+    t.start()
+    try:
+        seen = set()
+        for _ in range(400):
+            u = sf.filter(p, v, u_des).u
+            if np.allclose(u, ref_a, atol=1e-6):
+                seen.add("a")
+            elif np.allclose(u, ref_b, atol=1e-6):
+                seen.add("b")
+            else:
+                raise AssertionError(f"result of neither map: {u}")
+    finally:
+        stop.set()
+        t.join()
+    assert seen  # every result was one map's
+
+
+@pytest.mark.parametrize("variant", ["ball", "means"])
+def test_variants_share_the_interface_and_leave_free_space_alone(variant):
+    emap = combine(wall(1.0, (-1, 1), (-2, 0)))
+    sf = SafetyFilter(emap, FilterConfig(variant=variant))
+    free = sf.filter([-3.0, 0.0, -1.0], [0.0, 0.0, 0.0], [0.5, 0.0, 0.0])
+    assert free.status == "unchanged"
+    near = sf.filter([0.4, 0.0, -1.0], [1.5, 0.0, 0.0], [3.0, 0.0, 0.0])
+    assert near.status == "filtered" and near.u[0] < 3.0
+
+
+def test_ball_variant_is_more_conservative_than_ellipsoids_near_a_flat_wall():
+    emap = combine(wall(1.0, (-1, 1), (-2, 0), spacing=0.1))
+    p, v, u_des = np.array([0.35, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]), np.array([2.0, 0.0, 0.0])
+    ell = SafetyFilter(emap, FilterConfig()).filter(p, v, u_des)
+    ball = SafetyFilter(emap, FilterConfig(variant="ball")).filter(p, v, u_des)
+    assert np.linalg.norm(ball.u - u_des) > np.linalg.norm(ell.u - u_des)
+
+
+def test_invalid_config_names_the_field_and_what_is_allowed():
+    with pytest.raises(ValueError, match=r"alpha=-1.*> 0"):
+        FilterConfig(alpha=-1)
+    with pytest.raises(ValueError, match="variant='fast'.*one of"):
+        FilterConfig(variant="fast")
+    with pytest.raises(ValueError, match="robot_semi_axes_m"):
+        FilterConfig(robot_semi_axes_m=(0.3, 0.0, 0.1))
