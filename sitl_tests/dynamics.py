@@ -176,8 +176,8 @@ class Dynamics:
         c, s = self.config, self.state
         if hold_p_ned is None:
             return -c.vel_gain_per_s * s.v_ned, 0.0
-        v_sp = c.pos_gain_per_s * (hold_p_ned - s.p_ned)
-        return c.vel_gain_per_s * (v_sp - s.v_ned), 0.0
+        a, _ = self.track_setpoint(Setpoint(position_ned=tuple(float(x) for x in hold_p_ned)))
+        return a, 0.0
 
     def vertical_speed(self, hold_xy: np.ndarray, vz_mps: float) -> tuple[np.ndarray, float]:
         """Hold the horizontal position, move vertically at vz_mps (down positive)."""

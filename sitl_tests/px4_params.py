@@ -33,6 +33,8 @@ def default_params() -> dict[str, Param]:
         "MPC_MAN_Y_MAX": Param(150.0, False),
         "MPC_HOLD_DZ": Param(0.1, False),
         "COM_RC_LOSS_T": Param(0.5, False),
+        # PX4's default is 60 m; indoors the sim climbs only to 3 m before returning.
+        "RTL_RETURN_ALT": Param(3.0, False),
         "SYS_HITL": Param(0, True),
         "MAV_SYS_ID": Param(1, True),
         "MAV_TYPE": Param(mavlink.MAV_TYPE_QUADROTOR, True),

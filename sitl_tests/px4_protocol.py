@@ -51,6 +51,7 @@ class FlightMode(IntEnum):
     HOLD = 3  # AUTO.LOITER
     TAKEOFF = 4  # AUTO.TAKEOFF
     LAND = 5  # AUTO.LAND
+    RTL = 6  # AUTO.RTL
 
 
 _MODE_TO_PX4 = {
@@ -59,6 +60,7 @@ _MODE_TO_PX4 = {
     FlightMode.HOLD: (MainMode.AUTO, AutoSubMode.LOITER),
     FlightMode.TAKEOFF: (MainMode.AUTO, AutoSubMode.TAKEOFF),
     FlightMode.LAND: (MainMode.AUTO, AutoSubMode.LAND),
+    FlightMode.RTL: (MainMode.AUTO, AutoSubMode.RTL),
 }
 
 
@@ -84,6 +86,7 @@ def mode_from_px4(main_mode: int, sub_mode: int) -> FlightMode | None:
             AutoSubMode.LOITER: FlightMode.HOLD,
             AutoSubMode.TAKEOFF: FlightMode.TAKEOFF,
             AutoSubMode.LAND: FlightMode.LAND,
+            AutoSubMode.RTL: FlightMode.RTL,
         }.get(sub_mode)
     return {MainMode.POSCTL: FlightMode.POSCTL, MainMode.OFFBOARD: FlightMode.OFFBOARD}.get(main_mode)
 
@@ -95,6 +98,7 @@ def mode_name(mode: FlightMode) -> str:
         FlightMode.HOLD: "AUTO.LOITER",
         FlightMode.TAKEOFF: "AUTO.TAKEOFF",
         FlightMode.LAND: "AUTO.LAND",
+        FlightMode.RTL: "AUTO.RTL",
     }[mode]
 
 

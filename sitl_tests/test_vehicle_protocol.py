@@ -362,3 +362,57 @@ def test_position_mode_flies_manual_control_sticks_and_holds_on_loss(tmp_path):
         c.stop_stream()
         wait_until(lambda: vehicle.truth().mode == "AUTO.LOITER", what="hold on manual loss")
         wait_until(lambda: np.linalg.norm(vehicle.truth().v_ned) < 0.02, what="braked")
+
+
+def test_offboard_loss_reports_critical_until_the_user_picks_a_mode(tmp_path):
+    with hovering(tmp_path, offboard_loss_timeout_s=0.3) as (vehicle, c):
+        start_offboard(c, lambda: c.setpoint(px4.TYPEMASK_VEL_ONLY))
+        c.stop_stream()
+        since = c.mark()
+        c.wait_msg("HEARTBEAT", lambda h: h.system_status == R.MAV_STATE_CRITICAL, since)
+        assert c.set_mode(px4.MainMode.AUTO, px4.AutoSubMode.LOITER).result == R.MAV_RESULT_ACCEPTED
+        since = c.mark()
+        c.wait_msg("HEARTBEAT", lambda h: h.system_status == R.MAV_STATE_ACTIVE, since)
+
+
+def test_reposition_flies_to_the_global_target_in_hold(tmp_path):
+    from sitl_tests.px4_telemetry import HOME_ALT_AMSL_M, ned_to_global
+
+    with hovering(tmp_path) as (vehicle, c):
+        lat, lon, _ = ned_to_global((2.0, -1.0, 0.0))
+        since = c.mark()
+        c.send(lambda m: m.command_int_send(1, 1, R.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, R.MAV_CMD_DO_REPOSITION,
+                                            0, 0, -1, 1, 0, math.nan, int(round(lat * 1e7)),
+                                            int(round(lon * 1e7)), 2.0))
+        ack = c.wait_msg("COMMAND_ACK", lambda a: a.command == R.MAV_CMD_DO_REPOSITION, since)
+        assert ack.result == R.MAV_RESULT_ACCEPTED
+        wait_until(lambda: np.allclose(vehicle.truth().p_ned, (2.0, -1.0, -2.0), atol=0.05), 30.0,
+                   what="reposition target")
+        # COMMAND_LONG form: degrees (float32, ~0.4 m resolution) and AMSL altitude.
+        ack = c.command(R.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, HOME_ALT_AMSL_M + 3.0)
+        assert ack.result == R.MAV_RESULT_ACCEPTED
+        wait_until(lambda: abs(vehicle.truth().p_ned[2] + 3.0) < 0.05, 30.0, what="new altitude")
+        assert vehicle.truth().mode == "AUTO.LOITER"
+
+
+def test_return_to_launch_climbs_flies_home_and_lands(tmp_path):
+    from sitl_tests.px4_telemetry import HOME_ALT_AMSL_M, ned_to_global
+
+    with vehicle_and_client(tmp_path, initial_position_ned_m=(0.0, 0.0, -2.0), start_armed=True,
+                            disarm_land_s=0.5) as (vehicle, c):
+        lat, lon, _ = ned_to_global((2.0, 1.0, 0.0))  # home is below the start point
+        since = c.mark()
+        c.send(lambda m: m.command_int_send(1, 1, R.MAV_FRAME_GLOBAL_INT, R.MAV_CMD_DO_REPOSITION, 0, 0,
+                                            -1, 1, 0, math.nan, int(round(lat * 1e7)),
+                                            int(round(lon * 1e7)), HOME_ALT_AMSL_M + 2.0))
+        c.wait_msg("COMMAND_ACK", lambda a: a.command == R.MAV_CMD_DO_REPOSITION and a.result == 0, since)
+        wait_until(lambda: np.allclose(vehicle.truth().p_ned, (2.0, 1.0, -2.0), atol=0.05), 30.0,
+                   what="away from home")
+        vehicle.params.set("RTL_RETURN_ALT", 2.5)
+        vehicle.params.set("MPC_LAND_SPEED", 1.5)
+        assert c.command(R.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == R.MAV_RESULT_ACCEPTED
+        wait_until(lambda: not vehicle.armed, 40.0, what="landed at home and disarmed")
+        log = read_log(vehicle.config.log_path)
+        rtl = log["mode"] == "AUTO.RTL"
+        assert log["z_m"][rtl].min() == pytest.approx(-2.5, abs=0.1)
+        assert np.allclose(vehicle.truth().p_ned, (0.0, 0.0, 0.0), atol=0.1)

@@ -22,9 +22,12 @@ What it implements of PX4 (see ``px4_protocol`` for the encodings):
 - Commands (COMMAND_LONG and COMMAND_INT, addressed to our system or 0 and our component or 0):
   ARM_DISARM (400; arming only on the ground unless forced with 21196, disarming only when landed
   unless forced; forced disarm in the air free-falls), DO_SET_MODE (176), NAV_TAKEOFF (22, armed
-  only), NAV_LAND (21), REQUEST_MESSAGE (512), SET_MESSAGE_INTERVAL (511), GET_MESSAGE_INTERVAL
-  (510), REQUEST_AUTOPILOT_CAPABILITIES (520). Everything else: MAV_RESULT_UNSUPPORTED. Each ack
-  is addressed to the sender's system and component.
+  only), NAV_LAND (21), NAV_RETURN_TO_LAUNCH (20: climb to RTL_RETURN_ALT, fly home, land),
+  DO_REPOSITION (192: hold mode flying to the target, as MAVSDK goto_location uses it),
+  REQUEST_MESSAGE (512), SET_MESSAGE_INTERVAL (511), GET_MESSAGE_INTERVAL (510),
+  REQUEST_AUTOPILOT_CAPABILITIES (520). Everything else: MAV_RESULT_UNSUPPORTED. Each ack is
+  addressed to the sender's system and component. HEARTBEAT.system_status is STANDBY disarmed,
+  ACTIVE armed, CRITICAL while a failsafe (offboard / manual-control loss) chose the mode.
 - PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET on a small PX4-named set (COM_OF_LOSS_T,
   COM_DISARM_LAND, COM_DISARM_PRFLT, MIS_TAKEOFF_ALT, ...), integers byte-wise encoded like PX4.
   COM_OF_LOSS_T, COM_DISARM_* and MIS_TAKEOFF_ALT take effect when set.
@@ -142,6 +145,9 @@ class SimVehicle:
             self.home_ned[2] = 0.0
         self.setpoint: px4.Setpoint | None = None
         self._manual: tuple[float, int, int, int, int] | None = None  # (t_s, x, y, z, r)
+        self._rtl_z: float | None = None
+        self._rtl_cruising = False
+        self.failsafe = False  # a failsafe chose the current mode (MAV_STATE_CRITICAL)
         self._hold_p: np.ndarray | None = np.array(self.dyn.state.p_ned) if self.armed else None
         self._land_xy = self.dyn.state.p_ned[:2].copy()
         self._armed_at_s = 0.0
@@ -234,6 +240,10 @@ class SimVehicle:
             self._hold_p = None  # brake first, then latch
         if mode == FlightMode.LAND:
             self._land_xy = self.dyn.state.p_ned[:2].copy()
+        if mode == FlightMode.RTL:
+            self._rtl_z, self._rtl_cruising = None, False
+            self._hold_p = self.dyn.state.p_ned.copy()
+        self.failsafe = why in ("offboard_loss", "manual_control_loss")
 
     def _set_armed(self, armed: bool, t_s: float, why: str) -> None:
         if armed == self.armed:
@@ -306,6 +316,8 @@ class SimVehicle:
                 return d.vertical_speed(self._land_xy, -self._param("MPC_TKO_SPEED"))
         if self.mode == FlightMode.LAND:
             return d.vertical_speed(self._land_xy, self._param("MPC_LAND_SPEED"))
+        if self.mode == FlightMode.RTL:
+            return self._rtl_demand()
         if self.mode == FlightMode.POSCTL and self._manual is not None:
             sticks = self._posctl_setpoint()
             if sticks is not None:
@@ -315,6 +327,21 @@ class SimVehicle:
         if self._hold_p is None and float(np.linalg.norm(s.v_ned)) < HOLD_LATCH_SPEED_MPS:
             self._hold_p = s.p_ned.copy()
         return d.hold(self._hold_p)
+
+    def _rtl_demand(self) -> tuple[np.ndarray, float]:
+        """PX4 RTL, simplified: climb to RTL_RETURN_ALT (if lower), fly home, land there."""
+        s, d, home = self.dyn.state, self.dyn, self.home_ned
+        return_z = min(float(s.p_ned[2]) if self._rtl_z is None else self._rtl_z,
+                       float(home[2]) - self._param("RTL_RETURN_ALT"))
+        self._rtl_z = return_z
+        far = math.hypot(*(s.p_ned[:2] - home[:2])) > 0.2
+        if far and s.p_ned[2] > return_z + 0.1 and not self._rtl_cruising:
+            xy = s.p_ned[:2] if self._hold_p is None else self._hold_p[:2]
+            return d.hold(np.array([xy[0], xy[1], return_z]))
+        if far or float(np.linalg.norm(s.v_ned[:2])) > 0.2:
+            self._rtl_cruising = True
+            return d.hold(np.array([home[0], home[1], return_z]))
+        return d.vertical_speed(home[:2].copy(), self._param("MPC_LAND_SPEED"))
 
     def _posctl_setpoint(self) -> px4.Setpoint | None:
         """PX4 POSCTL: sticks -> velocity setpoint in the yaw frame; None when all are centred."""
@@ -451,6 +478,14 @@ class SimVehicle:
         elif cmd == mavlink.MAV_CMD_NAV_LAND:
             self._set_mode(FlightMode.LAND, t_s, "command")
             result = mavlink.MAV_RESULT_ACCEPTED
+        elif cmd == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            if self.armed and not self._landed():
+                self._set_mode(FlightMode.RTL, t_s, "command")
+                result = mavlink.MAV_RESULT_ACCEPTED
+            else:
+                result = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        elif cmd == mavlink.MAV_CMD_DO_REPOSITION:
+            result = self._cmd_reposition(msg, t_s)
         elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
             mid = _rint(p[0])
             result, after = self._cmd_request_message(mid)
@@ -497,6 +532,30 @@ class SimVehicle:
         self._set_armed(False, t_s, "command")
         return mavlink.MAV_RESULT_ACCEPTED
 
+    def _cmd_reposition(self, msg, t_s: float) -> int:
+        """DO_REPOSITION (MAVSDK goto_location): hold mode, flying to lat/lon/alt (AMSL, or
+        relative to home for COMMAND_INT in a RELATIVE_ALT frame). NaN / INT32_MAX keep that axis."""
+        if not self.armed or self._landed():
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        s = self.dyn.state
+        if msg.get_type() == "COMMAND_INT":
+            unused = 0x7FFFFFFF
+            lat = math.nan if msg.x == unused else msg.x * 1e-7
+            lon = math.nan if msg.y == unused else msg.y * 1e-7
+            alt, relative = msg.z, msg.frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                                                  mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+        else:
+            lat, lon, alt, relative = msg.param5, msg.param6, msg.param7, False
+        target = s.p_ned.copy()
+        if math.isfinite(lat) and math.isfinite(lon):
+            n, e, _ = tel.global_to_ned(lat, lon, 0.0)
+            target[0], target[1] = n, e
+        if math.isfinite(alt):
+            target[2] = float(self.home_ned[2]) - alt if relative else tel.global_to_ned(0, 0, alt)[2]
+        self._set_mode(FlightMode.HOLD, t_s, "reposition")
+        self._hold_p = target
+        return mavlink.MAV_RESULT_ACCEPTED
+
     def _cmd_set_mode(self, p, t_s: float) -> int:
         if not _rint(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return mavlink.MAV_RESULT_UNSUPPORTED
@@ -511,11 +570,12 @@ class SimVehicle:
         if mode == FlightMode.POSCTL and not self._manual_available(t_s):
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Position is currently not available")
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-        if mode == FlightMode.TAKEOFF and not self.armed:
+        if mode in (FlightMode.TAKEOFF, FlightMode.RTL) and not self.armed:
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         if mode == FlightMode.TAKEOFF:
             self._land_xy = self.dyn.state.p_ned[:2].copy()
         self._set_mode(mode, t_s, "command")
+        self.failsafe = False  # the user has chosen the mode
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _cmd_request_message(self, mid: int):
@@ -561,7 +621,7 @@ class SimVehicle:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         if self.mode == FlightMode.OFFBOARD:
             base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-        elif self.mode in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.LAND):
+        elif self.mode in (FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.RTL):
             base |= (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                      | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
         else:
@@ -569,7 +629,9 @@ class SimVehicle:
         s = self.dyn.state
         if s.on_ground and not (self.armed and s.a_act_ned[2] < 0):
             landed = mavlink.MAV_LANDED_STATE_ON_GROUND
-        elif self.mode == FlightMode.LAND:
+        elif self.mode == FlightMode.LAND or (
+                self.mode == FlightMode.RTL and math.hypot(*(s.p_ned[:2] - self.home_ned[:2])) <= 0.2
+                and self._rtl_cruising):
             landed = mavlink.MAV_LANDED_STATE_LANDING
         elif self.mode == FlightMode.TAKEOFF or s.on_ground:
             landed = mavlink.MAV_LANDED_STATE_TAKEOFF
@@ -577,7 +639,8 @@ class SimVehicle:
             landed = mavlink.MAV_LANDED_STATE_IN_AIR
         return tel.VehicleStatus(
             sysid=self.config.sysid, base_mode=base, custom_mode=px4.encode_custom_mode(self.mode),
-            system_status=mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY,
+            system_status=(mavlink.MAV_STATE_CRITICAL if self.failsafe and self.armed
+                           else mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY),
             landed_state=landed, home_ned=self.home_ned, boot_time_s=0.0,
         )
 
