@@ -296,17 +296,21 @@ def decode_attitude_target(msg) -> tuple[Setpoint | None, str]:
 
 
 class OffboardStreamMonitor:
-    """Tracks the arrival of offboard setpoints, as commander's offboard-signal check does.
+    """Tracks the arrival of offboard setpoints, as commander's offboard_control_update does.
 
-    PX4 only lets the vehicle enter OFFBOARD while setpoints are arriving, and leaves OFFBOARD
-    (failsafe) when none has arrived for COM_OF_LOSS_T. Here "arriving" means at least
-    ``min_rate_hz`` over the last ``window_s`` and the latest one within ``loss_timeout_s``.
+    PX4 (v1.14+) marks the offboard signal available as soon as a setpoint arrives and keeps it
+    available for COM_OF_LOSS_T after the last one (a hysteresis only on the true -> false edge),
+    so OFFBOARD can be entered while ``available`` and is left (failsafe) once ``lost``. That is
+    ``min_setpoints=1``, the default, and what MAVSDK relies on when it calls ``Offboard.start``
+    right after the first ``set_*``. ``min_setpoints=N`` asks for a real stream instead: N
+    setpoints within the last COM_OF_LOSS_T (e.g. N=2 with COM_OF_LOSS_T=1 s is ">= 2 Hz").
     """
 
-    def __init__(self, min_rate_hz: float = 2.0, window_s: float = 1.0):
-        self.min_rate_hz = min_rate_hz
-        self.window_s = window_s
-        self._arrivals: deque[float] = deque(maxlen=512)
+    def __init__(self, min_setpoints: int = 1):
+        if min_setpoints < 1:
+            raise ValueError("min_setpoints must be >= 1")
+        self.min_setpoints = min_setpoints
+        self._arrivals: deque[float] = deque(maxlen=max(16, 4 * min_setpoints))
 
     def note(self, t_s: float) -> None:
         self._arrivals.append(t_s)
@@ -314,12 +318,10 @@ class OffboardStreamMonitor:
     def last_s(self) -> float | None:
         return self._arrivals[-1] if self._arrivals else None
 
-    def streaming(self, t_s: float, loss_timeout_s: float) -> bool:
-        last = self.last_s()
-        if last is None or t_s - last > min(loss_timeout_s, self.window_s):
-            return False
-        recent = sum(1 for a in self._arrivals if t_s - a <= self.window_s)
-        return recent >= max(2, math.ceil(self.min_rate_hz * self.window_s))
+    def available(self, t_s: float, loss_timeout_s: float) -> bool:
+        """May the vehicle switch into (or arm in) OFFBOARD now?"""
+        recent = sum(1 for a in self._arrivals if t_s - a <= loss_timeout_s)
+        return recent >= self.min_setpoints
 
     def lost(self, t_s: float, loss_timeout_s: float) -> bool:
         last = self.last_s()

@@ -3,11 +3,13 @@
 Each stream is a function ``(mav, sample, status) -> None`` that sends one message; the vehicle
 schedules them at the rates in ``DEFAULT_RATES_HZ`` (changeable by MAV_CMD_SET_MESSAGE_INTERVAL).
 
-Frames: LOCAL_POSITION_NED is local NED position / velocity. ODOMETRY is sent with
-``frame_id = MAV_FRAME_LOCAL_NED`` (pose in local NED, quaternion body FRD -> NED) and
-``child_frame_id = MAV_FRAME_BODY_FRD``: its velocity is in the body FRD frame, as PX4's ODOMETRY
-stream sends it and as the MAVLink spec defines (velocity in the child frame). Consumers wanting NED
-velocity rotate it by ``q`` or read LOCAL_POSITION_NED. ``estimator_type`` is VIO (configurable).
+Frames: LOCAL_POSITION_NED is local NED position / velocity. ODOMETRY is sent as PX4 v1.14+
+sends its estimator output (streams/ODOMETRY.hpp): ``frame_id = MAV_FRAME_LOCAL_NED`` (pose in local
+NED, quaternion body FRD -> NED), ``child_frame_id = MAV_FRAME_LOCAL_NED`` with the velocity in
+local NED, ``estimator_type = MAV_ESTIMATOR_TYPE_AUTOPILOT``, covariances NaN except the
+diagonal variances (the configured sensor noise squared). With ``odometry_body_velocity`` the
+older PX4 (<= v1.13) layout is sent instead: ``child_frame_id = MAV_FRAME_BODY_FRD`` and the
+velocity rotated into the body FRD frame. Consumers must read ``child_frame_id``.
 """
 
 from __future__ import annotations
@@ -53,7 +55,11 @@ class VehicleStatus:
     landed_state: int
     home_ned: np.ndarray
     boot_time_s: float
-    estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_VIO
+    estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT
+    odometry_body_velocity: bool = False
+    pos_var_m2: float = 0.0
+    vel_var_m2ps2: float = 0.0
+    att_var_rad2: float = 0.0
 
 
 def _ms(t_s: float) -> int:
@@ -129,12 +135,19 @@ def send_local_position_ned(mav, s: TelemetrySample, st: VehicleStatus) -> None:
 
 def send_odometry(mav, s: TelemetrySample, st: VehicleStatus) -> None:
     q = quat_wxyz_from_euler(s.roll_rad, s.pitch_rad, s.yaw_rad)
-    v_frd = _ned_to_body(q, s.v_ned)
-    nan_cov = [math.nan] + [0.0] * 20
+    if st.odometry_body_velocity:
+        child, v = mavlink.MAV_FRAME_BODY_FRD, _ned_to_body(q, s.v_ned)
+    else:
+        child, v = mavlink.MAV_FRAME_LOCAL_NED, tuple(float(c) for c in s.v_ned)
+    pose_cov = [math.nan] * 21
+    vel_cov = [math.nan] * 21
+    for i in (0, 6, 11):  # upper-right-triangle indices of the diagonal's first three entries
+        pose_cov[i], vel_cov[i] = st.pos_var_m2, st.vel_var_m2ps2
+    for i in (15, 18, 20):
+        pose_cov[i] = st.att_var_rad2
     mav.odometry_send(
-        _us(s.t_s), mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-        *map(float, s.p_ned), list(q), *v_frd, *s.rates_frd_rps, nan_cov, nan_cov, 0,
-        st.estimator_type, 100,
+        _us(s.t_s), mavlink.MAV_FRAME_LOCAL_NED, child, *map(float, s.p_ned), list(q), *v,
+        *s.rates_frd_rps, pose_cov, vel_cov, 0, st.estimator_type, 100,
     )
 
 

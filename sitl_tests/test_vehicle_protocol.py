@@ -128,7 +128,8 @@ def test_connect_requests_are_answered(tmp_path):
         for kind in ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ALTITUDE"):
             c.wait_msg(kind)
         odo = c.wait_msg("ODOMETRY")
-        assert (odo.frame_id, odo.child_frame_id) == (R.MAV_FRAME_LOCAL_NED, R.MAV_FRAME_BODY_FRD)
+        assert (odo.frame_id, odo.child_frame_id) == (R.MAV_FRAME_LOCAL_NED, R.MAV_FRAME_LOCAL_NED)
+        assert odo.estimator_type == R.MAV_ESTIMATOR_TYPE_AUTOPILOT
 
 
 def test_params_list_read_and_set_take_effect(tmp_path):
@@ -149,19 +150,30 @@ def test_params_list_read_and_set_take_effect(tmp_path):
         assert hitl.param_type == R.MAV_PARAM_TYPE_INT32
 
 
-def test_offboard_is_refused_without_a_setpoint_stream(tmp_path):
-    with hovering(tmp_path) as (vehicle, c):
+def test_offboard_is_refused_without_a_recent_setpoint(tmp_path):
+    with hovering(tmp_path, offboard_loss_timeout_s=0.3) as (vehicle, c):
         ack = c.set_offboard()
         assert ack.result == R.MAV_RESULT_TEMPORARILY_REJECTED
         assert (ack.target_system, ack.target_component) == (245, 190)
-        # One setpoint is not a stream.
+        # A setpoint older than COM_OF_LOSS_T is no offboard signal.
         c.setpoint(px4.TYPEMASK_ACCEL_ONLY)
         wait_until(lambda: vehicle.counters().get("setpoints", 0) >= 1)
+        arrival = vehicle.monitor.last_s()
+        wait_until(lambda: vehicle.truth().t_s > arrival + 0.35, what="setpoint gone stale")
         assert c.set_offboard().result == R.MAV_RESULT_TEMPORARILY_REJECTED
         assert vehicle.truth().mode == "AUTO.LOITER"
         start_offboard(c, lambda: c.setpoint(px4.TYPEMASK_ACCEL_ONLY))
         since = c.mark()
         c.wait_msg("HEARTBEAT", lambda h: px4.decode_custom_mode(h.custom_mode)[0] == px4.MainMode.OFFBOARD, since)
+
+
+def test_offboard_can_demand_a_stream_rather_than_one_setpoint(tmp_path):
+    with hovering(tmp_path, offboard_min_setpoints=3) as (vehicle, c):
+        c.setpoint(px4.TYPEMASK_ACCEL_ONLY)
+        wait_until(lambda: vehicle.counters().get("setpoints", 0) >= 1)
+        assert c.set_offboard().result == R.MAV_RESULT_TEMPORARILY_REJECTED
+        start_offboard(c, lambda: c.setpoint(px4.TYPEMASK_ACCEL_ONLY))
+        assert vehicle.counters()["setpoints"] >= 3
 
 
 def test_acceleration_setpoint_is_kinematic_and_lagged(tmp_path):
@@ -416,3 +428,19 @@ def test_return_to_launch_climbs_flies_home_and_lands(tmp_path):
         rtl = log["mode"] == "AUTO.RTL"
         assert log["z_m"][rtl].min() == pytest.approx(-2.5, abs=0.1)
         assert np.allclose(vehicle.truth().p_ned, (0.0, 0.0, 0.0), atol=0.1)
+
+
+@pytest.mark.parametrize("body_velocity", [False, True])
+def test_odometry_velocity_frame_follows_child_frame_id(tmp_path, body_velocity):
+    with hovering(tmp_path, initial_yaw_rad=math.pi / 2, odometry_body_velocity=body_velocity) as (vehicle, c):
+        start_offboard(c, lambda: c.setpoint(px4.TYPEMASK_VEL_ONLY | px4.TYPEMASK_YAW, vel=(1.0, 0.0, 0.0)))
+        wait_until(lambda: abs(vehicle.truth().v_ned[0] - 1.0) < 0.01 and abs(vehicle.truth().a_act_ned[0]) < 1e-3)
+        since = c.mark()
+        odo = c.wait_msg("ODOMETRY", since=since)
+        if body_velocity:
+            # Facing east while flying north: north is body-left (-y).
+            assert odo.child_frame_id == R.MAV_FRAME_BODY_FRD
+            assert (odo.vx, odo.vy) == (pytest.approx(0.0, abs=0.02), pytest.approx(-1.0, abs=0.02))
+        else:
+            assert odo.child_frame_id == R.MAV_FRAME_LOCAL_NED
+            assert (odo.vx, odo.vy) == (pytest.approx(1.0, abs=0.02), pytest.approx(0.0, abs=0.02))

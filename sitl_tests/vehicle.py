@@ -38,8 +38,9 @@ What it implements of PX4 (see ``px4_protocol`` for the encodings):
   SET_POSITION_TARGET_GLOBAL_INT (GLOBAL_INT / RELATIVE_ALT_INT / TERRAIN_ALT_INT frames) is
   projected flat-earth around the home origin and flown the same way. SET_ATTITUDE_TARGET
   is accepted minimally (attitude quaternion + thrust, turned into an acceleration; body-rate
-  targets are ignored). Entering OFFBOARD needs a setpoint stream (>= 2 Hz over the last 1 s);
-  otherwise TEMPORARILY_REJECTED. Losing the stream for COM_OF_LOSS_T (default 1 s) switches to
+  targets are ignored). Entering (or arming in) OFFBOARD needs the offboard signal: as in PX4
+  v1.14+, a setpoint within the last COM_OF_LOSS_T (``offboard_min_setpoints`` > 1 demands a
+  stream); otherwise TEMPORARILY_REJECTED. Losing the stream for COM_OF_LOSS_T (default 1 s) switches to
   AUTO.LOITER, which brakes to zero velocity and holds; a new mode request is needed to return.
 - Auto-disarm on the ground: COM_DISARM_PRFLT after arming without take-off, COM_DISARM_LAND after
   landing (PX4's defaults 10 s / 2 s; <= 0 disables).
@@ -78,10 +79,13 @@ class VehicleConfig:
     initial_position_ned_m: start position; z < 0 is in the air (falls unless start_armed).
     start_armed: start armed in AUTO.LOITER (hovering where it starts).
     offboard_loss_timeout_s: COM_OF_LOSS_T.
+    offboard_min_setpoints: setpoints needed within COM_OF_LOSS_T to enter OFFBOARD (1 = PX4).
     disarm_preflight_s / disarm_land_s: COM_DISARM_PRFLT / COM_DISARM_LAND (<= 0 disables).
     takeoff_alt_m: MIS_TAKEOFF_ALT.
     pos_noise_m / vel_noise_mps / att_noise_rad: white sensor noise on the reported state.
     telemetry_latency_s: age of the state that telemetry reports.
+    odometry_body_velocity: send ODOMETRY velocity in body FRD (PX4 <= 1.13) instead of local NED
+        (PX4 >= 1.14, the default); see px4_telemetry.
     log_path: ground-truth CSV (None: no log).
     scene / scene_name: object with signed_distance(points (N,3)) -> (N,), or a name for
         sitl_tests.scenes.load_scene; only used for clearance logging.
@@ -96,6 +100,7 @@ class VehicleConfig:
     start_armed: bool = False
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     offboard_loss_timeout_s: float = 1.0
+    offboard_min_setpoints: int = 1
     disarm_preflight_s: float = 10.0
     disarm_land_s: float = 2.0
     takeoff_alt_m: float = 2.5
@@ -104,6 +109,7 @@ class VehicleConfig:
     att_noise_rad: float = 0.0
     sensor_seed: int | None = None
     telemetry_latency_s: float = 0.0
+    odometry_body_velocity: bool = False
     log_path: str | None = None
     scene: object | None = None
     scene_name: str | None = None
@@ -137,7 +143,7 @@ class SimVehicle:
         self.dyn = Dynamics(config.dynamics, config.initial_position_ned_m, config.initial_yaw_rad)
         self.params = ParamServer()
         self._seed_params()
-        self.monitor = px4.OffboardStreamMonitor()
+        self.monitor = px4.OffboardStreamMonitor(config.offboard_min_setpoints)
         self.mode = FlightMode.HOLD
         self.armed = bool(config.start_armed and not self.dyn.state.on_ground)
         self.home_ned = np.array(self.dyn.state.p_ned)
@@ -519,7 +525,7 @@ class SimVehicle:
                 self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Arming denied: not landed")
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             if (not forced and self.mode == FlightMode.OFFBOARD
-                    and not self.monitor.streaming(t_s, self._param("COM_OF_LOSS_T"))):
+                    and not self.monitor.available(t_s, self._param("COM_OF_LOSS_T"))):
                 self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Arming denied: no offboard signal")
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
             self._set_armed(True, t_s, "command")
@@ -563,7 +569,7 @@ class SimVehicle:
         if mode is None:
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to this mode is not available")
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-        if mode == FlightMode.OFFBOARD and not self.monitor.streaming(t_s, self._param("COM_OF_LOSS_T")):
+        if mode == FlightMode.OFFBOARD and not self.monitor.available(t_s, self._param("COM_OF_LOSS_T")):
             self.statustext(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
             log.info("offboard_refused", why="no_setpoint_stream", t_s=round(t_s, 3))
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -642,6 +648,9 @@ class SimVehicle:
             system_status=(mavlink.MAV_STATE_CRITICAL if self.failsafe and self.armed
                            else mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY),
             landed_state=landed, home_ned=self.home_ned, boot_time_s=0.0,
+            odometry_body_velocity=self.config.odometry_body_velocity,
+            pos_var_m2=self.config.pos_noise_m ** 2, vel_var_m2ps2=self.config.vel_noise_mps ** 2,
+            att_var_rad2=self.config.att_noise_rad ** 2,
         )
 
     def _sample(self, now_s: float) -> tel.TelemetrySample:

@@ -49,8 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--latency", type=float, default=0.0, help="telemetry latency, s")
     a.add_argument("--offboard-loss-timeout", type=float, default=d.offboard_loss_timeout_s,
                    help="COM_OF_LOSS_T, s")
+    a.add_argument("--offboard-min-setpoints", type=int, default=d.offboard_min_setpoints,
+                   help="setpoints needed within the loss timeout to enter OFFBOARD (1 = PX4)")
     a.add_argument("--disarm-preflight", type=float, default=d.disarm_preflight_s,
                    help="COM_DISARM_PRFLT, s (<= 0 disables)")
+    a.add_argument("--odometry-body-velocity", action="store_true",
+                   help="ODOMETRY velocity in body FRD (PX4 <= 1.13) instead of local NED")
     a.add_argument("--log", default=None, help="ground-truth CSV path")
     a.add_argument("--scene", default=None,
                    help="scene name or YAML path (sitl_tests.scenes.load_scene) for clearance logging; "
@@ -77,9 +81,11 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         mavlink_url=args.mavlink, sysid=args.sysid,
         initial_position_ned_m=position if position is not None else (0.0, 0.0, 0.0),
         initial_yaw_rad=math.radians(args.yaw_deg), start_armed=args.start_armed, dynamics=dyn,
-        offboard_loss_timeout_s=args.offboard_loss_timeout, disarm_preflight_s=args.disarm_preflight,
+        offboard_loss_timeout_s=args.offboard_loss_timeout,
+        offboard_min_setpoints=args.offboard_min_setpoints, disarm_preflight_s=args.disarm_preflight,
         pos_noise_m=args.pos_noise, vel_noise_mps=args.vel_noise, att_noise_rad=args.att_noise,
         sensor_seed=None if args.seed is None else args.seed + 1, telemetry_latency_s=args.latency,
+        odometry_body_velocity=args.odometry_body_velocity,
         log_path=args.log, scene=scene, scene_name=args.scene, vehicle_radius_m=args.radius,
     )
 
