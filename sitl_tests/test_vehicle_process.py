@@ -107,7 +107,7 @@ def test_cli_scene_sets_spawn_and_logs_clearance(tmp_path):
     from sitl_tests.vehicle_cli import build_parser, config_from_args
 
     args = build_parser().parse_args(
-        ["--mavlink", "udpin:127.0.0.1:0", "--scene", "wall", "--start-armed",
+        ["--mavlink", "udpin:127.0.0.1:0", "--scene", "wall", "--at-scene-spawn", "--start-armed",
          "--log", str(tmp_path / "t.csv"), "--radius", "0.25"])
     cfg = config_from_args(args)
     assert cfg.scene is not None

@@ -32,23 +32,26 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--mavlink", default=d.mavlink_url, help="udpin:HOST:PORT or udpout:HOST:PORT")
     a.add_argument("--sysid", type=int, default=d.sysid, help="MAVLink system id (component is 1)")
     a.add_argument("--position", type=_triple, default=None, metavar="N,E,D",
-                   help="initial position NED in m (D < 0 is in the air); default: the scene's "
-                        "spawn point with --scene, else 0,0,0")
+                   help="initial position NED in m (D < 0 is in the air); default 0,0,0")
     a.add_argument("--yaw-deg", type=float, default=0.0, help="initial yaw in degrees")
     a.add_argument("--start-armed", action="store_true", help="start armed in hold (in the air)")
-    a.add_argument("--physics-rate", type=float, default=dc.physics_rate_hz, help="Hz, >= 200")
-    a.add_argument("--accel-tau", type=float, default=dc.accel_time_constant_s, help="s")
-    a.add_argument("--accel-limit", type=float, default=dc.accel_limit_mps2, help="m/s^2")
-    a.add_argument("--vel-limit-xy", type=float, default=dc.velocity_limit_xy_mps, help="m/s")
-    a.add_argument("--vel-limit-z", type=float, default=dc.velocity_limit_z_mps, help="m/s")
+    a.add_argument("--physics-rate", type=float, default=dc.physics_rate_hz, help="fixed integration rate, Hz (>= 200)")
+    a.add_argument("--accel-tau", type=float, default=dc.accel_time_constant_s,
+                   help="time constant of the commanded -> actual acceleration lag, s")
+    a.add_argument("--accel-limit", type=float, default=dc.accel_limit_mps2,
+                   help="bound on the commanded acceleration norm, m/s^2")
+    a.add_argument("--vel-limit-xy", type=float, default=dc.velocity_limit_xy_mps,
+                   help="horizontal speed limit, m/s")
+    a.add_argument("--vel-limit-z", type=float, default=dc.velocity_limit_z_mps,
+                   help="vertical speed limit, m/s")
     a.add_argument("--process-noise", type=float, default=0.0, help="velocity random walk, m/s/sqrt(s)")
     a.add_argument("--pos-noise", type=float, default=0.0, help="reported position noise sigma, m")
     a.add_argument("--vel-noise", type=float, default=0.0, help="reported velocity noise sigma, m/s")
     a.add_argument("--att-noise", type=float, default=0.0, help="reported attitude noise sigma, rad")
     a.add_argument("--seed", type=int, default=None, help="seed for process and sensor noise")
-    a.add_argument("--latency", type=float, default=0.0, help="telemetry latency, s")
+    a.add_argument("--latency", type=float, default=0.0, help="age of the state that telemetry reports, s")
     a.add_argument("--offboard-loss-timeout", type=float, default=d.offboard_loss_timeout_s,
-                   help="COM_OF_LOSS_T, s")
+                   help="COM_OF_LOSS_T: setpoint silence that triggers the hold failsafe, s")
     a.add_argument("--offboard-min-setpoints", type=int, default=d.offboard_min_setpoints,
                    help="setpoints needed within the loss timeout to enter OFFBOARD (1 = PX4)")
     a.add_argument("--disarm-preflight", type=float, default=d.disarm_preflight_s,
@@ -57,8 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ODOMETRY velocity in body FRD (PX4 <= 1.13) instead of local NED")
     a.add_argument("--log", default=None, help="ground-truth CSV path")
     a.add_argument("--scene", default=None,
-                   help="scene name or YAML path (sitl_tests.scenes.load_scene) for clearance logging; "
-                        "a scene with a ground primitive makes a landed vehicle read clearance = -radius")
+                   help="scene name or YAML path (sitl_tests.scenes.load_scene), used only for clearance "
+                        "logging; a scene with a ground primitive makes a landed vehicle read "
+                        "clearance = -radius (a collision), so start in the air")
+    a.add_argument("--at-scene-spawn", action="store_true",
+                   help="start at the scene's spawn point (needs --scene; overrides --position)")
     a.add_argument("--radius", type=float, default=d.vehicle_radius_m, help="vehicle radius, m")
     return a
 
@@ -75,8 +81,10 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         from sitl_tests.scenes import load_scene  # lazy: only when a scene is asked for
 
         scene = load_scene(args.scene)
-        if position is None and getattr(scene, "spawn_ned", None) is not None:
+        if args.at_scene_spawn:
             position = tuple(float(c) for c in scene.spawn_ned)
+    elif args.at_scene_spawn:
+        raise SystemExit("--at-scene-spawn needs --scene")
     return VehicleConfig(
         mavlink_url=args.mavlink, sysid=args.sysid,
         initial_position_ned_m=position if position is not None else (0.0, 0.0, 0.0),
