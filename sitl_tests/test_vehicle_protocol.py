@@ -74,9 +74,13 @@ def test_command_acks_go_to_each_sender(tmp_path):
             other.wait_msg("HEARTBEAT")
             ack = other.command(R.MAV_CMD_REQUEST_MESSAGE, R.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
             assert (ack.target_system, ack.target_component) == (200, 55)
+            since = other.mark()
             ack = gcs.arm()
             assert ack.result == R.MAV_RESULT_ACCEPTED
             assert (ack.target_system, ack.target_component) == (245, 190)
+            # The other client sees that ack too (one UDP port, every peer), addressed to gcs.
+            seen = other.wait_msg("COMMAND_ACK", lambda a: a.command == R.MAV_CMD_COMPONENT_ARM_DISARM, since)
+            assert not other.is_mine(seen)
             ack = other.command(R.MAV_CMD_DO_SET_SERVO, 1, 1500)
             assert ack.result == R.MAV_RESULT_UNSUPPORTED
             assert (ack.target_system, ack.target_component) == (200, 55)

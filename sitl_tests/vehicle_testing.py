@@ -98,7 +98,11 @@ class RawClient:
         p = list(params) + [0.0] * (7 - len(params))
         since = self.mark()
         self.send(lambda m: m.command_long_send(target[0], target[1], cmd, 0, *p))
-        return self.wait_msg("COMMAND_ACK", lambda a: a.command == cmd, since, timeout_s)
+        # The vehicle sends to every peer; an ack is ours when it is addressed to us.
+        return self.wait_msg("COMMAND_ACK", lambda a: a.command == cmd and self.is_mine(a), since, timeout_s)
+
+    def is_mine(self, ack) -> bool:
+        return (ack.target_system, ack.target_component) == (self.sysid, self.compid)
 
     def arm(self, force: bool = False):
         return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196 if force else 0)
