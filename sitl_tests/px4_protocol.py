@@ -277,15 +277,13 @@ def decode_position_target_global(msg, global_to_ned) -> tuple[Setpoint | None, 
 def decode_attitude_target(msg) -> tuple[Setpoint | None, str]:
     """SET_ATTITUDE_TARGET -> Setpoint, minimally: the attitude quaternion and collective thrust.
 
-    Body rates (type_mask bits 0-2 clear) are not simulated: such a message is refused, so the
-    vehicle never flies something it cannot model. The attitude is used only when bit 7
-    (attitude ignore) is clear and thrust only when bit 6 (throttle ignore) is clear.
+    The attitude (type_mask bit 7 clear) and thrust (bit 6 clear) are required; body rates, if
+    given, are only a feed-forward in PX4 and are ignored here (the sim has no attitude dynamics).
+    A rate-only target (attitude ignored) cannot be simulated and is refused.
     """
     mask = msg.type_mask
     if mask & 0x80 or mask & 0x40:
         return None, "attitude_or_thrust_ignored"
-    if (mask & 0x7) != 0x7:
-        return None, "body_rates_unsupported"
     q = tuple(float(c) for c in msg.q)
     if not all(math.isfinite(c) for c in q) or not math.isfinite(msg.thrust):
         return None, "non_finite"

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_tests.ground_truth import read_log
 from sitl_tests.mavlink_link import UdpLink, parse_url
+from sitl_tests.vehicle_cli import spawn_vehicle_process
 from sitl_tests.vehicle_testing import wait_until
 
 pytestmark = pytest.mark.timeout(90)
@@ -52,10 +52,10 @@ def test_parse_url_accepts_pymavlink_forms():
 def test_cli_vehicle_flies_over_udpout_and_stops_cleanly(tmp_path, sig):
     gcs = Listener()
     log_path = tmp_path / "truth.csv"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sitl_tests.vehicle", "--mavlink", f"udpout:127.0.0.1:{gcs.link.port}",
-         "--sysid", "3", "--position", "1,2,-3", "--start-armed", "--log", str(log_path),
-         "--pos-noise", "0.01", "--latency", "0.05", "--seed", "1"],
+    proc = spawn_vehicle_process(
+        ["--mavlink", f"udpout:127.0.0.1:{gcs.link.port}", "--sysid", "3", "--position", "1,2,-3",
+         "--start-armed", "--log", str(log_path), "--pos-noise", "0.01", "--latency", "0.05",
+         "--seed", "1"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:

@@ -38,7 +38,7 @@ What it implements of PX4 (see ``px4_protocol`` for the encodings):
   SET_POSITION_TARGET_GLOBAL_INT (GLOBAL_INT / RELATIVE_ALT_INT / TERRAIN_ALT_INT frames) is
   projected flat-earth around the home origin and flown the same way. SET_ATTITUDE_TARGET
   is accepted minimally (attitude quaternion + thrust, turned into an acceleration; body-rate
-  targets are ignored). Entering (or arming in) OFFBOARD needs the offboard signal: as in PX4
+  feed-forward ignored, rate-only targets refused). Entering (or arming in) OFFBOARD needs the offboard signal: as in PX4
   v1.14+, a setpoint within the last COM_OF_LOSS_T (``offboard_min_setpoints`` > 1 demands a
   stream); otherwise TEMPORARILY_REJECTED. Losing the stream for COM_OF_LOSS_T (default 1 s) switches to
   AUTO.LOITER, which brakes to zero velocity and holds; a new mode request is needed to return.

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import math
 import signal
+import subprocess
 import sys
 from dataclasses import replace
 
@@ -96,6 +97,11 @@ def config_from_args(args: argparse.Namespace) -> VehicleConfig:
         odometry_body_velocity=args.odometry_body_velocity,
         log_path=args.log, scene=scene, scene_name=args.scene, vehicle_radius_m=args.radius,
     )
+
+
+def spawn_vehicle_process(args: list[str], **popen_kwargs) -> subprocess.Popen:
+    """Start ``python -m sitl_tests.vehicle ARGS`` with this interpreter; stop it with SIGTERM."""
+    return subprocess.Popen([sys.executable, "-m", "sitl_tests.vehicle", *args], **popen_kwargs)
 
 
 def main(argv: list[str] | None = None) -> int:
