@@ -167,9 +167,12 @@ class Dynamics:
                 v_sp[:2] *= c.velocity_limit_xy_mps / vxy
         if math.isfinite(v_sp[2]):
             v_sp[2] = max(-c.velocity_limit_z_mps, min(c.velocity_limit_z_mps, v_sp[2]))
-        ff = np.array([a if math.isfinite(a) else 0.0 for a in sp.accel_ned])
-        fb = np.where(np.isfinite(v_sp), c.vel_gain_per_s * (np.nan_to_num(v_sp) - s.v_ned), 0.0)
-        return ff + fb, self._yaw_rate_for(sp.yaw_rad, sp.yaw_rate_rps)
+        a = np.array([
+            (acc if math.isfinite(acc) else 0.0)
+            + (c.vel_gain_per_s * (v_sp[i] - s.v_ned[i]) if math.isfinite(v_sp[i]) else 0.0)
+            for i, acc in enumerate(sp.accel_ned)
+        ])
+        return a, self._yaw_rate_for(sp.yaw_rad, sp.yaw_rate_rps)
 
     def hold(self, hold_p_ned: np.ndarray | None) -> tuple[np.ndarray, float]:
         """Brake to zero velocity; with a hold point, also pull back to it."""
