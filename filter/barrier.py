@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .distance import PointEllipsoid
+from .distance import Curvature, PointEllipsoid
 
 
 class BarrierRows(NamedTuple):
@@ -26,10 +26,16 @@ class BarrierRows(NamedTuple):
     h: np.ndarray
 
 
-def cbf_rows(dist: PointEllipsoid, velocity: np.ndarray, rho: float, alpha: float, beta: float) -> BarrierRows:
-    """Eq. (7) and Eq. (11) for every ellipsoid in `dist`; velocity (3,) in the same frame, m/s."""
+def cbf_rows(dist: Curvature | PointEllipsoid, velocity: np.ndarray, rho: float, alpha: float, beta: float
+             ) -> BarrierRows:
+    """Eq. (7) and Eq. (11) for every ellipsoid in `dist`; velocity (3,) in the same frame, m/s.
+
+    `dist` is a `Curvature` computed for this velocity, or a full `PointEllipsoid`."""
     h = dist.phi * dist.sq_distance - rho * rho
     a = dist.grad
-    v_hess_v = np.einsum("i,kij,j->k", velocity, dist.hess, velocity)
+    if isinstance(dist, Curvature):
+        v_hess_v = dist.v_hess_v
+    else:
+        v_hess_v = np.einsum("i,kij,j->k", velocity, dist.hess, velocity)
     b = -v_hess_v - alpha * beta * h - (alpha + beta) * (a @ velocity)
     return BarrierRows(a, b, h)

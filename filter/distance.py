@@ -74,25 +74,72 @@ def point_ellipsoid(points_or_point, means, rotations, semi_axes) -> PointEllips
 
 def point_ellipsoid_sorted(points, means, rot_sorted, axes_sorted) -> PointEllipsoid:
     """`point_ellipsoid` for ellipsoids whose semi-axes are already sorted descending per row."""
-    diff = points - means
-    local = np.einsum("kji,kj->ki", rot_sorted, diff)
-    sign = np.where(local < 0.0, -1.0, 1.0)
-    p_hat = np.abs(local)
-    y_hat, lam, t = _closest_point_hat(p_hat, axes_sorted)
-    outside = np.einsum("ki,ki->k", p_hat / axes_sorted, p_hat / axes_sorted) > 1.0
-    phi = np.where(outside, 1.0, -1.0)
+    core = _Core(points, means, rot_sorted, axes_sorted)
+    diag, off = _hessian_hat(core.y_hat, core.t, axes_sorted)
+    m_hat = np.empty((diag.shape[0], 3, 3))
+    for i in range(3):
+        m_hat[:, i, i] = diag[:, i]
+    for (i, j), o in zip(_PAIRS, off.T):
+        m_hat[:, i, j] = o
+        m_hat[:, j, i] = o
+    frame = core.frame
+    hess = 2.0 * core.phi[:, None, None] * (frame @ m_hat @ frame.transpose(0, 2, 1))
+    return PointEllipsoid(core.sq, core.phi, core.closest(means), core.grad(), hess)
 
-    # p_hat - y_hat = p_hat * lambda / (lambda + S^2): no cancellation near the surface.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d_hat = np.where(t > 0.0, p_hat * lam[:, None] / np.where(t > 0.0, t, 1.0), p_hat - y_hat)
-    sq = np.einsum("ki,ki->k", d_hat, d_hat)
 
-    m_hat = _hessian_hat(y_hat, t, axes_sorted)
-    frame = rot_sorted * sign[:, None, :]  # R_s F: principal-frame vectors -> world
-    closest = means + np.einsum("kij,kj->ki", frame, y_hat)
-    grad = 2.0 * phi[:, None] * np.einsum("kij,kj->ki", frame, d_hat)
-    hess = 2.0 * phi[:, None, None] * np.einsum("kia,kab,kjb->kij", frame, m_hat, frame)
-    return PointEllipsoid(sq, phi, closest, grad, hess)
+class Curvature(NamedTuple):
+    """What the CBF rows need (shapes (K,), (K,), (K,3), (K,)): squared distance, phi, gradient of
+    phi d (Eq. 8), and v^T H v for one velocity v (Eq. 9 contracted, so no (K,3,3) is formed)."""
+
+    sq_distance: np.ndarray
+    phi: np.ndarray
+    grad: np.ndarray
+    v_hess_v: np.ndarray
+
+
+def point_ellipsoid_curvature(point, velocity, means, rot_sorted, axes_sorted) -> Curvature:
+    """`point_ellipsoid_sorted` reduced to the CBF's needs, for one point and one velocity."""
+    core = _Core(point, means, rot_sorted, axes_sorted)
+    diag, off = _hessian_hat(core.y_hat, core.t, axes_sorted)
+    v_hat = (velocity @ core.frame)  # F R_s^T v for every ellipsoid, (K,3)
+    quad = (diag * v_hat * v_hat).sum(1) + 2.0 * (
+        off[:, 0] * v_hat[:, 0] * v_hat[:, 1] + off[:, 1] * v_hat[:, 0] * v_hat[:, 2] + off[:, 2] * v_hat[:, 1] * v_hat[:, 2]
+    )
+    return Curvature(core.sq, core.phi, core.grad(), 2.0 * core.phi * quad)
+
+
+def point_points_curvature(point, velocity, centres) -> Curvature:
+    """Curvature data for point obstacles: d = |p - c|^2, Hessian 2 I."""
+    diff = np.asarray(point, dtype=np.float64) - centres
+    k = centres.shape[0]
+    return Curvature((diff * diff).sum(1), np.ones(k), 2.0 * diff, np.full(k, 2.0 * float(velocity @ velocity)))
+
+
+_PAIRS = ((0, 1), (0, 2), (1, 2))
+
+
+class _Core:
+    """Closest point in the principal frame and the quantities every output is built from."""
+
+    def __init__(self, points, means, rot_sorted, axes_sorted):
+        diff = points - means
+        local = (diff[:, None, :] @ rot_sorted)[:, 0, :]  # R_s^T (p - mu)
+        sign = np.where(local < 0.0, -1.0, 1.0)
+        p_hat = np.abs(local)
+        self.y_hat, lam, self.t = _closest_point_hat(p_hat, axes_sorted)
+        ratio = p_hat / axes_sorted
+        self.phi = np.where((ratio * ratio).sum(1) > 1.0, 1.0, -1.0)
+        # p_hat - y_hat = p_hat * lambda / (lambda + S^2): no cancellation near the surface.
+        t_pos = self.t > 0.0
+        self.d_hat = np.where(t_pos, p_hat * lam[:, None] / np.where(t_pos, self.t, 1.0), p_hat - self.y_hat)
+        self.sq = (self.d_hat * self.d_hat).sum(1)
+        self.frame = rot_sorted * sign[:, None, :]  # R_s F: principal-frame vectors -> world
+
+    def closest(self, means):
+        return means + (self.frame @ self.y_hat[:, :, None])[:, :, 0]
+
+    def grad(self):
+        return 2.0 * self.phi[:, None] * (self.frame @ self.d_hat[:, :, None])[:, :, 0]
 
 
 def point_points(point, centres) -> PointEllipsoid:
@@ -100,7 +147,7 @@ def point_points(point, centres) -> PointEllipsoid:
     diff = np.asarray(point, dtype=np.float64) - centres
     k = centres.shape[0]
     return PointEllipsoid(
-        np.einsum("ki,ki->k", diff, diff),
+        (diff * diff).sum(1),
         np.ones(k),
         np.array(centres, dtype=np.float64),
         2.0 * diff,
@@ -113,24 +160,26 @@ def _closest_point_hat(p_hat: np.ndarray, s: np.ndarray):
 
     Returns y_hat (K,3), lambda (K,), and t = lambda + S^2 (K,3) computed without cancellation.
     """
-    k = p_hat.shape[0]
     s2 = s * s
     s3sq = s2[:, 2]
     num = s * p_hat  # S_i p_hat_i
-    inside = np.einsum("ki,ki->k", p_hat / s, p_hat / s) <= 1.0
+    ratio = p_hat / s
+    inside = (ratio * ratio).sum(1) <= 1.0
 
     # Inside: is the root in (-S3^2/2, 0) (solve in lambda) or in (-S3^2, -S3^2/2] (solve in t)?
-    t_mid = s2 - 0.5 * s3sq[:, None]
-    q_mid = np.einsum("ki,ki->k", num / t_mid, num / t_mid) - 1.0
-    use_t = inside & (q_mid <= 0.0)
+    r_mid = num / (s2 - 0.5 * s3sq[:, None])
+    use_t = inside & ((r_mid * r_mid).sum(1) <= 1.0)
 
     # Newton variable x with per-axis offsets: lambda + S_i^2 = x + offset_i.
-    offset = np.where(use_t[:, None], (s - s[:, 2:3]) * (s + s[:, 2:3]), s2)
-    offset[use_t, 2] = 0.0
+    offset = s2.copy()
+    if use_t.any():
+        st = s[use_t]
+        offset[use_t] = (st - st[:, 2:3]) * (st + st[:, 2:3])
+        offset[use_t, 2] = 0.0
     shift = np.where(use_t, s3sq, 0.0)  # lambda = x - shift
 
-    single_root = np.max(num - offset, axis=1)  # root of the largest single term: q >= 0 there
-    norm_sp = np.sqrt(np.einsum("ki,ki->k", num, num))
+    single_root = (num - offset).max(1)  # root of the largest single term: q >= 0 there
+    norm_sp = np.sqrt((num * num).sum(1))
     lo = np.where(
         ~inside,
         np.maximum(0.0, single_root),
@@ -138,40 +187,40 @@ def _closest_point_hat(p_hat: np.ndarray, s: np.ndarray):
     )
     hi = np.where(~inside, np.maximum(lo, norm_sp - s3sq), np.where(use_t, 0.5 * s3sq, 0.0))
 
-    x = lo.copy()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # Degenerate inside case: q stays finite and non-positive as t -> 0 (p_hat_3 = 0 plane).
-        t0 = offset + x[:, None]
-        r0 = np.where(num == 0.0, 0.0, num / np.where(t0 == 0.0, 1.0, t0))
-        degenerate = use_t & (x == 0.0) & (np.einsum("ki,ki->k", r0, r0) - 1.0 <= 0.0)
+    # Degenerate inside case: all axes with offset 0 have p_hat = 0 and q(t -> 0) <= 0.
+    degenerate = use_t & (lo == 0.0)
+    if degenerate.any():
+        d = np.flatnonzero(degenerate)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r0 = np.where(num[d] == 0.0, 0.0, num[d] / offset[d])
+        degenerate[d] = (r0 * r0).sum(1) <= 1.0
 
-        active = ~degenerate & (hi > lo)
-        for _ in range(_MAX_NEWTON_ITERS):
-            if not active.any():
-                break
-            xa = x[active]
-            ta = offset[active] + xa[:, None]
-            na = num[active]
-            ra = np.where(na == 0.0, 0.0, na / np.where(ta == 0.0, 1.0, ta))
-            r2 = ra * ra
-            f = r2.sum(1) - 1.0
-            fp = -2.0 * np.where(na == 0.0, 0.0, r2 / np.where(ta == 0.0, 1.0, ta)).sum(1)
-            step = np.where(fp < 0.0, -f / np.where(fp < 0.0, fp, -1.0), 0.0)
-            x_new = np.minimum(np.maximum(xa + step, xa), hi[active])
-            done = (x_new <= xa) | (f <= 0.0) | (x_new - xa <= 4e-16 * np.abs(x_new))
-            x[active] = x_new
-            idx = np.flatnonzero(active)
-            active[idx[done]] = False
+    # Newton from the left on the convex, decreasing q: monotone, never past the root. Terms with
+    # num = 0 are 0 whatever t is, so t is floored to keep 0/0 out; every other t is > 0 (see lo).
+    x = lo
+    for _ in range(_MAX_NEWTON_ITERS):
+        t = np.maximum(x[:, None] + offset, 1e-300)
+        r = num / t
+        r2 = r * r
+        f = r2.sum(1) - 1.0
+        fp = -2.0 * (r2 / t).sum(1)
+        step = np.where(fp < 0.0, f / np.where(fp < 0.0, -fp, 1.0), 0.0)
+        x_new = np.minimum(np.maximum(x + step, x), hi)
+        x_new[degenerate] = 0.0
+        if not (x_new - x > 4e-16 * np.abs(x_new)).any():
+            x = x_new
+            break
+        x = x_new
 
-        t = offset + x[:, None]
-        lam = x - shift
-        y_hat = np.where(num == 0.0, 0.0, s2 * p_hat / np.where(t == 0.0, 1.0, t))
+    t = x[:, None] + offset
+    lam = x - shift
+    y_hat = np.where(num == 0.0, 0.0, s2 * p_hat / np.where(t == 0.0, 1.0, t))
     if degenerate.any():
         d = np.flatnonzero(degenerate)
         y_d = np.zeros((d.size, 3))
         wide = offset[d] > 0.0
         y_d[wide] = (s2[d] * p_hat[d] / np.where(wide, offset[d], 1.0))[wide]
-        rest = 1.0 - np.einsum("ki,ki->k", y_d / s[d], y_d / s[d])
+        rest = 1.0 - ((y_d / s[d]) ** 2).sum(1)
         y_d[:, 2] = s[d, 2] * np.sqrt(np.maximum(rest, 0.0))
         y_hat[d] = y_d
         t[d] = offset[d]
@@ -179,31 +228,30 @@ def _closest_point_hat(p_hat: np.ndarray, s: np.ndarray):
     return y_hat, lam, t
 
 
-def _hessian_hat(y_hat: np.ndarray, t: np.ndarray, s: np.ndarray) -> np.ndarray:
+def _hessian_hat(y_hat: np.ndarray, t: np.ndarray, s: np.ndarray):
     """M = diag(lambda/t) + g g^T / D of Eq. (9), t = lambda + S^2, in the principal frame.
 
+    Returns the diagonal (K,3) and the off-diagonal entries (K,3) for the pairs (0,1), (0,2), (1,2).
     With c_i = y_i^2 / (S_i^2 t_i), D = sum c_i and E_i = D - c_i (summed, not subtracted):
       M_ii = 1 - S_i^2 / (t_i + y_i^2 / (S_i^2 E_i))   (= lambda/t_i + y_i^2/(t_i^2 D))
       M_ij = y_i y_j / (t_i (t_j D)),  t_j D = y_j^2 / S_j^2 + t_j E_j, for t_j <= t_i.
     Both stay finite when one t_j -> 0 (closest point at the end of the smallest axis).
     """
     s2 = s * s
-    k = y_hat.shape[0]
-    m = np.zeros((k, 3, 3))
+    y2 = y_hat * y_hat
     with np.errstate(divide="ignore", invalid="ignore"):
-        c = np.where(y_hat == 0.0, 0.0, y_hat * y_hat / (s2 * t))
+        c = np.where(y_hat == 0.0, 0.0, y2 / (s2 * t))
         # E_i is summed from the other terms to avoid cancellation against a huge c_i.
         e = np.stack([c[:, 1] + c[:, 2], c[:, 0] + c[:, 2], c[:, 0] + c[:, 1]], axis=1)
-        ratio = np.where(y_hat == 0.0, 0.0, y_hat * y_hat / (s2 * e))
+        ratio = np.where(y_hat == 0.0, 0.0, y2 / (s2 * e))
         diag = 1.0 - s2 / (t + ratio)
-        tjd = y_hat * y_hat / s2 + t * e  # t_j D
-        for i, j in ((0, 1), (0, 2), (1, 2)):  # sorted descending axes: t_j <= t_i for j > i
+        tjd = y2 / s2 + t * e  # t_j D
+        off = np.empty_like(diag)
+        for k, (i, j) in enumerate(_PAIRS):  # sorted descending axes: t_j <= t_i for j > i
             num = y_hat[:, i] * y_hat[:, j]
-            off = np.where(num == 0.0, 0.0, num / (t[:, i] * tjd[:, j]))
-            m[:, i, j] = off
-            m[:, j, i] = off
-    m[:, 0, 0], m[:, 1, 1], m[:, 2, 2] = diag[:, 0], diag[:, 1], diag[:, 2]
+            off[:, k] = np.where(num == 0.0, 0.0, num / (t[:, i] * tjd[:, j]))
     # Only the centre of a sphere-like ellipsoid (two smallest axes equal, point on their axis) has
     # an unbounded Hessian; keep it finite and large there.
-    np.nan_to_num(m, copy=False, nan=0.0, posinf=1e12, neginf=-1e12)
-    return m
+    diag = np.where(np.isfinite(diag), diag, np.where(diag > 0, 1e12, np.where(diag < 0, -1e12, 0.0)))
+    off = np.where(np.isfinite(off), off, np.where(off > 0, 1e12, np.where(off < 0, -1e12, 0.0)))
+    return diag, off

@@ -61,22 +61,22 @@ def _polish(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, u: np
     optimum is u = u_des + G^T lam with lam = (G G^T)^-1 (d - G u_des). It is accepted only if lam >= 0
     and it satisfies every row and the box; otherwise the solver's answer stands.
     """
-    scale = 1.0 + np.abs(b) + np.linalg.norm(a, axis=1) * float(np.linalg.norm(u))
+    scale = 1.0 + np.abs(b) + np.sqrt((a * a).sum(1)) * float(np.sqrt(u @ u))
     rows = np.flatnonzero(a @ u - b <= 1e-6 * scale)
     upper, lower = np.flatnonzero(u >= u_max * (1 - 1e-9)), np.flatnonzero(u <= -u_max * (1 - 1e-9))
-    if rows.size + upper.size + lower.size == 0:
-        return u
-    if rows.size + upper.size + lower.size > 3:
+    n_active = rows.size + upper.size + lower.size
+    if n_active == 0 or n_active > 3:
         return u
     eye = np.eye(3)
     g = np.vstack([a[rows], -eye[upper], eye[lower]])
     d = np.concatenate([b[rows], np.full(upper.size, -u_max), np.full(lower.size, -u_max)])
     gram = g @ g.T
-    if np.linalg.cond(gram) > 1e10:
+    try:
+        lam = np.linalg.solve(gram, d - g @ u_des)
+    except np.linalg.LinAlgError:
         return u
-    lam = np.linalg.solve(gram, d - g @ u_des)
     polished = u_des + g.T @ lam
-    if lam.min() < -1e-9 or np.abs(polished).max() > u_max * (1 + 1e-12):
+    if not np.isfinite(polished).all() or lam.min() < -1e-9 or np.abs(polished).max() > u_max * (1 + 1e-12):
         return u
     if a.shape[0] and row_slack(a, b, polished).min() < -1.0:
         return u

@@ -8,7 +8,9 @@ Variants (same interface, same tests):
   * "safer_splat": the paper's ellipsoids with certified pruning (see `filter.pruning`): an active
     set is grown from the rows violated inside the ball of (P1) until the QP's answer satisfies
     every row that could bind, which makes it the answer of the full QP.
-  * "full": every ellipsoid every step, one QP with all rows (the reference cost model).
+  * "full": every ellipsoid evaluated and every row checked every step (the reference's cost
+    model); the QP is solved by the same active-set loop over all rows, which gives the optimum of
+    the QP with all rows without handing an interior-point solver a million rows at once.
   * "ball": each ellipsoid replaced by its bounding sphere; "means": by its centre point. Both pruned.
 
 Outcomes, in order (status field):
@@ -32,7 +34,7 @@ import numpy as np
 
 from . import qp
 from .barrier import BarrierRows, cbf_rows
-from .distance import PointEllipsoid, point_ellipsoid_sorted, point_points
+from .distance import Curvature, point_ellipsoid_curvature, point_points_curvature
 from .ellipsoids import EllipsoidSet, sort_axes_descending
 from .pruning import SpatialIndex, query_ball, static_ball
 from .robot import RobotShape
@@ -153,10 +155,11 @@ class _PreparedMap:
         self.radii = radii
         self.index = SpatialIndex(self.means, radii) if config.variant != "full" else None
 
-    def distances(self, idx: np.ndarray, p_f: np.ndarray) -> PointEllipsoid:
+    def curvature(self, idx: np.ndarray, p_f: np.ndarray, v_f: np.ndarray) -> Curvature:
+        """Distance data of ellipsoids `idx` for the robot at p_f moving at v_f (filter frame)."""
         if self.points_only:
-            return point_points(p_f, self.means[idx])
-        return point_ellipsoid_sorted(p_f, self.means[idx], self.rot[idx], self.axes[idx])
+            return point_points_curvature(p_f, v_f, self.means[idx])
+        return point_ellipsoid_curvature(p_f, v_f, self.means[idx], self.rot[idx], self.axes[idx])
 
 
 class _RowCache:
@@ -182,7 +185,11 @@ class _RowCache:
         self.phi = np.concatenate([self.phi, phi])[order]
 
     def missing(self, idx: np.ndarray) -> np.ndarray:
-        return idx[~np.isin(idx, self.idx, assume_unique=True)] if self.idx.size else idx
+        """Indices of the sorted array `idx` that have no row yet."""
+        if not self.idx.size:
+            return idx
+        pos = np.minimum(np.searchsorted(self.idx, idx), self.idx.size - 1)
+        return idx[self.idx[pos] != idx]
 
     def lookup(self, idx: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.idx, idx)
@@ -197,7 +204,8 @@ class SafetyFilter:
         c = self.config
         self.robot = RobotShape(c.robot_radius_m, c.epsilon_m, c.robot_semi_axes_m, c.robot_rotation_wxyz)
         self._map = _PreparedMap(ellipsoids, c, self.robot)
-        self._warm: tuple[_PreparedMap, np.ndarray] | None = None
+        # Last step's map, binding rows and command: the next step starts its active set there.
+        self._warm: tuple[_PreparedMap, np.ndarray, np.ndarray] | None = None
         self._last_velocity = np.zeros(3)
 
     @property
@@ -220,10 +228,11 @@ class SafetyFilter:
             return self.brake(v, "braking: non-finite or malformed command")
         try:
             m = self._map
-            warm = self._warm[1] if self._warm is not None and self._warm[0] is m else None
-            result = _Step(self, m, p, v, ud).run(warm)
+            warm = self._warm[1:] if self._warm is not None and self._warm[0] is m else None
+            step = _Step(self, m, p, v, ud)
+            result = step.run(warm)
             if result.status in ("filtered", "relaxed", "unchanged", "clipped"):
-                self._warm = (m, result.active)
+                self._warm = (m, step.binding(result), result.u)
             return result
         except Exception as exc:  # noqa: BLE001 - the vehicle brakes; the raw command never passes
             return self.brake(v, f"braking: filter error {type(exc).__name__}: {exc}")
@@ -253,23 +262,31 @@ class _Step:
         self.v_f = self.robot.to_filter_frame(v)
         self.cache = _RowCache()
 
-    def run(self, warm: np.ndarray | None) -> FilterResult:
+    def run(self, warm: tuple[np.ndarray, np.ndarray] | None) -> FilterResult:
         m, c, robot = self.m, self.c, self.robot
         if m.n == 0:
             return self.result(self.u_box, False, np.zeros(0, np.int64), 0)
-        if m.index is None:
-            return self.solve_all(np.arange(m.n))
-        self.evaluate(m.index.nearest(self.p_f))  # so h_min covers the closest obstacle
-        active = np.zeros(0, dtype=np.int64) if warm is None else warm
-        self.evaluate(active)
+        every = np.arange(m.n) if m.index is None else None
+        active = np.zeros(0, dtype=np.int64)
+        if every is not None:
+            self.evaluate(every)  # the `full` variant's cost model: every ellipsoid, every step
+        elif warm is not None:
+            # Last step's binding rows, plus what meets the ball of last step's command (where this
+            # step's answer usually lands), evaluated in one batch.
+            active, u_last = warm
+            centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last), robot.rho, c.alpha, c.beta)
+            self.evaluate(np.union1d(active, m.index.query(centre, radius)))
         u, relaxed = self.u_box, False
         for rounds in range(1, c.max_refinements + 1):
             if active.size:
                 u, relaxed, failed = self.solve_rows(self.cache.lookup(active))
                 if failed:
                     return self.sf.brake(self.v, f"braking: {failed}")
-            centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u), robot.rho, c.alpha, c.beta)
-            cand = m.index.query(centre, radius)
+            if every is None:
+                centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u), robot.rho, c.alpha, c.beta)
+                cand = m.index.query(centre, radius)
+            else:
+                cand = every
             pos = self.evaluate(cand)
             a, b = self.cache.a[pos], self.cache.b[pos]
             violated = qp.row_slack(a, b, u) < -1.0
@@ -280,16 +297,26 @@ class _Step:
             depth = (b[fresh] - a[fresh] @ u) / (np.linalg.norm(a[fresh], axis=1) + 1e-300)
             order = np.argsort(-depth, kind="stable")[: c.rows_per_round]
             active = np.union1d(active, cand[fresh][order])
-        # The active set did not settle: use every ellipsoid that can ever bind at this state (P2).
+        # The active set did not settle: one QP over every ellipsoid that can ever bind here (P2).
+        if every is not None:
+            return self.solve_all(every)
         u_max_filter = robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2
         centre, radius = static_ball(self.p_f, self.v_f, u_max_filter, robot.rho, c.alpha, c.beta)
         return self.solve_all(m.index.query(centre, radius))
+
+    def binding(self, result: FilterResult) -> np.ndarray:
+        """Rows of the final active set that hold with (near) equality at the returned command."""
+        if not result.active.size or result.status in ("unchanged", "clipped"):
+            return np.zeros(0, dtype=np.int64)
+        pos = self.cache.lookup(result.active)
+        slack = qp.row_slack(self.cache.a[pos], self.cache.b[pos], result.u)
+        return result.active[slack < 1e3]
 
     def evaluate(self, idx: np.ndarray) -> np.ndarray:
         """Rows for `idx` (computed once per step); returns their positions in the cache."""
         new = self.cache.missing(idx)
         if new.size:
-            dist = self.m.distances(new, self.p_f)
+            dist = self.m.curvature(new, self.p_f, self.v_f)
             rows = cbf_rows(dist, self.v_f, self.robot.rho, self.c.alpha, self.c.beta)
             self.cache.add(new, rows, self.robot.rows_to_world(rows.a), dist.phi)
         return self.cache.lookup(idx)

@@ -1,0 +1,143 @@
+"""`safer-splat bench filter`: filter step time vs map size, pruned against `full`, on one trajectory.
+
+For each map size a fresh process (so peak RSS is that size's own) builds the deterministic
+benchmark world (`sitl_tests.splats.benchmark_world`: identical 2 m cells of flat splats on a wall, a
+box, a pillar and a thin pole, tiled at fixed density, cell (0,0) at the origin), flies a PD pilot
+through the pruned filter at 50 Hz from the origin at each obstacle of cell (0,0) in turn, records
+every (p, v, u_des), then replays a subset of those exact states through the `full` variant. Both
+are timed per step with time.perf_counter; the commands of the two are compared.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import resource
+import sys
+import time
+from dataclasses import asdict
+
+import numpy as np
+
+from filter import EllipsoidSet, FilterConfig, SafetyFilter
+
+#: Legs of the benchmark flight: goals beyond each obstacle of cell (0,0), NED metres.
+GOALS_NED = ((2.0, 0.0, -1.0), (0.3, 1.6, -1.0), (-1.6, -1.6, -1.0), (-1.6, 1.6, -1.0))
+LEG_STEPS = 100
+DT_S = 0.02
+SPEED_MPS = 2.0
+
+
+def pilot_command(p: np.ndarray, v: np.ndarray, goal: np.ndarray, speed: float, accel_limit: float) -> np.ndarray:
+    """PD pilot: track a velocity of `speed` towards goal, as an acceleration demand (m/s^2 NED)."""
+    to_goal = goal - p
+    dist = float(np.linalg.norm(to_goal))
+    v_cmd = to_goal / dist * min(speed, 2.0 * dist) if dist > 1e-9 else np.zeros(3)
+    return np.clip(3.0 * (v_cmd - v), -accel_limit, accel_limit)
+
+
+def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue) -> None:
+    from sitl_tests.splats import benchmark_world
+
+    _, cloud = benchmark_world(n_gaussians)
+    emap = EllipsoidSet(cloud.means, cloud.quats, cloud.scales, cloud.opacities)
+    t0 = time.perf_counter()
+    pruned = SafetyFilter(emap, config)
+    build_s = time.perf_counter() - t0
+
+    p, v = np.array([0.0, 0.0, -1.0]), np.zeros(3)
+    states, times, cands, rows, statuses, outputs = [], [], [], [], [], []
+    for goal in GOALS_NED:
+        for _ in range(LEG_STEPS):
+            u_des = pilot_command(p, v, np.asarray(goal), SPEED_MPS, config.accel_limit_mps2)
+            t = time.perf_counter()
+            res = pruned.filter(p, v, u_des)
+            times.append(time.perf_counter() - t)
+            states.append((p.copy(), v.copy(), u_des))
+            cands.append(res.n_candidates)
+            rows.append(res.n_constraints)
+            statuses.append(res.status)
+            outputs.append(res.u)
+            p, v = p + v * DT_S + 0.5 * res.u * DT_S**2, v + res.u * DT_S
+    rss_pruned_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    full = SafetyFilter(emap, FilterConfig(**{**asdict(config), "variant": "full"}))
+    picks = np.unique(np.linspace(0, len(states) - 1, min(full_steps, len(states))).astype(int))
+    full_times, max_diff = [], 0.0
+    for i in picks:
+        p_i, v_i, u_i = states[i]
+        t = time.perf_counter()
+        res = full.filter(p_i, v_i, u_i)
+        full_times.append(time.perf_counter() - t)
+        max_diff = max(max_diff, float(np.abs(res.u - outputs[i]).max()))
+    pruned_on_picks = np.asarray(times)[picks]
+    ms = 1e3
+    queue.put({
+        "gaussians": len(emap),
+        "map_build_s": round(build_s, 3),
+        "steps": len(times),
+        "pruned_p50_ms": round(float(np.percentile(times, 50)) * ms, 4),
+        "pruned_p99_ms": round(float(np.percentile(times, 99)) * ms, 4),
+        "pruned_max_ms": round(float(np.max(times)) * ms, 4),
+        "candidates_mean": round(float(np.mean(cands)), 1),
+        "candidates_max": int(np.max(cands)),
+        "constraints_mean": round(float(np.mean(rows)), 2),
+        "constraints_max": int(np.max(rows)),
+        "modified_share": round(float(np.mean([s != "unchanged" for s in statuses])), 3),
+        "full_steps": int(picks.size),
+        "full_p50_ms": round(float(np.percentile(full_times, 50)) * ms, 3),
+        "pruned_p50_same_steps_ms": round(float(np.percentile(pruned_on_picks, 50)) * ms, 4),
+        "speedup_p50": round(float(np.percentile(full_times, 50) / np.percentile(pruned_on_picks, 50)), 1),
+        "max_abs_diff_vs_full_mps2": max_diff,
+        "peak_rss_pruned_mb": round(rss_pruned_mb, 1),
+        "peak_rss_with_full_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+    })
+
+
+def run(sizes: list[int], full_steps: int, config: FilterConfig, as_json: bool) -> dict:
+    ctx = mp.get_context("spawn")
+    results = []
+    for n in sizes:
+        print(f"bench filter: {n} Gaussians ...", file=sys.stderr, flush=True)
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_run_size, args=(n, full_steps, config, queue))
+        proc.start()
+        results.append(queue.get())
+        proc.join()
+    report = {
+        "config": {k: v for k, v in asdict(config).items() if v is not None},
+        "trajectory": {"dt_s": DT_S, "speed_mps": SPEED_MPS, "steps": len(GOALS_NED) * LEG_STEPS,
+                       "goals_ned": GOALS_NED},
+        "sizes": results,
+    }
+    if len(results) >= 2:
+        report["p50_ratio_largest_vs_smallest"] = round(
+            results[-1]["pruned_p50_ms"] / results[0]["pruned_p50_ms"], 2)
+    if as_json:
+        print(json.dumps(report))
+    else:
+        print(format_table(report))
+    return report
+
+
+def format_table(report: dict) -> str:
+    c = report["config"]
+    lines = [
+        f"filter step, PD pilot at {report['trajectory']['speed_mps']} m/s, dt {report['trajectory']['dt_s']} s, "
+        f"alpha={c['alpha']} beta={c['beta']} r={c['robot_radius_m']} eps={c['epsilon_m']} "
+        f"a_max={c['accel_limit_mps2']}",
+        f"{'gaussians':>10} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'cand':>7} {'rows':>6} "
+        f"{'full p50':>9} {'speedup':>8} {'|du|max':>9} {'RSS MB':>7} {'build s':>8}",
+    ]
+    for r in report["sizes"]:
+        lines.append(
+            f"{r['gaussians']:>10} {r['pruned_p50_ms']:>8.3f} {r['pruned_p99_ms']:>8.3f} {r['pruned_max_ms']:>8.3f} "
+            f"{r['candidates_mean']:>7.1f} {r['constraints_mean']:>6.2f} {r['full_p50_ms']:>9.1f} "
+            f"{r['speedup_p50']:>7.0f}x {r['max_abs_diff_vs_full_mps2']:>9.1e} {r['peak_rss_pruned_mb']:>7.0f} "
+            f"{r['map_build_s']:>8.2f}"
+        )
+    if "p50_ratio_largest_vs_smallest" in report:
+        lines.append(f"p50 ratio largest/smallest map: {report['p50_ratio_largest_vs_smallest']}")
+    lines.append("cand = ellipsoids evaluated per step (mean), rows = QP rows per step (mean); "
+                 "full = every ellipsoid, replayed on the same states")
+    return "\n".join(lines)

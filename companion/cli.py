@@ -1,0 +1,46 @@
+"""The `safer-splat` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"sizes must be positive integers, got {text!r}")
+    return sizes
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="safer-splat", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    bench = sub.add_parser("bench", help="benchmarks that print their figures")
+    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    bf = bench_sub.add_parser("filter", help="filter step time vs map size, pruned vs full")
+    bf.add_argument("--gaussians", type=_sizes, default=[15000, 100000, 300000, 1000000],
+                    help="comma-separated map sizes (default 15000,100000,300000,1000000)")
+    bf.add_argument("--full-steps", type=int, default=20,
+                    help="trajectory states replayed through the full variant per size (default 20)")
+    bf.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "bench" and args.bench == "filter":
+        from filter import FilterConfig
+
+        from .bench_filter import run
+
+        run(args.gaussians, max(1, args.full_steps), FilterConfig(), args.json)
+        return 0
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
