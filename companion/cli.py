@@ -26,6 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated map sizes (default 15000,100000,300000,1000000)")
     bf.add_argument("--full-steps", type=int, default=20,
                     help="trajectory states replayed through the full variant per size (default 20)")
+    bf.add_argument("--alpha", type=float, default=None, help="CBF gain alpha, 1/s (default: FilterConfig's)")
+    bf.add_argument("--beta", type=float, default=None, help="CBF gain beta, 1/s (default: FilterConfig's)")
     bf.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     return parser
 
@@ -37,7 +39,13 @@ def main(argv: list[str] | None = None) -> int:
 
         from .bench_filter import run
 
-        run(args.gaussians, max(1, args.full_steps), FilterConfig(), args.json)
+        gains = {k: getattr(args, k) for k in ("alpha", "beta") if getattr(args, k) is not None}
+        try:
+            config = FilterConfig(**gains)
+        except ValueError as exc:
+            print(f"safer-splat: {exc}", file=sys.stderr)
+            return 2
+        run(args.gaussians, max(1, args.full_steps), config, args.json)
         return 0
     return 2
 

@@ -62,6 +62,7 @@ class FilterConfig:
     slack_penalty: weight of the squared slacks in the infeasible fallback.
     max_refinements: active-set rounds before falling back to the static candidate set (P2).
     rows_per_round: most-violated rows added to the active set per round.
+    eval_batch: candidates evaluated at a time, deepest into the ball of (P1) first.
     min_opacity: ellipsoids below this opacity are ignored (0 keeps every ellipsoid).
     stop_speed_tolerance_mps: closing speed allowed beyond the stopping bound before the
         "cannot stop before the barrier" braking takes over (absorbs discretisation at the barrier).
@@ -79,6 +80,7 @@ class FilterConfig:
     slack_penalty: float = 1e6
     max_refinements: int = 25
     rows_per_round: int = 16
+    eval_batch: int = 256
     min_opacity: float = 0.0
     stop_speed_tolerance_mps: float = 0.1
 
@@ -109,6 +111,7 @@ class FilterConfig:
             positive("brake_gain_per_s")
         need(isinstance(self.max_refinements, int) and self.max_refinements >= 1, "max_refinements", "an int >= 1")
         need(isinstance(self.rows_per_round, int) and self.rows_per_round >= 1, "rows_per_round", "an int >= 1")
+        need(isinstance(self.eval_batch, int) and self.eval_batch >= 1, "eval_batch", "an int >= 1")
         need(0.0 <= self.min_opacity <= 1.0, "min_opacity", "in [0, 1]")
 
 
@@ -286,23 +289,43 @@ class _Step:
                 centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u), robot.rho, c.alpha, c.beta)
                 cand = m.index.query(centre, radius)
             else:
-                cand = every
-            pos = self.evaluate(cand)
-            a, b = self.cache.a[pos], self.cache.b[pos]
-            violated = qp.row_slack(a, b, u) < -1.0
-            fresh = violated & ~np.isin(cand, active)
-            if not fresh.any():
+                centre, cand = self.p_f, every
+            fresh = self.violated_rows(cand, centre, u, active)
+            if fresh.size == 0:
                 return self.result(u, relaxed, active, rounds)
-            # Most violated first, by distance to the row's half-space in command space.
-            depth = (b[fresh] - a[fresh] @ u) / (np.linalg.norm(a[fresh], axis=1) + 1e-300)
-            order = np.argsort(-depth, kind="stable")[: c.rows_per_round]
-            active = np.union1d(active, cand[fresh][order])
+            active = np.union1d(active, fresh)
         # The active set did not settle: one QP over every ellipsoid that can ever bind here (P2).
         if every is not None:
             return self.solve_all(every)
         u_max_filter = robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2
         centre, radius = static_ball(self.p_f, self.v_f, u_max_filter, robot.rho, c.alpha, c.beta)
         return self.solve_all(m.index.query(centre, radius))
+
+    def violated_rows(self, cand: np.ndarray, centre: np.ndarray, u: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Up to `rows_per_round` rows of `cand` violated at u and not yet active, most violated first.
+
+        Candidates are evaluated lazily, those reaching deepest into the ball first (most likely
+        violated), in batches: once a batch shows fresh violations the rest waits for the next
+        command. An empty result means every candidate was evaluated and holds at u.
+        """
+        c = self.c
+        while True:
+            new = self.cache.missing(cand)
+            if new.size > c.eval_batch:
+                reach = np.linalg.norm(self.m.means[new] - centre, axis=1) - self.m.radii[new]
+                new = np.sort(new[np.argpartition(reach, c.eval_batch)[: c.eval_batch]])
+            self.evaluate(new)
+            pending = self.cache.missing(cand)
+            known = np.setdiff1d(cand, pending, assume_unique=True) if pending.size else cand
+            pos = self.cache.lookup(known)
+            a, b = self.cache.a[pos], self.cache.b[pos]
+            fresh = (qp.row_slack(a, b, u) < -1.0) & ~np.isin(known, active)
+            if fresh.any():
+                # Most violated first, by distance to the row's half-space in command space.
+                depth = (b[fresh] - a[fresh] @ u) / (np.linalg.norm(a[fresh], axis=1) + 1e-300)
+                return known[fresh][np.argsort(-depth, kind="stable")[: c.rows_per_round]]
+            if pending.size == 0:
+                return known[:0]
 
     def binding(self, result: FilterResult) -> np.ndarray:
         """Rows of the final active set that hold with (near) equality at the returned command."""
