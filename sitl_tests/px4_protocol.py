@@ -227,6 +227,11 @@ def decode_position_target(msg, q_body_to_ned_wxyz) -> tuple[Setpoint | None, st
         yaw_rad=pick(TYPEMASK_YAW, msg.yaw),
         yaw_rate_rps=pick(TYPEMASK_YAW_RATE, msg.yaw_rate),
     )
+    return _accept(sp, mask)
+
+
+def _accept(sp: Setpoint, mask: int) -> tuple[Setpoint | None, str]:
+    """PX4's last checks on a decoded setpoint: no force setpoints, something to track."""
     if sp.has_acceleration and mask & TYPEMASK_FORCE:
         return None, "force_not_supported"
     if not (sp.has_position or sp.has_velocity or sp.has_acceleration):
@@ -267,11 +272,7 @@ def decode_position_target_global(msg, global_to_ned) -> tuple[Setpoint | None, 
         yaw_rad=pick(TYPEMASK_YAW, msg.yaw),
         yaw_rate_rps=pick(TYPEMASK_YAW_RATE, msg.yaw_rate),
     )
-    if sp.has_acceleration and mask & TYPEMASK_FORCE:
-        return None, "force_not_supported"
-    if not (sp.has_position or sp.has_velocity or sp.has_acceleration):
-        return None, "invalid_mask"
-    return sp, ""
+    return _accept(sp, mask)
 
 
 def decode_attitude_target(msg) -> tuple[Setpoint | None, str]:

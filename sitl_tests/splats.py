@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from filter.ellipsoids import quat_to_matrix
+
 from .primitives import Box, Cylinder, Ground, Sphere, Wall
 from .scenes import Scene, scene_from_dict
 
@@ -71,30 +73,12 @@ class SplatCloud:
 
     def rotations(self) -> np.ndarray:
         """Rotation matrices (K,3,3) body -> NED of the quaternions."""
-        return quats_wxyz_to_matrices(self.quats)
+        return quat_to_matrix(self.quats / np.linalg.norm(self.quats, axis=1, keepdims=True))
 
 
 # --------------------------------------------------------------------------------------------
 # rotations
 # --------------------------------------------------------------------------------------------
-
-def quats_wxyz_to_matrices(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (K,3,3) of unit quaternions (K,4) in w,x,y,z order (body -> world)."""
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    R = np.empty((len(q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - w * z)
-    R[:, 0, 2] = 2 * (x * z + w * y)
-    R[:, 1, 0] = 2 * (x * y + w * z)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - w * x)
-    R[:, 2, 0] = 2 * (x * z - w * y)
-    R[:, 2, 1] = 2 * (y * z + w * x)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
-
 
 def matrices_to_quats_wxyz(R: np.ndarray) -> np.ndarray:
     """Unit quaternions (K,4) w,x,y,z (w >= 0) of proper rotation matrices (K,3,3).
