@@ -117,9 +117,15 @@ class FilterConfig:
 
 @dataclass
 class FilterResult:
-    """One filter step. u: command to send (3,) m/s^2 NED. h_min: smallest barrier value (m^2, in the
-    filter frame) over the ellipsoids evaluated this step, which always include the one with the nearest
-    centre in each size class; +inf for an empty map."""
+    """One filter step.
+
+    u: command to send (3,) m/s^2 NED. modified: u differs from u_des. h_min: smallest barrier value
+    (Eq. 7, m^2, filter frame) over the ellipsoids evaluated this step, i.e. those that could
+    constrain the command; +inf when none could (free space, or an empty map); NaN when the step
+    braked before evaluating any (bad input, solver failure). n_candidates:
+    ellipsoids evaluated; n_constraints: rows in the final QP (0 when u_des passed). status: see the
+    module docstring. rounds: active-set rounds. active: indices of the final QP's rows.
+    """
 
     u: np.ndarray
     modified: bool
