@@ -198,19 +198,18 @@ def _closest_point_hat(p_hat: np.ndarray, s: np.ndarray):
     # Newton from the left on the convex, decreasing q: monotone, never past the root. Terms with
     # num = 0 are 0 whatever t is, so t is floored to keep 0/0 out; every other t is > 0 (see lo).
     x = lo
-    for _ in range(_MAX_NEWTON_ITERS):
-        t = np.maximum(x[:, None] + offset, 1e-300)
-        r = num / t
-        r2 = r * r
-        f = r2.sum(1) - 1.0
-        fp = -2.0 * (r2 / t).sum(1)
-        step = np.where(fp < 0.0, f / np.where(fp < 0.0, -fp, 1.0), 0.0)
-        x_new = np.minimum(np.maximum(x + step, x), hi)
-        x_new[degenerate] = 0.0
-        if not (x_new - x > 4e-16 * np.abs(x_new)).any():
+    hi = np.where(degenerate, 0.0, hi)  # degenerate rows stay at x = 0 (fmax/fmin ignore their NaN step)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(_MAX_NEWTON_ITERS):
+            t = np.maximum(x[:, None] + offset, 1e-300)
+            r2 = num / t
+            r2 *= r2
+            f = r2.sum(1) - 1.0
+            fp = (r2 / t).sum(1)  # -q'/2
+            x_new = np.fmin(np.fmax(x + 0.5 * f / fp, x), hi)
+            if np.array_equal(x_new, x):
+                break
             x = x_new
-            break
-        x = x_new
 
     t = x[:, None] + offset
     lam = x - shift

@@ -62,6 +62,8 @@ class SpatialIndex:
     local density (k-d tree descent is logarithmic).
     """
 
+    MERGE_FRACTION = 0.1
+
     def __init__(self, centres: np.ndarray, bounding_radii: np.ndarray):
         self.centres = centres
         self.radii = bounding_radii
@@ -70,8 +72,15 @@ class SpatialIndex:
             return
         cls = np.floor(np.log2(np.maximum(bounding_radii, 1e-9))).astype(np.int64)
         order = np.argsort(cls, kind="stable")
-        bounds = np.flatnonzero(np.diff(cls[order])) + 1
-        for members in np.split(order, bounds):
+        groups = np.split(order, np.flatnonzero(np.diff(cls[order])) + 1)
+        # A small class is folded into the next larger one: its query radius grows by less than a
+        # factor of 2 of its own tiny radius, which costs far less than one more tree query.
+        merged: list[np.ndarray] = []
+        for members in groups:
+            while merged and merged[-1].size < self.MERGE_FRACTION * members.size:
+                members = np.concatenate([merged.pop(), members])
+            merged.append(members)
+        for members in merged:
             tree = cKDTree(centres[members], balanced_tree=False, compact_nodes=False)
             self._classes.append((tree, members, float(bounding_radii[members].max())))
 
