@@ -35,6 +35,14 @@ from .ellipsoids import quat_to_matrix, sort_axes_descending
 
 _MAX_NEWTON_ITERS = 100
 
+try:  # the compiled twin of point_ellipsoid_curvature; optional, see setup.py
+    from . import _curvature as _compiled
+except ImportError:  # pragma: no cover - depends on the build
+    _compiled = None
+
+#: True when the compiled kernel is in use for the filter's per-step evaluation.
+COMPILED = _compiled is not None
+
 
 class PointEllipsoid(NamedTuple):
     """Per-ellipsoid results, shapes (K,), (K,), (K,3), (K,3), (K,3,3).
@@ -98,7 +106,22 @@ class Curvature(NamedTuple):
 
 
 def point_ellipsoid_curvature(point, velocity, means, rot_sorted, axes_sorted) -> Curvature:
-    """`point_ellipsoid_sorted` reduced to the CBF's needs, for one point and one velocity."""
+    """`point_ellipsoid_sorted` reduced to the CBF's needs, for one point and one velocity.
+
+    Runs the compiled twin (filter/_curvature.c) when it was built, else the numpy reference."""
+    if _compiled is None:
+        return point_ellipsoid_curvature_numpy(point, velocity, means, rot_sorted, axes_sorted)
+    k = means.shape[0]
+    out = Curvature(np.empty(k), np.empty(k), np.empty((k, 3)), np.empty(k))
+    _compiled.curvature(
+        np.ascontiguousarray(point, dtype=np.float64), np.ascontiguousarray(velocity, dtype=np.float64),
+        np.ascontiguousarray(means, dtype=np.float64), np.ascontiguousarray(rot_sorted, dtype=np.float64),
+        np.ascontiguousarray(axes_sorted, dtype=np.float64), *out)
+    return out
+
+
+def point_ellipsoid_curvature_numpy(point, velocity, means, rot_sorted, axes_sorted) -> Curvature:
+    """The numpy reference of `point_ellipsoid_curvature` (the compiled twin is tested against it)."""
     core = _Core(point, means, rot_sorted, axes_sorted)
     diag, off = _hessian_hat(core.y_hat, core.t, axes_sorted)
     v_hat = (velocity @ core.frame)  # F R_s^T v for every ellipsoid, (K,3)

@@ -48,9 +48,12 @@ def solve_hard(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float) ->
     )
     if outcome.status != "optimal":
         return outcome
-    u = _polish(u_des, a, b, u_max, outcome.u)
+    u_solver = outcome.u
+    u = _polish(u_des, a, b, u_max, u_solver)
     if a.shape[0] and row_slack(a, b, u).min() < -1.0:
-        return QPOutcome(None, "failed: solution violates a row")
+        if u is u_solver or row_slack(a, b, u_solver).min() < -1.0:
+            return QPOutcome(None, "failed: solution violates a row")
+        u = u_solver
     return QPOutcome(u, "optimal")
 
 
@@ -58,27 +61,28 @@ def _polish(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, u: np
     """Refine the interior-point answer by solving the KKT system of its active set exactly.
 
     With at most 3 active constraints g_j u >= d_j (rows, or box faces written the same way), the
-    optimum is u = u_des + G^T lam with lam = (G G^T)^-1 (d - G u_des). It is accepted only if lam >= 0
-    and it satisfies every row and the box; otherwise the solver's answer stands.
+    optimum is u = u_des + G^T lam with lam = (G G^T)^-1 (d - G u_des). It is kept only if lam >= 0
+    and it stays in the box (the caller checks the rows); otherwise the solver's answer stands.
     """
-    scale = 1.0 + np.abs(b) + np.sqrt((a * a).sum(1)) * float(np.sqrt(u @ u))
-    rows = np.flatnonzero(a @ u - b <= 1e-6 * scale)
+    resid = a @ u - b
+    rows = np.flatnonzero(resid <= 1e-6 * (1.0 + np.abs(b) + np.sqrt((a * a).sum(1)) * float(np.sqrt(u @ u))))
     upper, lower = np.flatnonzero(u >= u_max * (1 - 1e-9)), np.flatnonzero(u <= -u_max * (1 - 1e-9))
     n_active = rows.size + upper.size + lower.size
     if n_active == 0 or n_active > 3:
         return u
-    eye = np.eye(3)
-    g = np.vstack([a[rows], -eye[upper], eye[lower]])
-    d = np.concatenate([b[rows], np.full(upper.size, -u_max), np.full(lower.size, -u_max)])
-    gram = g @ g.T
+    g = np.empty((n_active, 3))
+    d = np.empty(n_active)
+    g[: rows.size], d[: rows.size] = a[rows], b[rows]
+    for k, (axis, sign) in enumerate([(i, -1.0) for i in upper] + [(i, 1.0) for i in lower], start=rows.size):
+        g[k] = 0.0
+        g[k, axis] = sign
+        d[k] = -u_max
     try:
-        lam = np.linalg.solve(gram, d - g @ u_des)
+        lam = np.linalg.solve(g @ g.T, d - g @ u_des)
     except np.linalg.LinAlgError:
         return u
     polished = u_des + g.T @ lam
     if not np.isfinite(polished).all() or lam.min() < -1e-9 or np.abs(polished).max() > u_max * (1 + 1e-12):
-        return u
-    if a.shape[0] and row_slack(a, b, polished).min() < -1.0:
         return u
     return np.clip(polished, -u_max, u_max)
 

@@ -79,8 +79,8 @@ class FilterConfig:
     brake_gain_per_s: float | None = None
     slack_penalty: float = 1e6
     max_refinements: int = 25
-    rows_per_round: int = 16
-    eval_batch: int = 256
+    rows_per_round: int = 64
+    eval_batch: int = 1024
     min_opacity: float = 0.0
     stop_speed_tolerance_mps: float = 0.1
 
@@ -363,7 +363,7 @@ class _Step:
         a, b = self.cache.a[pos], self.cache.b[pos]
         if qp.row_slack(a, b, self.u_box).min(initial=np.inf) >= -1.0:
             return self.u_box, False, ""
-        lim = self.c.accel_limit_mps2
+        lim = self.c.accel_limit_mps2  # u_box violates a row here, so the QP is needed
         hard = qp.solve_hard(self.u_box, a, b, lim)
         if hard.status == "optimal":
             return hard.u, False, ""

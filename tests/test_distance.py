@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from filter import distance
 from filter.distance import point_ellipsoid, point_points
 
 from .references import random_rotation, surface_distance_sq
@@ -195,3 +196,34 @@ def test_point_obstacles_for_means_variant():
     np.testing.assert_allclose(r.sq_distance, [1.0, 21.0])
     np.testing.assert_allclose(r.grad[0], [0.0, 0.0, 2.0])
     np.testing.assert_allclose(r.hess[1], 2 * np.eye(3))
+
+
+@pytest.mark.skipif(not distance.COMPILED, reason="the compiled kernel was not built (no C compiler at install)")
+def test_compiled_kernel_matches_the_numpy_reference_everywhere():
+    from filter.ellipsoids import sort_axes_descending
+
+    rng = np.random.default_rng(21)
+    cases = list(_cases(12, seed=21))
+    for shape, kind, s, p_loc, rot, mu in cases:
+        r_s, a_s = sort_axes_descending(rot[None], s[None])
+        p = mu + rot @ p_loc
+        v = rng.normal(size=3) * 2
+        fast = distance.point_ellipsoid_curvature(p, v, mu[None], r_s, a_s)
+        ref = distance.point_ellipsoid_curvature_numpy(p, v, mu[None], r_s, a_s)
+        # Inside, on a principal plane or axis (the medial surface), the closest point is not unique:
+        # a last-bit difference in the rotated coordinate picks the mirror one. The distance is unique.
+        medial = kind in ("principal_plane", "axis", "centre") and np.sum((p_loc / s) ** 2) <= 1.0
+        fields = ("sq_distance", "phi") if medial else fast._fields
+        for name in fields:
+            x, y = getattr(fast, name), getattr(ref, name)
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12 * max(1.0, np.abs(y).max()), err_msg=(shape, kind, name))
+    # and on a batch, as the filter calls it
+    k = len(cases)
+    means = np.array([c[5] for c in cases])
+    r_s, a_s = sort_axes_descending(np.array([c[4] for c in cases]), np.array([c[2] for c in cases]))
+    p, v = rng.normal(size=3) * 5, rng.normal(size=3)
+    fast = distance.point_ellipsoid_curvature(p, v, means, r_s, a_s)
+    ref = distance.point_ellipsoid_curvature_numpy(p, v, means, r_s, a_s)
+    assert fast.sq_distance.shape == (k,)
+    for x, y in zip(fast, ref):
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12 * max(1.0, np.abs(y).max()))
