@@ -270,6 +270,17 @@ class _Step:
         self.p_f = self.robot.to_filter_frame(p)
         self.v_f = self.robot.to_filter_frame(v)
         self.cache = _RowCache()
+        self._balls: list[tuple[np.ndarray, float, np.ndarray]] = []
+
+    def near(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        """Ellipsoids whose bounding sphere meets B(centre, radius), or a superset of them: the
+        answer of an earlier query of this step whose ball contains this one is reused."""
+        for c0, r0, idx in self._balls:
+            if float(np.linalg.norm(centre - c0)) + radius <= r0:
+                return idx
+        idx = self.m.index.query(centre, radius)
+        self._balls.append((centre, radius, idx))
+        return idx
 
     def run(self, warm: tuple[np.ndarray, np.ndarray] | None) -> FilterResult:
         m, c, robot = self.m, self.c, self.robot
@@ -284,7 +295,7 @@ class _Step:
             # step's answer usually lands), evaluated in one batch.
             active, u_last = warm
             centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last), robot.rho, c.alpha, c.beta)
-            self.evaluate(np.union1d(active, m.index.query(centre, radius)))
+            self.evaluate(np.union1d(active, self.near(centre, radius)))
         u, relaxed = self.u_box, False
         for rounds in range(1, c.max_refinements + 1):
             if active.size:
@@ -293,7 +304,7 @@ class _Step:
                     return self.sf.brake(self.v, f"braking: {failed}")
             if every is None:
                 centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u), robot.rho, c.alpha, c.beta)
-                cand = m.index.query(centre, radius)
+                cand = self.near(centre, radius)
             else:
                 centre, cand = self.p_f, every
             fresh = self.violated_rows(cand, centre, u, active)
@@ -415,7 +426,7 @@ class _Step:
         if speed <= tol:
             return False
         reach = robot.rho + (speed * speed - tol * tol) / (2.0 * a_brake)
-        idx = np.arange(m.n) if m.index is None else m.index.query(self.p_f, reach)
+        idx = np.arange(m.n) if m.index is None else self.near(self.p_f, reach)
         if idx.size == 0:
             return False
         to_centre = m.means[idx] - self.p_f
