@@ -78,14 +78,15 @@ class SafetyStateMachine:
         self.state = SafetyState.IDLE
 
     def step(self, inputs: SafetyInputs) -> Transition | None:
-        new, reason = self._decide(inputs)
+        new, reason = self.decide(inputs)
         if new is self.state:
             return None
         transition = Transition(self.state, new, reason)
         self.state = new
         return transition
 
-    def _decide(self, i: SafetyInputs) -> tuple[SafetyState, str]:
+    def decide(self, i: SafetyInputs) -> tuple[SafetyState, str]:
+        """The state these inputs lead to from the current one (nothing is changed)."""
         if not i.filter_enabled:
             return SafetyState.PASSTHROUGH, "filter disabled"
         stream_fresh = i.setpoint_age_s <= self.setpoint_timeout_s

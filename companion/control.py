@@ -1,0 +1,105 @@
+"""The control core: latest setpoint + latest state + map -> the command the vehicle gets.
+
+Pure logic with an injected clock, so it is tested without sockets; the daemon calls
+`on_setpoint` for every intercepted setpoint (and sends what it returns at once) and `tick` on the
+safety tick (>= 50 Hz), so a slow or bursty setpoint stream cannot carry the vehicle past the barrier
+between two setpoints: velocity and position setpoints are re-converted with the newest state and
+every command is filtered against the newest state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from filter import FilterResult, SafetyFilter
+
+from .safety_state import SafetyInputs, SafetyState, SafetyStateMachine, Transition
+from .setpoints import Demand, demand_from_local_setpoint
+from .state_intake import StateIntake
+
+
+@dataclass(frozen=True)
+class ControlGains:
+    """From config `control`: tracking gains and the braking gain, 1/s; acceleration limit m/s^2."""
+
+    velocity_tracking_gain_per_s: float
+    position_tracking_gain_per_s: float
+    brake_gain_per_s: float
+    accel_limit_mps2: float
+
+
+@dataclass(frozen=True)
+class Command:
+    """What to send now. u_ned is None when the daemon must stay silent (idle / passthrough)."""
+
+    state: SafetyState
+    u_ned: np.ndarray | None
+    u_des_ned: np.ndarray | None
+    demand: Demand | None
+    result: FilterResult | None
+    transition: Transition | None
+
+
+class ControlCore:
+    def __init__(self, safety_filter: SafetyFilter, machine: SafetyStateMachine, intake: StateIntake,
+                 gains: ControlGains, filter_enabled: bool = True):
+        self.filter = safety_filter
+        self.machine = machine
+        self.intake = intake
+        self.gains = gains
+        self.filter_enabled = filter_enabled
+        self.map_ready = False
+        self._setpoint = None
+        self._setpoint_s = -math.inf
+        self.refusals: dict[str, int] = {}
+
+    def on_setpoint(self, msg, now_s: float) -> tuple[Command | None, str]:
+        """A SET_POSITION_TARGET_LOCAL_NED the policy sends to the filter. Returns the command to
+        send now, or (None, reason) when the setpoint is refused (it is then not stored)."""
+        demand, why = demand_from_local_setpoint(msg, self.intake.state, self.gains.velocity_tracking_gain_per_s,
+                                                 self.gains.position_tracking_gain_per_s)
+        if demand is None:
+            self.refusals[why] = self.refusals.get(why, 0) + 1
+            return None, why
+        self._setpoint, self._setpoint_s = msg, now_s
+        return self.tick(now_s), ""
+
+    def tick(self, now_s: float) -> Command:
+        """Evaluate the safety state and produce the command for this instant."""
+        inputs = SafetyInputs(
+            filter_enabled=self.filter_enabled,
+            setpoint_age_s=now_s - self._setpoint_s,
+            odometry_age_s=self.intake.age_s(now_s),
+            map_ready=self.map_ready,
+        )
+        result = demand = None
+        if self.machine.decide(inputs)[0] is SafetyState.FILTERING:
+            vs = self.intake.state
+            demand, _ = demand_from_local_setpoint(self._setpoint, vs, self.gains.velocity_tracking_gain_per_s,
+                                                   self.gains.position_tracking_gain_per_s)
+            if demand is not None:
+                result = self.filter.filter(vs.position_ned, vs.velocity_ned, demand.accel_ned)
+            # The filter braking for "cannot stop before the barrier" is a decision, not an error.
+            error = result is None or (result.status.startswith("braking") and "cannot stop" not in result.status)
+            inputs = SafetyInputs(inputs.filter_enabled, inputs.setpoint_age_s, inputs.odometry_age_s,
+                                  inputs.map_ready, filter_error=error)
+        transition = self.machine.step(inputs)
+        state = self.machine.state
+        if state in (SafetyState.IDLE, SafetyState.PASSTHROUGH):
+            return Command(state, None, None, None, None, transition)
+        if state.sends_brake:
+            return Command(state, self._brake(), None, demand, result, transition)
+        return Command(state, result.u, demand.accel_ned, demand, result, transition)
+
+    def _brake(self) -> np.ndarray:
+        """u = -k v scaled into the acceleration box, with the newest velocity known (zero if none)."""
+        vs = self.intake.state
+        v = vs.velocity_ned if vs is not None else np.zeros(3)
+        u = -self.gains.brake_gain_per_s * v
+        peak = float(np.abs(u).max())
+        if peak > self.gains.accel_limit_mps2:
+            u = u * (self.gains.accel_limit_mps2 / peak)
+        return u

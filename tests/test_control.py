@@ -1,0 +1,153 @@
+"""State intake and the control core, without sockets (injected clock)."""
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.control import ControlCore, ControlGains
+from companion.safety_state import SafetyState, SafetyStateMachine
+from companion.setpoints import ACCEL_ONLY_MASK
+from companion.state_intake import StateIntake, euler_to_quat_wxyz
+from filter import EllipsoidSet, FilterConfig, FilterResult, SafetyFilter
+
+from .maps import combine, wall
+
+NAN = float("nan")
+YAW90 = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]
+
+
+def odometry(p, v, q=(1, 0, 0, 0), frame=mavlink.MAV_FRAME_LOCAL_NED, child=mavlink.MAV_FRAME_LOCAL_NED):
+    return mavlink.MAVLink_odometry_message(0, frame, child, *p, list(q), *v, 0, 0, 0, [NAN] * 21, [NAN] * 21, 0,
+                                            mavlink.MAV_ESTIMATOR_TYPE_VIO, 0)
+
+
+def accel(a):
+    return mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+                                                                   ACCEL_ONLY_MASK, 0, 0, 0, 0, 0, 0, *a, 0, 0)
+
+
+def test_odometry_velocity_frames():
+    intake = StateIntake()
+    assert intake.update(odometry((1, 2, -1), (1.0, 0, 0)), 0.0)
+    np.testing.assert_allclose(intake.state.velocity_ned, [1, 0, 0])
+    assert intake.update(odometry((1, 2, -1), (1.0, 0, 0), q=YAW90, child=mavlink.MAV_FRAME_BODY_FRD), 0.1)
+    np.testing.assert_allclose(intake.state.velocity_ned, [0, 1, 0], atol=1e-12)  # body forward = east
+    assert intake.source == "odometry"
+
+
+@pytest.mark.parametrize(
+    "msg, reason",
+    [
+        (odometry((NAN, 0, 0), (0, 0, 0)), "odometry_non_finite"),
+        (odometry((0, 0, 0), (0, 0, 0), q=(0, 0, 0, 0)), "odometry_zero_quaternion"),
+        (odometry((0, 0, 0), (0, 0, 0), frame=mavlink.MAV_FRAME_GLOBAL), "odometry_frame_0"),
+    ],
+)
+def test_bad_odometry_is_rejected_and_counted(msg, reason):
+    intake = StateIntake()
+    assert not intake.update(msg, 0.0)
+    assert intake.state is None and intake.rejected == {reason: 1}
+
+
+def test_local_position_and_attitude_are_the_fallback_only():
+    intake = StateIntake(prefer_odometry_s=0.5)
+    intake.update(mavlink.MAVLink_attitude_message(0, 0.0, 0.0, math.pi / 2, 0, 0, 0), 0.0)
+    assert intake.update(mavlink.MAVLink_local_position_ned_message(0, 1, 2, -1, 0.5, 0, 0), 0.0)
+    np.testing.assert_allclose(intake.state.quat_wxyz, YAW90, atol=1e-12)
+    intake.update(odometry((5, 5, -1), (0, 0, 0)), 1.0)
+    assert not intake.update(mavlink.MAVLink_local_position_ned_message(0, 9, 9, -1, 0, 0, 0), 1.2)
+    assert intake.state.position_ned[0] == 5.0
+
+
+def test_euler_to_quaternion_matches_a_rotation_about_each_axis():
+    np.testing.assert_allclose(euler_to_quat_wxyz(0.3, 0, 0), [math.cos(0.15), math.sin(0.15), 0, 0])
+    np.testing.assert_allclose(euler_to_quat_wxyz(0, 0.3, 0), [math.cos(0.15), 0, math.sin(0.15), 0])
+
+
+GAINS = ControlGains(velocity_tracking_gain_per_s=2.0, position_tracking_gain_per_s=1.0, brake_gain_per_s=2.0,
+                     accel_limit_mps2=5.0)
+
+
+def _core(emap=None):
+    emap = emap if emap is not None else combine(wall(2.0, (-1, 1), (-2, 0)))
+    core = ControlCore(SafetyFilter(emap, FilterConfig()), SafetyStateMachine(0.5, 0.2, 1.5), StateIntake(), GAINS)
+    core.map_ready = True
+    return core
+
+
+def test_far_from_obstacles_the_setpoint_goes_out_unchanged():
+    core = _core()
+    core.intake.update(odometry((-3, 0, -1), (0.5, 0, 0)), 0.0)
+    cmd, why = core.on_setpoint(accel((0.3, -0.2, 0.1)), 0.0)
+    assert why == "" and cmd.state is SafetyState.FILTERING
+    assert cmd.u_ned.tobytes() == np.array([0.3, -0.2, 0.1]).tobytes()
+    assert cmd.transition.new is SafetyState.FILTERING
+
+
+def test_command_at_a_wall_is_filtered():
+    core = _core()
+    core.intake.update(odometry((1.3, 0, -1), (1.5, 0, 0)), 0.0)
+    cmd, _ = core.on_setpoint(accel((3.0, 0, 0)), 0.0)
+    assert cmd.result.modified and cmd.u_ned[0] < 0
+
+
+def test_stale_odometry_no_map_and_stream_loss_brake_and_then_go_silent():
+    core = _core()
+    core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
+    core.on_setpoint(accel((1.0, 0, 0)), 0.0)
+    cmd = core.tick(0.3)  # odometry 0.3 s old > 0.2 s
+    assert cmd.state is SafetyState.DEGRADED and cmd.u_ned[0] == pytest.approx(-2.0)
+    core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.3)
+    core.map_ready = False
+    assert core.tick(0.35).state is SafetyState.DEGRADED
+    core.map_ready = True
+    assert core.tick(0.4).state is SafetyState.FILTERING
+    core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.9)
+    cmd = core.tick(0.9)  # last setpoint 0.9 s ago > 0.5 s
+    assert cmd.state is SafetyState.BRAKING and cmd.u_ned[0] < 0
+    core.intake.update(odometry((0, 0, -1), (0.0, 0, 0)), 2.1)
+    cmd = core.tick(2.1)
+    assert cmd.state is SafetyState.IDLE and cmd.u_ned is None
+
+
+def test_filter_error_degrades_to_braking_and_never_passes_the_command(monkeypatch):
+    core = _core()
+    core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
+
+    def broken(p, v, u):
+        return FilterResult(np.zeros(3), True, NAN, 0, 0, "braking: filter error RuntimeError: injected")
+
+    monkeypatch.setattr(core.filter, "filter", broken)
+    cmd, _ = core.on_setpoint(accel((4.0, 0, 0)), 0.0)
+    assert cmd.state is SafetyState.DEGRADED
+    assert cmd.u_ned[0] == pytest.approx(-2.0)  # -k v, not the 4 m/s^2 asked for
+
+
+def test_velocity_setpoint_is_reconverted_with_the_newest_state_every_tick():
+    core = _core()
+    core.intake.update(odometry((-3, 0, -1), (0.0, 0, 0)), 0.0)
+    mask = 0b1101_1100_0111  # velocity only
+    msg = mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                                 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0)
+    first, _ = core.on_setpoint(msg, 0.0)
+    np.testing.assert_allclose(first.u_ned, [2.0, 0, 0])
+    core.intake.update(odometry((-3, 0, -1), (0.8, 0, 0)), 0.02)
+    np.testing.assert_allclose(core.tick(0.02).u_ned, [0.4, 0, 0])
+
+
+def test_slow_setpoint_stream_cannot_carry_the_vehicle_through_a_wall():
+    # Setpoints at 2 Hz pushing at a wall, safety tick at 50 Hz, double integrator.
+    core = ControlCore(SafetyFilter(combine(wall(2.0, (-1.5, 1.5), (-2.5, 0.0))), FilterConfig()),
+                       SafetyStateMachine(0.6, 0.2, 1.5), StateIntake(), GAINS)
+    core.map_ready = True
+    p, v, dt, min_gap = np.array([-1.0, 0.0, -1.0]), np.zeros(3), 0.02, np.inf
+    for k in range(400):
+        t = k * dt
+        core.intake.update(odometry(p, v), t)
+        cmd = core.on_setpoint(accel((3.0, 0, 0)), t)[0] if k % 25 == 0 else core.tick(t)
+        u = cmd.u_ned if cmd.u_ned is not None else np.zeros(3)
+        p, v = p + v * dt + 0.5 * u * dt * dt, v + u * dt
+        min_gap = min(min_gap, 2.0 - p[0])
+    assert min_gap >= 0.3 - 0.01  # robot radius + eps, less a zero-order-hold allowance
