@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--alpha", type=float, default=None, help="CBF gain alpha, 1/s (default: FilterConfig's)")
     bf.add_argument("--beta", type=float, default=None, help="CBF gain beta, 1/s (default: FilterConfig's)")
     bf.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
+    cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
     return parser
 
 
@@ -46,6 +48,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"safer-splat: {exc}", file=sys.stderr)
             return 2
         run(args.gaussians, max(1, args.full_steps), config, args.json)
+        return 0
+    if args.command == "check-config":
+        from .config import ConfigError, load_config
+
+        try:
+            daemon_config = load_config(args.file)
+        except ConfigError as exc:
+            print(f"safer-splat: {exc}", file=sys.stderr)
+            return 2
+        print(f"ok: {args.file}")
+        for line in daemon_config.summary():
+            print(f"  {line}")
         return 0
     return 2
 

@@ -1,0 +1,152 @@
+# SAFER-Splat companion: every configuration key, with its default.
+#
+# Loading this file gives exactly the built-in defaults (a test checks it), and its keys are exactly
+# the keys the daemon accepts (a test checks that too): an unknown or misspelt key is an error, never
+# ignored. Check a file with:   safer-splat check-config FILE
+# Installed path on the drone:   /etc/safer-splat/config.yaml
+#
+# Frames: MAVLink MAV_FRAME_LOCAL_NED (x north, y east, z down). Units are in the key names:
+# _m metres, _s seconds, _hz per second, _mps2 m/s^2, _per_s 1/s.
+#
+# Link URLs (pymavlink notation):
+#   udpin:HOST:PORT       listen on HOST:PORT (0.0.0.0 = every interface) and answer whoever sends
+#   udpout:HOST:PORT      send to HOST:PORT
+#   tcp:HOST:PORT         connect to a TCP server at HOST:PORT
+#   serial:/dev/DEV:BAUD  a serial port (vehicle only); BAUD one of 9600 19200 38400 57600 115200
+#                         230400 460800 500000 576000 921600 1000000 1500000 2000000 3000000
+# IPv6 hosts go in brackets: udpin:[::]:14550.
+
+# The autopilot (PX4).
+vehicle:
+  # Link to PX4. PX4 SITL's offboard API port is 14540; on hardware use the serial port PX4's
+  # MAVLink instance is configured on (e.g. serial:/dev/ttyACM0:921600 for USB, TELEM2 at 921600).
+  url: udpin:0.0.0.0:14540
+  # MAVLink system id of the vehicle (PX4 MAV_SYS_ID), 1..255. The companion uses the same one.
+  system_id: 1
+  # Component id of the autopilot, 1..255 (MAV_COMP_ID_AUTOPILOT1 = 1).
+  autopilot_component_id: 1
+
+# Ground stations / teleop clients (QGroundControl, MAVProxy, MAVSDK). At least one; every message
+# from the vehicle is relayed to each of them and theirs to the vehicle (through the filter).
+ground_stations:
+  - # Unique name of this link in logs and statistics: 1-32 characters of A-Z a-z 0-9 _ -.
+    name: gcs
+    # udpin, udpout or tcp (see above). QGroundControl listens on 14550: with udpin here, QGC
+    # connects to the companion's address on this port.
+    url: udpin:0.0.0.0:14550
+    # MAVLink 2 signing key for this link: null (unsigned) or 64 hex characters (32 bytes), in
+    # quotes. Generate with `openssl rand -hex 32`; keep the file readable by the service only.
+    signing_key_hex: null
+
+# This daemon as a MAVLink component (same system id as the vehicle).
+companion:
+  # Component id, 1..255, not the autopilot's. 191 = MAV_COMP_ID_ONBOARD_COMPUTER.
+  component_id: 191
+  # Rate of the companion's HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER), Hz, in (0, 10].
+  heartbeat_hz: 1.0
+
+# The CBF safety filter (filter.FilterConfig). Defaults are for indoor multirotor flight at 1-3 m/s.
+filter:
+  # Robot sphere radius r, m, >= 0.
+  robot_radius_m: 0.25
+  # Safety buffer eps added to the radius (or to every robot semi-axis), m, >= 0.
+  epsilon_m: 0.05
+  # CBF gain alpha of the double-integrator barrier, 1/s, > 0.
+  alpha: 3.0
+  # CBF gain beta, 1/s, > 0. With alpha = beta = 3 braking starts about 1 m before a wall at 2 m/s.
+  beta: 3.0
+  # Per-axis acceleration box |u_i| <= limit, m/s^2, > 0. Keep at or below what PX4 can deliver.
+  accel_limit_mps2: 5.0
+  # safer_splat (ellipsoids, certified pruning), full (every ellipsoid every step; reference cost),
+  # ball (bounding sphere per ellipsoid), means (ellipsoid centres as points).
+  variant: safer_splat
+  # Robot as an ellipsoid: 3 semi-axes in m, all > 0 (replaces the sphere), or null for the sphere.
+  robot_semi_axes_m: null
+  # Orientation of the robot ellipsoid in NED as a quaternion w, x, y, z (non-zero; normalised).
+  robot_rotation_wxyz: [1.0, 0.0, 0.0, 0.0]
+  # k of the filter's own braking command u = -k v when it cannot decide, 1/s, > 0; null = alpha + beta.
+  brake_gain_per_s: null
+  # Weight of the squared slacks in the infeasible-QP fallback, > 0.
+  slack_penalty: 1.0e+6
+  # Active-set rounds before falling back to the static candidate set, integer >= 1.
+  max_refinements: 25
+  # Most-violated rows added to the active set per round, integer >= 1.
+  rows_per_round: 64
+  # Candidate ellipsoids evaluated at a time, integer >= 1.
+  eval_batch: 1024
+  # Ellipsoids below this opacity are ignored, in [0, 1] (0 keeps every ellipsoid).
+  min_opacity: 0.0
+  # Closing speed allowed beyond the stopping bound before full braking takes over, m/s, > 0.
+  stop_speed_tolerance_mps: 0.1
+
+# The control loop.
+control:
+  # true: setpoints are filtered and the policy below applies. false: the daemon only relays
+  # (every setpoint passes unfiltered; for bench tests without a map, never for flight).
+  enabled: true
+  # Rate of the safety tick that re-filters the latest setpoint against the latest state, Hz,
+  # in [50, 1000], so a slow setpoint stream cannot carry the vehicle past the barrier.
+  safety_tick_hz: 50
+  # Odometry older than this is stale: braking setpoints (u = -k v) and a STATUSTEXT. s, in
+  # (0, 5], at least two safety ticks.
+  odometry_timeout_s: 0.2
+  # No GCS setpoint for this long means the stream stopped: brake to hover. s, in (0, 10].
+  setpoint_timeout_s: 0.5
+  # How long to brake to hover after the setpoint stream stopped before going silent, so that
+  # PX4's offboard-loss failsafe (COM_OF_LOSS_T, COM_OBL_RC_ACT) takes over. s, in [0, 30].
+  brake_hover_s: 1.5
+  # k of the braking command u = -k v used on stale odometry and when braking to hover, 1/s, in (0, 100].
+  brake_gain_per_s: 2.0
+  # Velocity setpoints become u = k (v_sp - v) (then filtered). 1/s, in (0, 100].
+  velocity_tracking_gain_per_s: 2.0
+  # Position setpoints become a velocity demand k (p_sp - p), then tracked as above. 1/s, in (0, 100].
+  position_tracking_gain_per_s: 1.0
+
+# What happens to each message that can move the vehicle while control.enabled is true.
+# convert: turned into an acceleration demand by the tracking law above, then filtered.
+# refuse: dropped and counted (the sender gets a refusal where MAVLink has one, e.g. COMMAND_ACK).
+# pass: forwarded unfiltered: the filter cannot protect the vehicle from it.
+policy:
+  # SET_POSITION_TARGET_LOCAL_NED with velocity fields: convert or refuse.
+  velocity_setpoints: convert
+  # SET_POSITION_TARGET_LOCAL_NED with position fields: convert or refuse.
+  position_setpoints: convert
+  # SET_POSITION_TARGET_GLOBAL_INT: convert or refuse.
+  global_setpoints: refuse
+  # SET_ATTITUDE_TARGET: refuse or pass.
+  attitude_targets: refuse
+  # MANUAL_CONTROL (joystick through the GCS): refuse or pass.
+  manual_control: refuse
+  # RC_CHANNELS_OVERRIDE: refuse or pass.
+  rc_override: refuse
+  # MAV_CMD_DO_REPOSITION, MAV_CMD_NAV_WAYPOINT as a command, and other goto commands: refuse or pass.
+  reposition_commands: refuse
+  # MAV_CMD_MISSION_START (and switching to mission mode): refuse or pass.
+  mission_start: refuse
+  # MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_RETURN_TO_LAUNCH: pass or refuse.
+  land_and_takeoff_commands: pass
+
+# The map the filter starts from.
+map:
+  # scene: the map of a built-in simulation scene (map.scene); ply: a 3DGS PLY prior map
+  # (map.ply_path); none: start empty and build the map online from the sensors.
+  # The default is for the simulated loopback: a real vehicle needs ply or none.
+  source: scene
+  # Built-in scene name (sitl_tests/scenes/<name>.yaml): gate, pillars, poles, room, wall.
+  scene: room
+  # 3DGS PLY file, required when source is ply; null otherwise.
+  ply_path: null
+  # Factor on every Gaussian's semi-axes (1.0 = 1 sigma, as in the paper), in (0, 10].
+  confidence_scale: 1.0
+
+# Telemetry to the ground stations.
+telemetry:
+  # Rate of NAMED_VALUE_FLOAT (h_min, intervention size, map size, map age), Hz, in (0, 50].
+  rate_hz: 4.0
+  # MAVLink telemetry log (.tlog) of every message, or null for none. On the drone use
+  # /var/log/safer-splat/flight.tlog (the service may only write there and in /var/lib/safer-splat).
+  tlog_path: null
+
+logging:
+  # JSON-lines log level on stdout (journald): debug, info, warning or error.
+  level: info

@@ -1,0 +1,343 @@
+"""The daemon config: default.yaml documents exactly the dataclasses, every bad value names its key."""
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import yaml
+
+from companion.cli import main
+from companion.config import (
+    ConfigError,
+    DaemonConfig,
+    GroundStationConfig,
+    LinkUrl,
+    config_from_dict,
+    load_config,
+)
+from filter import FilterConfig
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+EXAMPLES = ("serial-px4.yaml", "udp-sitl.yaml", "ground-station.yaml")
+KEY = "0123456789abcdef" * 4
+
+
+def _error(d) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(d)
+    return info.value
+
+
+# --- default.yaml and the examples
+
+
+def _fields_tree(cls):
+    """{field: subtree or None} of a config dataclass, lists of sections as their item's tree."""
+    tree = {}
+    for f in dataclasses.fields(cls):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if isinstance(default, tuple) and default and dataclasses.is_dataclass(default[0]):
+            tree[f.name] = [_fields_tree(type(default[0]))]
+        elif dataclasses.is_dataclass(default) and not isinstance(default, (FilterConfig, LinkUrl)):
+            tree[f.name] = _fields_tree(type(default))
+        elif isinstance(default, FilterConfig):
+            tree[f.name] = {g.name: None for g in dataclasses.fields(FilterConfig)}
+        else:
+            tree[f.name] = None
+    return tree
+
+
+def _yaml_tree(doc):
+    if isinstance(doc, dict):
+        return {k: (_yaml_tree(v) if isinstance(v, (dict, list)) and k != "robot_rotation_wxyz" else None)
+                for k, v in doc.items()}
+    return [_yaml_tree(item) for item in doc]
+
+
+def test_default_yaml_documents_exactly_the_dataclass_fields():
+    doc = yaml.safe_load((CONFIG_DIR / "default.yaml").read_text())
+    assert _yaml_tree(doc) == _fields_tree(DaemonConfig)
+
+
+def test_default_yaml_loads_to_the_built_in_defaults():
+    assert load_config(CONFIG_DIR / "default.yaml") == DaemonConfig.defaults()
+    assert config_from_dict({}) == DaemonConfig.defaults()
+
+
+def test_default_yaml_comments_every_key():
+    lines = (CONFIG_DIR / "default.yaml").read_text().splitlines()
+    for i, line in enumerate(lines):
+        stripped = line.strip().lstrip("- ")
+        if stripped and not stripped.startswith("#") and ":" in stripped and line.startswith("  "):
+            above = lines[i - 1].strip().lstrip("- ")
+            assert above.startswith("#") or lines[i - 1].strip() == "-", f"undocumented key: {line!r}"
+
+
+def test_defaults_follow_the_spec():
+    d = DaemonConfig.defaults()
+    assert d.vehicle.url == LinkUrl("udpin", "0.0.0.0", 14540)
+    assert (d.vehicle.system_id, d.vehicle.autopilot_component_id) == (1, 1)
+    assert d.ground_stations == (GroundStationConfig("gcs", LinkUrl("udpin", "0.0.0.0", 14550), None),)
+    assert (d.companion.component_id, d.companion.heartbeat_hz) == (191, 1.0)
+    assert d.filter == FilterConfig()
+    assert d.control.safety_tick_hz == 50 and d.control.enabled
+    assert (d.control.odometry_timeout_s, d.control.setpoint_timeout_s, d.control.brake_hover_s) == (0.2, 0.5, 1.5)
+    assert d.policy.global_setpoints == "refuse" and d.policy.land_and_takeoff_commands == "pass"
+    assert d.policy.velocity_setpoints == "convert" and d.policy.manual_control == "refuse"
+    assert (d.map.source, d.map.scene, d.map.ply_path) == ("scene", "room", None)
+    assert (d.telemetry.rate_hz, d.telemetry.tlog_path, d.logging.level) == (4.0, None, "info")
+
+
+@pytest.mark.parametrize("name", EXAMPLES)
+def test_example_deployment_loads(name):
+    cfg = load_config(CONFIG_DIR / name)
+    assert cfg != DaemonConfig.defaults()
+    assert cfg.control.enabled
+
+
+def test_serial_example_talks_to_px4_over_serial_and_sitl_example_over_udp():
+    serial = load_config(CONFIG_DIR / "serial-px4.yaml").vehicle.url
+    assert (serial.kind, serial.device, serial.baud) == ("serial", "/dev/ttyACM0", 921600)
+    sitl = load_config(CONFIG_DIR / "udp-sitl.yaml").vehicle.url
+    assert (sitl.kind, sitl.host, sitl.port) == ("udpin", "127.0.0.1", 14540)
+
+
+def test_config_is_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        DaemonConfig.defaults().control.safety_tick_hz = 10
+
+
+# --- values
+
+
+def test_safety_tick_below_50_hz_names_key_value_and_bound():
+    msg = str(_error({"control": {"safety_tick_hz": 20}}))
+    assert "control.safety_tick_hz" in msg and "20" in msg and ">= 50" in msg
+
+
+def test_typo_in_a_key_is_an_error_with_a_suggestion():
+    e = _error({"control": {"safty_tick_hz": 60}})
+    assert e.key == "control.safty_tick_hz" and "unknown key" in str(e) and "'safety_tick_hz'" in str(e)
+    assert _error({"controls": {}}).key == "controls"
+    assert _error({"ground_stations": [{"name": "a", "url": "udpin:0.0.0.0:1", "signing_key": KEY}]}).key == \
+        "ground_stations[0].signing_key"
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), True, "1.0", None, [1.0]])
+def test_numbers_must_be_finite_numbers(value):
+    e = _error({"companion": {"heartbeat_hz": value}})
+    assert e.key == "companion.heartbeat_hz" and "finite number" in str(e)
+
+
+@pytest.mark.parametrize("section,key,value", [
+    ("vehicle", "system_id", 0), ("vehicle", "system_id", 256), ("vehicle", "system_id", 1.0),
+    ("companion", "component_id", True), ("control", "enabled", "yes please"),
+    ("control", "setpoint_timeout_s", 0), ("control", "brake_hover_s", -0.1),
+    ("control", "brake_gain_per_s", 0.0), ("map", "source", "file"), ("map", "confidence_scale", 0),
+    ("telemetry", "rate_hz", -1), ("logging", "level", "verbose"), ("policy", "manual_control", "convert"),
+    ("policy", "velocity_setpoints", "pass"), ("policy", "land_and_takeoff_commands", "convert"),
+])
+def test_bad_value_names_its_key_path(section, key, value):
+    e = _error({section: {key: value}})
+    assert e.key == f"{section}.{key}"
+    assert repr(value) in str(e) and "must be" in str(e)
+
+
+def test_ints_are_floats_where_floats_are_meant():
+    cfg = config_from_dict({"control": {"safety_tick_hz": 100}, "filter": {"alpha": 2}})
+    assert cfg.control.safety_tick_hz == 100.0 and isinstance(cfg.control.safety_tick_hz, float)
+    assert isinstance(cfg.filter.alpha, float)
+
+
+def test_yaml_1_2_floats_and_duplicate_keys(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("filter:\n  slack_penalty: 1e5\n")
+    assert load_config(p).filter.slack_penalty == 1e5
+    p.write_text("control:\n  enabled: true\n  enabled: false\n")
+    with pytest.raises(ConfigError, match=r"'enabled' is given twice \(lines 2 and 3\)"):
+        load_config(p)
+
+
+# --- filter section
+
+
+def test_filter_section_builds_the_filter_config():
+    cfg = config_from_dict({"filter": {"variant": "ball", "robot_semi_axes_m": [0.3, 0.3, 0.1],
+                                       "max_refinements": 5, "brake_gain_per_s": 4}})
+    assert cfg.filter == FilterConfig(variant="ball", robot_semi_axes_m=(0.3, 0.3, 0.1), max_refinements=5,
+                                      brake_gain_per_s=4.0)
+
+
+@pytest.mark.parametrize("key,value,allowed", [
+    ("alpha", -1.0, "> 0"), ("variant", "fast", "safer_splat"), ("max_refinements", 0, ">= 1"),
+    ("min_opacity", 1.5, "[0, 1]"), ("robot_semi_axes_m", [1.0, 0.0, 1.0], "3 numbers > 0"),
+    ("robot_radius_m", -0.1, ">= 0"),
+])
+def test_filter_config_error_becomes_a_config_error_naming_the_field(key, value, allowed):
+    e = _error({"filter": {key: value}})
+    assert e.key == f"filter.{key}" and allowed in str(e) and "FilterConfig." not in str(e)
+
+
+def test_filter_type_errors_are_caught_before_filter_config():
+    assert "an integer" in str(_error({"filter": {"eval_batch": 10.5}}))
+    assert "3 finite numbers" in str(_error({"filter": {"robot_semi_axes_m": [1, 2]}}))
+    assert _error({"filter": {"alhpa": 1}}).key == "filter.alhpa"
+
+
+# --- links
+
+
+@pytest.mark.parametrize("text,expected", [
+    ("udpin:0.0.0.0:14540", LinkUrl("udpin", "0.0.0.0", 14540)),
+    ("udpout:192.168.1.20:14550", LinkUrl("udpout", "192.168.1.20", 14550)),
+    ("tcp:gcs.local:5760", LinkUrl("tcp", "gcs.local", 5760)),
+    ("udpin:[::]:14550", LinkUrl("udpin", "::", 14550)),
+    ("serial:/dev/ttyACM0:921600", LinkUrl("serial", device="/dev/ttyACM0", baud=921600)),
+    ("serial:/dev/serial/by-id/usb-3D_Robotics_PX4_FMU-if00:57600",
+     LinkUrl("serial", device="/dev/serial/by-id/usb-3D_Robotics_PX4_FMU-if00", baud=57600)),
+])
+def test_link_url_parses_and_prints_back(text, expected):
+    url = LinkUrl.parse(text)
+    assert url == expected and str(url) == text
+
+
+@pytest.mark.parametrize("text", [
+    "udp:0.0.0.0:14540", "udpin:0.0.0.0", "udpin:0.0.0.0:0", "udpin:0.0.0.0:70000", "udpin:0.0.0.0:port",
+    "udpin:bad host:14540", "udpout:0.0.0.0:14550", "serial:/dev/ttyACM0", "serial:/dev/ttyACM0:92160",
+    "serial:ttyACM0:57600", "udpin:[zz]:14550", 14540, "",
+])
+def test_bad_link_url_is_rejected_with_the_forms_allowed(text):
+    e = _error({"vehicle": {"url": text}})
+    assert e.key == "vehicle.url" and "must be" in str(e)
+
+
+def test_ground_station_cannot_use_serial():
+    e = _error({"ground_stations": [{"name": "g", "url": "serial:/dev/ttyUSB0:57600"}]})
+    assert e.key == "ground_stations[0].url" and "serial" not in str(e).split("must be")[1]
+
+
+# --- ground stations and cross-field rules
+
+
+def test_ground_stations_need_unique_names_and_a_name_and_url():
+    e = _error({"ground_stations": [{"name": "a", "url": "udpin:0.0.0.0:1"}, {"name": "a", "url": "udpin:0.0.0.0:2"}]})
+    assert e.key == "ground_stations[1].name" and "unique" in str(e)
+    assert _error({"ground_stations": [{"url": "udpin:0.0.0.0:1"}]}).key == "ground_stations[0].name"
+    assert _error({"ground_stations": []}).key == "ground_stations"
+    assert _error({"ground_stations": {"name": "a"}}).key == "ground_stations"
+
+
+@pytest.mark.parametrize("vehicle,gcs", [
+    ("udpin:0.0.0.0:14550", "udpin:0.0.0.0:14550"),
+    ("udpin:127.0.0.1:14550", "udpin:0.0.0.0:14550"),
+    ("udpin:0.0.0.0:14550", "udpin:192.168.1.2:14550"),
+])
+def test_vehicle_and_gcs_cannot_listen_on_the_same_port(vehicle, gcs):
+    e = _error({"vehicle": {"url": vehicle}, "ground_stations": [{"name": "g", "url": gcs}]})
+    assert e.key == "ground_stations[0].url" and "already listens" in str(e)
+
+
+def test_listening_on_the_same_port_of_different_hosts_is_allowed():
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14550"},
+                            "ground_stations": [{"name": "g", "url": "udpin:192.168.1.2:14550"}]})
+    assert cfg.ground_stations[0].url.port == cfg.vehicle.url.port
+
+
+def test_sending_to_our_own_listening_port_is_a_routing_loop():
+    e = _error({"ground_stations": [{"name": "g", "url": "udpout:127.0.0.1:14540"}]})
+    assert e.key == "ground_stations[0].url" and "loop" in str(e)
+
+
+def test_the_same_link_twice_is_an_error():
+    gcs = [{"name": "a", "url": "udpout:10.0.0.2:14550"}, {"name": "b", "url": "udpout:10.0.0.2:14550"}]
+    assert "twice" in str(_error({"ground_stations": gcs}))
+
+
+def test_companion_component_id_must_differ_from_the_autopilot():
+    assert _error({"companion": {"component_id": 1}}).key == "companion.component_id"
+
+
+def test_ply_source_needs_a_path_and_scene_must_exist():
+    assert _error({"map": {"source": "ply"}}).key == "map.ply_path"
+    assert config_from_dict({"map": {"source": "ply", "ply_path": "/m.ply"}}).map.ply_path == "/m.ply"
+    e = _error({"map": {"scene": "kitchen"}})
+    assert e.key == "map.scene" and "room" in str(e)
+
+
+def test_odometry_timeout_must_cover_two_safety_ticks():
+    e = _error({"control": {"odometry_timeout_s": 0.03}})
+    assert e.key == "control.odometry_timeout_s" and "0.04" in str(e)
+    assert config_from_dict({"control": {"odometry_timeout_s": 0.03, "safety_tick_hz": 100}})
+
+
+# --- signing keys
+
+
+def test_signing_key_is_parsed_and_never_shown():
+    cfg = config_from_dict({"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:1", "signing_key_hex": KEY.upper()}]})
+    assert cfg.ground_stations[0].signing_key == bytes.fromhex(KEY)
+    assert KEY not in repr(cfg) and KEY not in "\n".join(cfg.summary())
+    bad = KEY[:-1] + "g"
+    e = _error({"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:1", "signing_key_hex": bad}]})
+    assert e.key == "ground_stations[0].signing_key_hex" and bad not in str(e) and "64 hex" in str(e)
+
+
+@pytest.mark.parametrize("value", [KEY[:62], 1234, "0" * 64])
+def test_bad_signing_keys(value):
+    e = _error({"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:1", "signing_key_hex": value}]})
+    assert e.key == "ground_stations[0].signing_key_hex"
+
+
+# --- files
+
+
+def test_load_config_errors_name_the_file(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "missing.yaml")
+    p = tmp_path / "c.yaml"
+    p.write_text("control: {safety_tick_hz: [1\n")
+    with pytest.raises(ConfigError, match=r"(?s)not valid YAML.*line 1"):
+        load_config(p)
+    p.write_text("")
+    with pytest.raises(ConfigError, match="empty"):
+        load_config(p)
+    p.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="mapping of section names"):
+        load_config(p)
+    p.write_text("control:\n  safety_tick_hz: 10\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(p)
+    assert info.value.key == "control.safety_tick_hz" and str(info.value).startswith(f"{p}: control.safety_tick_hz:")
+
+
+def test_empty_section_means_its_defaults(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("control:\nfilter:\n")
+    assert load_config(p) == DaemonConfig.defaults()
+
+
+# --- safer-splat check-config
+
+
+def test_check_config_prints_ok_and_a_summary(capsys):
+    assert main(["check-config", str(CONFIG_DIR / "serial-px4.yaml")]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("ok") and "serial:/dev/ttyACM0:921600" in out and "safety tick 50 Hz" in out
+
+
+def test_check_config_reports_a_bad_value_and_exits_2(tmp_path, capsys):
+    p = tmp_path / "c.yaml"
+    p.write_text("control:\n  safety_tick_hz: 20\n")
+    assert main(["check-config", str(p)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "control.safety_tick_hz" in captured.err and "20" in captured.err
+
+
+@pytest.mark.parametrize("content", [None, "vehicle: [\n", "\tvehicle: 1\n"])
+def test_check_config_missing_or_broken_file_exits_2(tmp_path, capsys, content):
+    p = tmp_path / "c.yaml"
+    if content is not None:
+        p.write_text(content)
+    assert main(["check-config", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert str(p) in err and ("cannot read" in err or "not valid YAML" in err)
