@@ -1,0 +1,219 @@
+"""Routing: which endpoints a frame goes to, decided in one pure function, and the relay that applies it.
+
+The model is mavlink-router's: every endpoint remembers which (system id, component id) pairs it has
+seen as the *source* of a frame, and a frame with a target is sent only where that target lives.
+
+    destinations(table, from_endpoint, src_sys, src_comp, target_sys, target_comp, all_endpoints)
+
+1. never back to `from_endpoint` (no echo, no loop between two GCS);
+2. target_sys 0 is broadcast: every other endpoint;
+3. a target (sys, comp) some endpoint has carried: those endpoints; target_comp 0 means any component
+   of that system;
+4. a target system some endpoint has carried but a component nobody has heard yet (a camera that has
+   not spoken): the endpoints that carry that system, since components live behind their system's link;
+5. a target system only the sender's own endpoint carries: nowhere (it is already there);
+6. a target system nobody has heard from: every other endpoint (flood, so a vehicle not yet heard can
+   still be reached).
+
+Every destination appears once, in `all_endpoints` order.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterator, Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+from companion.mavlink_frames import Frame, parse_frame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RouteTable:
+    """Which (system, component) pairs each endpoint has been seen to carry as a source."""
+
+    seen: dict[str, set[tuple[int, int]]] = field(default_factory=dict)
+
+    def learn(self, endpoint: str, src_sys: int, src_comp: int) -> bool:
+        """Record a source seen on `endpoint`; True if it was new there."""
+        pairs = self.seen.setdefault(endpoint, set())
+        key = (src_sys, src_comp)
+        if key in pairs:
+            return False
+        pairs.add(key)
+        return True
+
+    def forget(self, endpoint: str) -> None:
+        self.seen.pop(endpoint, None)
+
+    def carries_system(self, endpoint: str, sys_id: int) -> bool:
+        return any(s == sys_id for s, _ in self.seen.get(endpoint, ()))
+
+    def carries(self, endpoint: str, sys_id: int, comp_id: int) -> bool:
+        return (sys_id, comp_id) in self.seen.get(endpoint, ())
+
+
+def destinations(
+    table: RouteTable,
+    from_endpoint: str | None,
+    src_sys: int,
+    src_comp: int,
+    target_sys: int,
+    target_comp: int,
+    all_endpoints: Iterable[str],
+) -> list[str]:
+    """The endpoints a frame goes to (rules in the module docstring). `from_endpoint` None: the
+    companion's own message, which may go anywhere. src_sys/src_comp are part of the signature, as in
+    mavlink-router's accept_msg, though the rules above do not need them."""
+    others = [e for e in dict.fromkeys(all_endpoints) if e != from_endpoint]
+    if target_sys == 0:
+        return others
+    if target_comp != 0:
+        exact = [e for e in others if table.carries(e, target_sys, target_comp)]
+        if exact:
+            return exact
+    system = [e for e in others if table.carries_system(e, target_sys)]
+    if system:
+        return system
+    if from_endpoint is not None and table.carries_system(from_endpoint, target_sys):
+        return []  # the target lives behind the sender only: nowhere else to go
+    return others
+
+
+class Endpoint(Protocol):
+    """What the relay needs from a link (companion.links implements it)."""
+
+    name: str
+
+    async def start(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+    def send(self, raw: bytes) -> bool: ...
+
+    def frames(self) -> AsyncIterator[Frame]: ...
+
+
+Intercept = Callable[[Frame, str], bool]
+
+
+def _take_none(frame: Frame, endpoint: str) -> bool:
+    return False
+
+
+@dataclass
+class RelayCounters:
+    """frames_in: frames received on all links. forwarded: frame copies handed to a link's send.
+    tx_refused: copies a link refused (congested, not connected, no peer). intercepted: frames the
+    daemon claimed. intercept_errors: frames dropped because the intercept raised (fail closed: a
+    setpoint whose filtering crashed must not reach the vehicle). no_route: frames with no
+    destination. own_sent / own_unparsable: the daemon's own messages."""
+
+    frames_in: int = 0
+    forwarded: int = 0
+    tx_refused: int = 0
+    intercepted: int = 0
+    intercept_errors: int = 0
+    no_route: int = 0
+    own_sent: int = 0
+    own_unparsable: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class Relay:
+    """Forwards every frame received on any endpoint, unchanged, to `destinations(...)`.
+
+    intercept(frame, from_endpoint) sees every frame first; returning True means the daemon takes it
+    and it is not forwarded (the source is still learned). The daemon's own packed messages go out
+    with `send_own`.
+    """
+
+    def __init__(
+        self,
+        endpoints: Sequence[Endpoint],
+        intercept: Intercept | None = None,
+        table: RouteTable | None = None,
+    ) -> None:
+        names = [e.name for e in endpoints]
+        if len(set(names)) != len(names):
+            raise ValueError(f"endpoint names must be unique, got {names}")
+        self.endpoints: dict[str, Endpoint] = {e.name: e for e in endpoints}
+        self.intercept: Intercept = intercept or _take_none
+        self.table = table if table is not None else RouteTable()
+        self.counters = RelayCounters()
+        self._tasks: list[asyncio.Task[None]] = []
+
+    async def start(self) -> None:
+        for ep in self.endpoints.values():
+            await ep.start()
+        for ep in self.endpoints.values():
+            self._tasks.append(asyncio.create_task(self._pump(ep), name=f"relay:{ep.name}"))
+
+    async def close(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            try:
+                await t
+            except asyncio.CancelledError:
+                pass
+        self._tasks.clear()
+        for ep in self.endpoints.values():
+            await ep.close()
+
+    async def _pump(self, ep: Endpoint) -> None:
+        async for frame in ep.frames():
+            try:
+                self.handle(ep.name, frame)
+            except Exception:  # a bug here must not stop the link's traffic
+                log.exception("relay_handle_failed endpoint=%s frame=%r", ep.name, frame)
+
+    def handle(self, from_endpoint: str, frame: Frame) -> list[str]:
+        """Learn, offer to the intercept, forward. Returns the endpoints the frame was sent to."""
+        c = self.counters
+        c.frames_in += 1
+        self.table.learn(from_endpoint, frame.src_system, frame.src_component)
+        try:
+            taken = self.intercept(frame, from_endpoint)
+        except Exception:
+            c.intercept_errors += 1
+            log.exception("intercept_failed endpoint=%s frame=%r", from_endpoint, frame)
+            return []
+        if taken:
+            c.intercepted += 1
+            return []
+        return self._forward(from_endpoint, frame)
+
+    def _forward(self, from_endpoint: str | None, frame: Frame) -> list[str]:
+        dests = destinations(
+            self.table, from_endpoint, frame.src_system, frame.src_component,
+            frame.target_system, frame.target_component, self.endpoints,
+        )
+        if not dests:
+            self.counters.no_route += 1
+        for name in dests:
+            if self.endpoints[name].send(frame.raw):
+                self.counters.forwarded += 1
+            else:
+                self.counters.tx_refused += 1
+        return dests
+
+    def send_own(self, raw: bytes, endpoint: str | None = None) -> list[str]:
+        """Send one of the daemon's own packed messages: to `endpoint`, or routed by its target."""
+        if endpoint is not None:
+            ok = self.endpoints[endpoint].send(raw)
+            self.counters.own_sent += 1
+            if not ok:
+                self.counters.tx_refused += 1
+            return [endpoint] if ok else []
+        frame = parse_frame(raw)
+        if frame is None:
+            self.counters.own_unparsable += 1
+            return []
+        self.counters.own_sent += 1
+        return self._forward(None, frame)
