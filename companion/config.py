@@ -236,7 +236,7 @@ def _mapping(d: Any, key: str, cls) -> dict:
     where = key or "the config file"
     if not isinstance(d, dict):
         if not key:
-            raise ConfigError("", "must be a mapping of section names (" + ", ".join(
+            raise ConfigError("", "the config must be a mapping of section names (" + ", ".join(
                 f.name for f in dataclasses.fields(cls)) + f") to sections, got {d!r}")
         raise ConfigError(key, f"must be a mapping of keys to values, got {d!r}")
     names = [f.name for f in dataclasses.fields(cls)]
