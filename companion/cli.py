@@ -31,7 +31,43 @@ def build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
+    rn = sub.add_parser("run", help="run the companion daemon")
+    rn.add_argument("--config", required=True, help="the YAML config file (see config/default.yaml)")
     return parser
+
+
+def _run_daemon(path: str) -> int:
+    """`safer-splat run`: exit 2 on a bad config or map, 0 after a clean stop (SIGTERM / SIGINT)."""
+    import asyncio
+    import signal
+
+    from .config import ConfigError, load_config
+    from .daemon import Daemon
+    from .logging_setup import configure_logging
+    from .map_source import load_map
+
+    try:
+        cfg = load_config(path)
+    except ConfigError as exc:
+        print(f"safer-splat: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(cfg.logging.level)
+    m = cfg.map
+    try:
+        start_map = load_map(m.source, m.scene, m.ply_path, m.confidence_scale)
+    except (ValueError, OSError) as exc:
+        print(f"safer-splat: map: {exc}", file=sys.stderr)
+        return 2
+
+    async def main_async() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, stop.set)
+        await Daemon(cfg, start_map).run(stop)
+
+    asyncio.run(main_async())
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -61,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         for line in daemon_config.summary():
             print(f"  {line}")
         return 0
+    if args.command == "run":
+        return _run_daemon(args.config)
     return 2
 
 

@@ -1,0 +1,223 @@
+"""The companion daemon: links, relay, setpoint interception, safety tick, telemetry, systemd.
+
+Data flows one way: link -> frame -> relay -> (intercept -> policy -> control core -> filter ->
+pack) -> vehicle link. Every other frame is relayed unchanged by the routing rules of `router`.
+Telemetry from the vehicle feeds the state intake on the way through (it is still relayed).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import structlog
+from pymavlink.dialects.v20 import common as mavlink
+
+from filter import EllipsoidSet, SafetyFilter
+
+from . import sdnotify, telemetry
+from .config import DaemonConfig, LinkUrl
+from .control import Command, ControlCore, ControlGains
+from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
+from .router import Relay
+from .safety_state import SafetyStateMachine
+from .setpoints import Action, acceleration_setpoint, classify
+from .state_intake import StateIntake
+
+log = structlog.get_logger("safer_splat")
+
+VEHICLE = "vehicle"
+_STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
+_REFUSAL_TEXT_PERIOD_S = 1.0
+
+
+def make_endpoint(name: str, url: LinkUrl):
+    """The link object for a config URL (udpin = listen, udpout = send to, tcp = connect, serial)."""
+    if url.kind == "udpin":
+        return UdpServerEndpoint(name, url.host, url.port)
+    if url.kind == "udpout":
+        return UdpClientEndpoint(name, url.host, url.port)
+    if url.kind == "tcp":
+        return TcpClientEndpoint(name, url.host, url.port)
+    if url.kind == "serial":
+        return SerialEndpoint(name, url.device, url.baud)
+    raise ValueError(f"unsupported link kind {url.kind!r}")
+
+
+@dataclass
+class DaemonCounters:
+    setpoints_filtered: int = 0
+    setpoints_modified: int = 0
+    refused: dict = field(default_factory=dict)
+    commands_sent: int = 0
+    state_messages: int = 0
+    transitions: int = 0
+
+
+class Daemon:
+    def __init__(self, cfg: DaemonConfig, start_map: EllipsoidSet | None, clock=time.monotonic):
+        self.cfg = cfg
+        self.clock = clock
+        self._t0 = clock()
+        self.safety_filter = SafetyFilter(start_map if start_map is not None else EllipsoidSet.empty(), cfg.filter)
+        self._map_time = clock()
+        c = cfg.control
+        self.intake = StateIntake()
+        self.core = ControlCore(
+            self.safety_filter,
+            SafetyStateMachine(c.setpoint_timeout_s, c.odometry_timeout_s, max(c.brake_hover_s, 1e-3)),
+            self.intake,
+            ControlGains(c.velocity_tracking_gain_per_s, c.position_tracking_gain_per_s, c.brake_gain_per_s,
+                         cfg.filter.accel_limit_mps2),
+            filter_enabled=c.enabled,
+        )
+        self.core.map_ready = start_map is not None
+        self.gcs_names = [g.name for g in cfg.ground_stations]
+        endpoints = [make_endpoint(VEHICLE, cfg.vehicle.url)] + [make_endpoint(g.name, g.url) for g in cfg.ground_stations]
+        self.relay = Relay(endpoints, intercept=self._intercept)
+        self.mav = mavlink.MAVLink(None, srcSystem=cfg.vehicle.system_id, srcComponent=cfg.companion.component_id)
+        self.counters = DaemonCounters()
+        self.vehicle_seen = asyncio.Event()
+        self._target = (cfg.vehicle.system_id, cfg.vehicle.autopilot_component_id)
+        self._last_command: Command | None = None
+        self._last_refusal_text: dict[str, float] = {}
+        self.links_up = False  # set once every endpoint is bound / connecting
+
+    # -- map -------------------------------------------------------------------------------------
+
+    def update_map(self, ellipsoids: EllipsoidSet) -> None:
+        """Swap in a new map (the filter builds its index first; the control loop never waits)."""
+        self.safety_filter.update_map(ellipsoids)
+        self._map_time = self.clock()
+        self.core.map_ready = True
+
+    # -- the intercept: every frame passes here first ----------------------------------------------
+
+    def _intercept(self, frame, from_endpoint: str) -> bool:
+        msg = frame.message()
+        if msg is None:
+            return False
+        now = self.clock()
+        if from_endpoint == VEHICLE:
+            if frame.src_system == self.cfg.vehicle.system_id:
+                kind = msg.get_type()
+                if kind in _STATE_MESSAGES:
+                    self.counters.state_messages += 1
+                    self.intake.update(msg, now)
+                elif kind == "HEARTBEAT" and frame.src_component == self.cfg.vehicle.autopilot_component_id:
+                    self.vehicle_seen.set()
+            return False
+        if not self.cfg.control.enabled:
+            return False
+        if frame.target_system not in (0, self.cfg.vehicle.system_id):
+            return False
+        verdict = classify(msg, self.cfg.policy)
+        if verdict.action is Action.PASS:
+            return False
+        if verdict.action is Action.REFUSE:
+            self._refuse(msg, frame, from_endpoint, verdict.kind, verdict.reason)
+            return True
+        cmd, why = self.core.on_setpoint(msg, now)
+        if cmd is None:
+            self._refuse(msg, frame, from_endpoint, verdict.kind, why)
+            return True
+        self._target = (msg.target_system or self.cfg.vehicle.system_id,
+                        msg.target_component or self.cfg.vehicle.autopilot_component_id)
+        self.counters.setpoints_filtered += 1
+        self.counters.setpoints_modified += bool(cmd.result is not None and cmd.result.modified)
+        self._apply(cmd)
+        return True
+
+    def _refuse(self, msg, frame, from_endpoint: str, kind: str, reason: str) -> None:
+        self.counters.refused[kind] = self.counters.refused.get(kind, 0) + 1
+        log.warning("message_refused", kind=kind, reason=reason, endpoint=from_endpoint, src_system=frame.src_system)
+        if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+            ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0,
+                                                      frame.src_system, frame.src_component)
+            self.relay.send_own(ack.pack(self.mav), from_endpoint)
+        now = self.clock()
+        if now - self._last_refusal_text.get(kind, -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
+            self._last_refusal_text[kind] = now
+            text = telemetry.statustext(f"SafeSplat refused {kind}", mavlink.MAV_SEVERITY_WARNING)
+            self.relay.send_own(text.pack(self.mav), from_endpoint)
+
+    # -- commands to the vehicle, and telemetry ----------------------------------------------------
+
+    def _time_boot_ms(self) -> int:
+        return int((self.clock() - self._t0) * 1000)
+
+    def _apply(self, cmd: Command) -> None:
+        if cmd.transition is not None:
+            t = cmd.transition
+            self.counters.transitions += 1
+            log.info("safety_state", old=t.old.value, new=t.new.value, reason=t.reason)
+            text = telemetry.transition_text(t).pack(self.mav)
+            for name in self.gcs_names:
+                self.relay.send_own(text, name)
+            sdnotify.status(f"{t.new.value}: {t.reason}")
+        self._last_command = cmd
+        if cmd.u_ned is None:
+            return
+        sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target)
+        self.relay.send_own(sp.pack(self.mav), VEHICLE)
+        self.counters.commands_sent += 1
+
+    async def _safety_tick(self) -> None:
+        period = 1.0 / self.cfg.control.safety_tick_hz
+        deadline = self.clock()
+        while True:
+            self._apply(self.core.tick(self.clock()))
+            sdnotify.watchdog()
+            deadline += period
+            delay = deadline - self.clock()
+            if delay < -period:  # fell behind (a stall): restart the schedule instead of bursting
+                deadline = self.clock()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+    async def _heartbeat(self) -> None:
+        while True:
+            hb = telemetry.heartbeat(self.core.machine.state).pack(self.mav)
+            for name in [VEHICLE, *self.gcs_names]:
+                self.relay.send_own(hb, name)
+            await asyncio.sleep(1.0 / self.cfg.companion.heartbeat_hz)
+
+    async def _telemetry(self) -> None:
+        while True:
+            cmd = self._last_command
+            res = cmd.result if cmd is not None else None
+            h_min = res.h_min if res is not None else float("nan")
+            du = float(np.linalg.norm(cmd.u_ned - cmd.u_des_ned)) if res is not None else 0.0
+            for m in telemetry.named_values(self._time_boot_ms(), h_min, du, self.safety_filter.map_size,
+                                            self.clock() - self._map_time):
+                raw = m.pack(self.mav)
+                for name in self.gcs_names:
+                    self.relay.send_own(raw, name)
+            await asyncio.sleep(1.0 / self.cfg.telemetry.rate_hz)
+
+    # -- lifecycle -------------------------------------------------------------------------------
+
+    async def run(self, stop: asyncio.Event) -> None:
+        await self.relay.start()
+        self.links_up = True
+        tasks = [asyncio.create_task(coro) for coro in (self._safety_tick(), self._heartbeat(), self._telemetry())]
+        log.info("daemon_started", endpoints=list(self.relay.endpoints), map_size=self.safety_filter.map_size,
+                 filter_enabled=self.cfg.control.enabled)
+        try:
+            waiter = asyncio.create_task(self.vehicle_seen.wait())
+            stopper = asyncio.create_task(stop.wait())
+            await asyncio.wait({waiter, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            if self.vehicle_seen.is_set():
+                log.info("vehicle_link_up", map_ready=self.core.map_ready)
+                sdnotify.ready(f"vehicle link up, map {self.safety_filter.map_size} ellipsoids")
+            await stopper
+        finally:
+            sdnotify.stopping()
+            for t in tasks + [waiter]:
+                t.cancel()
+            await asyncio.gather(*tasks, waiter, return_exceptions=True)
+            await self.relay.close()
+            log.info("daemon_stopped", counters=vars(self.counters), relay=self.relay.counters.as_dict())

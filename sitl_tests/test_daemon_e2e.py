@@ -1,0 +1,122 @@
+"""End to end through real sockets: GCS client -> daemon -> simulated vehicle, judged on ground truth."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from companion.config import config_from_dict
+from companion.daemon import Daemon
+from companion.map_source import load_map
+from companion.setpoints import ACCEL_ONLY_MASK
+from sitl_tests.ground_truth import read_log
+from sitl_tests.vehicle import SimVehicle, VehicleConfig
+from sitl_tests.vehicle_testing import RawClient, wait_until
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def daemon_running(cfg, start_map):
+    daemon = Daemon(cfg, start_map)
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    errors = []
+
+    def runner():
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(daemon.run(stop))
+        except Exception as exc:  # surfaced by the test below
+            errors.append(exc)
+
+    thread = threading.Thread(target=runner, daemon=True)
+    thread.start()
+    try:
+        yield daemon
+    finally:
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(10)
+        assert not errors, errors
+        assert not thread.is_alive()
+
+
+@contextmanager
+def loopback(tmp_path, scene="wall", **daemon_overrides):
+    vehicle = SimVehicle(VehicleConfig(
+        mavlink_url="udpin:127.0.0.1:0", log_path=str(tmp_path / "truth.csv"), scene_name=scene,
+        initial_position_ned_m=(0.0, 0.0, -1.5), start_armed=True, disarm_preflight_s=0.0,
+    )).start()
+    gcs_port = _free_udp_port()
+    cfg = config_from_dict({
+        "vehicle": {"url": f"udpout:127.0.0.1:{vehicle.port}"},
+        "ground_stations": [{"name": "gcs", "url": f"udpin:127.0.0.1:{gcs_port}"}],
+        "map": {"source": "scene", "scene": scene},
+        **daemon_overrides,
+    })
+    with daemon_running(cfg, load_map("scene", scene=scene)) as daemon:
+        wait_until(lambda: daemon.links_up, timeout_s=30)
+        client = RawClient(gcs_port)
+        try:
+            client.wait_msg("ATTITUDE", timeout_s=30)  # relayed from the vehicle through the daemon
+            yield vehicle, daemon, client
+        finally:
+            client.stop_stream()
+            client.close()
+            vehicle.stop()
+
+
+def _offboard_with(client, daemon, acc):
+    client.stream(lambda: client.setpoint(ACCEL_ONLY_MASK, acc=acc), rate_hz=20)
+    wait_until(lambda: daemon.counters.setpoints_filtered > 2, timeout_s=20)  # PX4 wants a recent setpoint
+    ack = client.set_offboard()
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED, ack
+
+
+def test_pilot_pushing_at_a_wall_never_collides_on_ground_truth(tmp_path):
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        _offboard_with(client, daemon, (3.0, 0.0, 0.0))  # full push north, at the wall 3 m ahead
+        wait_until(lambda: vehicle.truth().t_s > 0 and daemon.counters.setpoints_modified > 20, timeout_s=30)
+        t_end = vehicle.truth().t_s + 4.0
+        wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=60)
+        assert daemon.counters.setpoints_filtered > 50
+    log = read_log(tmp_path / "truth.csv")
+    assert np.nanmin(log["clearance_m"]) >= 0.0  # no collision on any physics tick
+    assert log["x_m"].max() > 2.0  # and the pilot did get close (wall face at 3 m): not stopped far away
+
+
+def test_far_from_obstacles_the_vehicle_gets_the_setpoint_field_for_field(tmp_path):
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        _offboard_with(client, daemon, (0.0, 0.25, -0.125))
+        wait_until(lambda: vehicle.setpoint is not None and vehicle.setpoint.accel_ned[1] != 0.0, timeout_s=30)
+        sp = vehicle.setpoint
+        assert tuple(sp.accel_ned) == (0.0, 0.25, -0.125)
+
+
+def test_arming_and_mode_commands_pass_and_acks_come_back_through_the_daemon(tmp_path):
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        ack = client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 3)  # AUTO.LOITER
+        assert ack.result == mavlink.MAV_RESULT_ACCEPTED
+        hb = client.wait_msg("HEARTBEAT", lambda m: m.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER, timeout_s=10)
+        assert hb.get_srcComponent() == 191
+
+
+def test_refused_commands_are_denied_and_never_reach_the_vehicle(tmp_path):
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        before = vehicle.counters().get("command_192", 0)
+        ack = client.command(mavlink.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 0, 0, 0, target=(1, 1))
+        assert ack.result == mavlink.MAV_RESULT_DENIED
+        assert daemon.counters.refused.get("reposition_command") == 1
+        assert vehicle.counters().get("command_192", 0) == before
