@@ -120,3 +120,49 @@ def test_refused_commands_are_denied_and_never_reach_the_vehicle(tmp_path):
         assert ack.result == mavlink.MAV_RESULT_DENIED
         assert daemon.counters.refused.get("reposition_command") == 1
         assert vehicle.counters().get("command_192", 0) == before
+
+
+VEL_ONLY_MASK = 0b1101_1100_0111  # velocity used; position, acceleration, yaw ignored
+
+
+def test_velocity_setpoints_are_turned_into_filtered_acceleration_setpoints(tmp_path):
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        client.stream(lambda: client.setpoint(VEL_ONLY_MASK, vel=(3.0, 0.0, 0.0)), rate_hz=20)
+        wait_until(lambda: daemon.counters.setpoints_filtered > 2, timeout_s=20)
+        assert client.set_offboard().result == mavlink.MAV_RESULT_ACCEPTED
+        t_end = vehicle.truth().t_s + 4.0
+        wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=60)
+        sp = vehicle.setpoint
+        assert all(np.isnan(sp.velocity_ned)) and all(np.isfinite(sp.accel_ned))  # never the raw velocity
+    log = read_log(tmp_path / "truth.csv")
+    assert np.nanmin(log["clearance_m"]) >= 0.0
+    assert log["x_m"].max() > 2.0
+
+
+def test_setpoints_at_two_hz_cannot_carry_the_vehicle_into_the_wall(tmp_path):
+    # The GCS sends one setpoint every 0.5 s (within the 0.6 s timeout); the safety tick re-filters
+    # the held demand against the newest state at 50 Hz in between.
+    with loopback(tmp_path, control={"setpoint_timeout_s": 0.6}) as (vehicle, daemon, client):
+        client.stream(lambda: client.setpoint(ACCEL_ONLY_MASK, acc=(3.0, 0.0, 0.0)), rate_hz=2)
+        wait_until(lambda: daemon.counters.setpoints_filtered >= 1, timeout_s=20)
+        assert client.set_offboard().result == mavlink.MAV_RESULT_ACCEPTED
+        t_end = vehicle.truth().t_s + 5.0
+        wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=60)
+        assert daemon.counters.commands_sent > 5 * daemon.counters.setpoints_filtered
+    log = read_log(tmp_path / "truth.csv")
+    assert np.nanmin(log["clearance_m"]) >= 0.0
+    assert log["x_m"].max() > 2.0
+
+
+def test_gcs_silence_brakes_to_hover_then_hands_over_to_px4_failsafe(tmp_path):
+    with loopback(tmp_path, control={"brake_hover_s": 1.0}) as (vehicle, daemon, client):
+        _offboard_with(client, daemon, (1.0, 0.0, 0.0))
+        wait_until(lambda: vehicle.truth().v_ned[0] > 0.3, timeout_s=30)
+        since = client.mark()
+        client.stop_stream()
+        braking = client.wait_msg("STATUSTEXT", lambda m: m.text.startswith("SafeSplat braking"), since, 20)
+        idle = client.wait_msg("STATUSTEXT", lambda m: m.text.startswith("SafeSplat idle"), since, 20)
+        assert braking and idle
+        # The daemon went silent; PX4's offboard-loss failsafe leaves OFFBOARD for hold.
+        wait_until(lambda: vehicle.truth().mode != "OFFBOARD", timeout_s=20)
+        assert abs(vehicle.truth().v_ned[0]) < 0.3  # it had braked to (near) hover
