@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/safer-splat bench filter
+	$(VENV)/bin/safer-splat demo
 
 test: $(VENV)/.installed
 	$(PY) -m pytest

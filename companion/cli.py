@@ -31,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
+    dm = sub.add_parser("demo", help="the whole loopback on a built-in scene with an adversarial MAVSDK pilot")
+    dm.add_argument("--scene", default="room", help="built-in scene (room, wall, pillars, gate, poles)")
+    dm.add_argument("--duration", type=float, default=90.0, help="longest flight, s (default 90)")
+    dm.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise")
+    dm.add_argument("--out", default="demo_out", help="folder for demo.png, report.json, truth.csv")
+    dm.add_argument("--quiet", action="store_true", help="print only the report")
     rn = sub.add_parser("run", help="run the companion daemon")
     rn.add_argument("--config", required=True, help="the YAML config file (see config/default.yaml)")
     return parser
@@ -99,6 +105,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "run":
         return _run_daemon(args.config)
+    if args.command == "demo":
+        from .demo import run_demo
+
+        report = run_demo(args.scene, args.duration, args.seed, args.out, args.quiet)
+        return 0 if report["collision_ticks"] == 0 else 1
     return 2
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,8 +59,11 @@ class DaemonCounters:
 
 
 class Daemon:
-    def __init__(self, cfg: DaemonConfig, start_map: EllipsoidSet | None, clock=time.monotonic):
+    def __init__(self, cfg: DaemonConfig, start_map: EllipsoidSet | None, clock=time.monotonic,
+                 recorder: Callable[[Command], None] | None = None):
+        """recorder, if given, sees every command the control core produced (for reports and plots)."""
         self.cfg = cfg
+        self.recorder = recorder
         self.clock = clock
         self._t0 = clock()
         self.safety_filter = SafetyFilter(start_map if start_map is not None else EllipsoidSet.empty(), cfg.filter)
@@ -132,8 +136,8 @@ class Daemon:
         return True
 
     def _refuse(self, msg, frame, from_endpoint: str, kind: str, reason: str) -> None:
+        """Count it; deny a command; log and tell the GCS at most once a second per kind."""
         self.counters.refused[kind] = self.counters.refused.get(kind, 0) + 1
-        log.warning("message_refused", kind=kind, reason=reason, endpoint=from_endpoint, src_system=frame.src_system)
         if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
             ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0,
                                                       frame.src_system, frame.src_component)
@@ -141,6 +145,8 @@ class Daemon:
         now = self.clock()
         if now - self._last_refusal_text.get(kind, -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
             self._last_refusal_text[kind] = now
+            log.warning("message_refused", kind=kind, reason=reason, endpoint=from_endpoint,
+                        src_system=frame.src_system, count=self.counters.refused[kind])
             text = telemetry.statustext(f"SafeSplat refused {kind}", mavlink.MAV_SEVERITY_WARNING)
             self.relay.send_own(text.pack(self.mav), from_endpoint)
 
@@ -159,6 +165,8 @@ class Daemon:
                 self.relay.send_own(text, name)
             sdnotify.status(f"{t.new.value}: {t.reason}")
         self._last_command = cmd
+        if self.recorder is not None:
+            self.recorder(cmd)
         if cmd.u_ned is None:
             return
         sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target)
