@@ -78,6 +78,10 @@ filter:
   min_opacity: 0.0
   # Closing speed allowed beyond the stopping bound before full braking takes over, m/s, > 0.
   stop_speed_tolerance_mps: 0.1
+  # Inside the barrier (e.g. landed, body centre within robot_radius_m + epsilon_m of the floor):
+  # false only forbids closing in (a landed vehicle stays put until the pilot climbs); true keeps the
+  # paper's Eq. (11), which pushes the vehicle back out on its own. true or false.
+  recover_inside_barrier: false
 
 # The control loop.
 control:

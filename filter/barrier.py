@@ -26,16 +26,20 @@ class BarrierRows(NamedTuple):
     h: np.ndarray
 
 
-def cbf_rows(dist: Curvature | PointEllipsoid, velocity: np.ndarray, rho: float, alpha: float, beta: float
-             ) -> BarrierRows:
+def cbf_rows(dist: Curvature | PointEllipsoid, velocity: np.ndarray, rho: float, alpha: float, beta: float,
+             recover: bool = True) -> BarrierRows:
     """Eq. (7) and Eq. (11) for every ellipsoid in `dist`; velocity (3,) in the same frame, m/s.
 
-    `dist` is a `Curvature` computed for this velocity, or a full `PointEllipsoid`."""
+    `dist` is a `Curvature` computed for this velocity, or a full `PointEllipsoid`.
+    recover=False uses max(h, 0) in the alpha beta h term: inside the barrier (h < 0) the row then only
+    forbids closing in (a^T (u + (alpha + beta) v) >= -v^T H v) instead of demanding the push back out
+    that Eq. (11) asks for. The rows are unchanged wherever h >= 0, and only ever looser."""
     h = dist.phi * dist.sq_distance - rho * rho
     a = dist.grad
     if isinstance(dist, Curvature):
         v_hess_v = dist.v_hess_v
     else:
         v_hess_v = np.einsum("i,kij,j->k", velocity, dist.hess, velocity)
-    b = -v_hess_v - alpha * beta * h - (alpha + beta) * (a @ velocity)
+    h_term = h if recover else np.maximum(h, 0.0)
+    b = -v_hess_v - alpha * beta * h_term - (alpha + beta) * (a @ velocity)
     return BarrierRows(a, b, h)

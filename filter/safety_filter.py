@@ -66,6 +66,10 @@ class FilterConfig:
     min_opacity: ellipsoids below this opacity are ignored (0 keeps every ellipsoid).
     stop_speed_tolerance_mps: closing speed allowed beyond the stopping bound before the
         "cannot stop before the barrier" braking takes over (absorbs discretisation at the barrier).
+    recover_inside_barrier: inside the barrier (h < 0, e.g. on the ground before take-off, or after
+        a map update revealed a surface close by) Eq. (11) demands a push back out, which would move
+        the vehicle without a pilot command (a landed vehicle would lift off on its own). False (the
+        default) only forbids closing in there; True keeps the paper's push-out.
     """
 
     robot_radius_m: float = 0.25
@@ -83,6 +87,7 @@ class FilterConfig:
     eval_batch: int = 1024
     min_opacity: float = 0.0
     stop_speed_tolerance_mps: float = 0.1
+    recover_inside_barrier: bool = False
 
     def __post_init__(self):
         def need(ok: bool, name: str, allowed: str):
@@ -113,6 +118,7 @@ class FilterConfig:
         need(isinstance(self.rows_per_round, int) and self.rows_per_round >= 1, "rows_per_round", "an int >= 1")
         need(isinstance(self.eval_batch, int) and self.eval_batch >= 1, "eval_batch", "an int >= 1")
         need(0.0 <= self.min_opacity <= 1.0, "min_opacity", "in [0, 1]")
+        need(isinstance(self.recover_inside_barrier, bool), "recover_inside_barrier", "true or false")
 
 
 @dataclass
@@ -357,7 +363,7 @@ class _Step:
         new = self.cache.missing(idx)
         if new.size:
             dist = self.m.curvature(new, self.p_f, self.v_f)
-            rows = cbf_rows(dist, self.v_f, self.robot.rho, self.c.alpha, self.c.beta)
+            rows = cbf_rows(dist, self.v_f, self.robot.rho, self.c.alpha, self.c.beta, self.c.recover_inside_barrier)
             self.cache.add(new, rows, self.robot.rows_to_world(rows.a), dist.phi)
         return self.cache.lookup(idx)
 

@@ -110,7 +110,7 @@ def test_ellipsoid_robot_rows_act_on_the_world_frame_command():
     robot = sf.robot
     m, r, a = robot.transform_ellipsoids(emap.means, emap.rotations(), emap.scales)
     d = point_ellipsoid(robot.to_filter_frame(p), m, r, a)
-    rows = cbf_rows(d, robot.to_filter_frame(v), 1.0, cfg.alpha, cfg.beta)
+    rows = cbf_rows(d, robot.to_filter_frame(v), 1.0, cfg.alpha, cfg.beta, cfg.recover_inside_barrier)
     a_world = rows.a @ robot.psi
     assert qp.row_slack(a_world, rows.b, res.u).min() >= -1.0
     # ... and res.u is the world-frame QP optimum: an independent SLSQP solve of the same problem.

@@ -23,7 +23,7 @@ def _cluttered_scene(seed):
 
 def _all_rows(emap: EllipsoidSet, cfg: FilterConfig, p, v):
     d = point_ellipsoid(p, emap.means, emap.quats, emap.scales)
-    return cbf_rows(d, v, cfg.robot_radius_m + cfg.epsilon_m, cfg.alpha, cfg.beta)
+    return cbf_rows(d, v, cfg.robot_radius_m + cfg.epsilon_m, cfg.alpha, cfg.beta, cfg.recover_inside_barrier)
 
 
 def test_far_from_obstacles_command_is_returned_bit_for_bit():
@@ -56,12 +56,12 @@ def test_command_into_a_wall_is_modified_to_satisfy_every_row():
     assert res.n_constraints >= 1 and res.n_candidates >= res.n_constraints
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_pruned_filter_equals_full_filter_on_random_states(seed):
+@pytest.mark.parametrize("seed, recover", [(0, False), (1, True)])
+def test_pruned_filter_equals_full_filter_on_random_states(seed, recover):
     emap = _cluttered_scene(seed)
-    cfg = FilterConfig()
+    cfg = FilterConfig(recover_inside_barrier=recover)
     pruned = SafetyFilter(emap, cfg)
-    full = SafetyFilter(emap, FilterConfig(variant="full"))
+    full = SafetyFilter(emap, FilterConfig(variant="full", recover_inside_barrier=recover))
     rng = np.random.default_rng(100 + seed)
     n_states, n_modified, n_relaxed = 2600, 0, 0
     for _ in range(n_states):
@@ -79,8 +79,9 @@ def test_pruned_filter_equals_full_filter_on_random_states(seed):
             assert qp.row_slack(rows.a, rows.b, a.u).min() >= -1.0
         n_modified += a.status == "filtered"
         n_relaxed += a.status == "relaxed"
-    # The sample must exercise the interesting cases, not only free space.
-    assert n_modified > 300 and n_relaxed > 10
+    # The sample must exercise the interesting cases, not only free space (Eq. 11's push-out from
+    # inside the barrier is what makes the bounded QP infeasible).
+    assert n_modified > 300 and (n_relaxed > 10 or not recover)
 
 
 def _fly(sf: SafetyFilter, surface_distance, p0, goal, dt, seconds, v_max=3.0, kp=2.0, kd=2.0):
@@ -302,3 +303,43 @@ def test_invalid_config_names_the_field_and_what_is_allowed():
         FilterConfig(variant="fast")
     with pytest.raises(ValueError, match="robot_semi_axes_m"):
         FilterConfig(robot_semi_axes_m=(0.3, 0.0, 0.1))
+
+
+def _ground(spacing=0.05):
+    from .maps import _frames_to_quats
+
+    xs, ys = np.meshgrid(np.arange(-2, 2, spacing), np.arange(-2, 2, spacing))
+    n = xs.size
+    means = np.stack([xs.ravel(), ys.ravel(), np.zeros(n)], 1)
+    quats = _frames_to_quats(np.tile([0.0, 0, -1], (n, 1)), np.tile([1.0, 0, 0], (n, 1)))
+    return combine((means, quats, np.tile([0.75 * spacing, 0.75 * spacing, 0.002], (n, 1))))
+
+
+def test_landed_vehicle_inside_the_barrier_does_not_take_off_on_its_own_but_may_climb():
+    # Body centre 8 cm above the floor splats: inside the 0.3 m barrier, outside every ellipsoid.
+    sf = SafetyFilter(_ground(), FilterConfig())
+    p, v = np.array([0.0, 0.0, -0.08]), np.zeros(3)
+    hold = sf.filter(p, v, np.zeros(3))
+    assert hold.status == "unchanged" and hold.h_min < 0  # no push-out from the ground
+    climb = sf.filter(p, v, np.array([0.0, 0.0, -2.0]))  # NED: up is -z
+    assert climb.status == "unchanged"
+    descend = sf.filter(p, v, np.array([0.5, 0.0, 1.0]))
+    assert descend.status == "filtered" and descend.u[2] <= 1e-9  # no further into the floor
+    # Sideways inside the barrier closes in on the floor splats ahead: held until it has climbed out.
+    assert abs(descend.u[0]) < 1e-6
+
+
+def test_the_paper_push_out_is_kept_when_configured():
+    sf = SafetyFilter(_ground(), FilterConfig(recover_inside_barrier=True))
+    res = sf.filter(np.array([0.0, 0.0, -0.08]), np.zeros(3), np.zeros(3))
+    assert res.status == "filtered" and res.u[2] < 0  # Eq. (11) lifts the vehicle out of the barrier
+
+
+def test_descending_to_land_in_offboard_stops_above_the_floor():
+    # Landing belongs to PX4's LAND mode (the daemon passes it); an offboard descent is held off.
+    sf = SafetyFilter(_ground(), FilterConfig())
+    p, v, dt = np.array([0.0, 0.0, -1.0]), np.zeros(3), 0.02
+    for _ in range(300):
+        res = sf.filter(p, v, np.clip(3.0 * (np.array([0, 0, 1.0]) - v), -5, 5))
+        p, v = p + v * dt + 0.5 * res.u * dt * dt, v + res.u * dt
+    assert -p[2] >= 0.3 - 0.01 and abs(v[2]) < 0.05
