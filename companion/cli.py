@@ -29,6 +29,13 @@ def build_parser() -> argparse.ArgumentParser:
     bf.add_argument("--alpha", type=float, default=None, help="CBF gain alpha, 1/s (default: FilterConfig's)")
     bf.add_argument("--beta", type=float, default=None, help="CBF gain beta, 1/s (default: FilterConfig's)")
     bf.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    bd = bench_sub.add_parser("daemon", help="setpoint latency added by the daemon vs a plain relay, under load")
+    bd.add_argument("--seconds", type=float, default=10.0, help="measured seconds per path (default 10)")
+    bd.add_argument("--other-rate", type=float, default=1000.0,
+                    help="other traffic the daemon relays, msg/s, half each way (default 1000)")
+    bd.add_argument("--rounds", type=int, default=5,
+                    help="alternating daemon / plain-relay segments per path (default 5)")
+    bd.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
     dm = sub.add_parser("demo", help="the whole loopback on a built-in scene with an adversarial MAVSDK pilot")
@@ -90,6 +97,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"safer-splat: {exc}", file=sys.stderr)
             return 2
         run(args.gaussians, max(1, args.full_steps), config, args.json)
+        return 0
+    if args.command == "bench" and args.bench == "daemon":
+        if not (args.seconds > 0 and args.other_rate >= 0 and args.rounds >= 1):
+            print("safer-splat: --seconds must be > 0, --other-rate >= 0, --rounds >= 1", file=sys.stderr)
+            return 2
+        from .bench_daemon import run as run_bench_daemon
+
+        run_bench_daemon(args.seconds, args.other_rate, args.rounds, args.json)
         return 0
     if args.command == "check-config":
         from .config import ConfigError, load_config
