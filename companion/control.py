@@ -91,14 +91,22 @@ class ControlCore:
         if state in (SafetyState.IDLE, SafetyState.PASSTHROUGH):
             return Command(state, None, None, None, None, transition)
         if state.sends_brake:
-            return Command(state, self._brake(), None, demand, result, transition)
+            return Command(state, self._brake(now_s), None, demand, result, transition)
         return Command(state, result.u, demand.accel_ned, demand, result, transition)
 
-    def _brake(self) -> np.ndarray:
-        """u = -k v scaled into the acceleration box, with the newest velocity known (zero if none)."""
+    def _brake(self, now_s: float) -> np.ndarray:
+        """u = -k v scaled into the acceleration box.
+
+        v is the newest velocity known, propagated from its time with the braking law itself
+        (v(t) = v0 exp(-k t)) so that braking blind on stale odometry decays to a hold instead of
+        repeating the same push (which would fly the vehicle backwards)."""
         vs = self.intake.state
-        v = vs.velocity_ned if vs is not None else np.zeros(3)
-        u = -self.gains.brake_gain_per_s * v
+        if vs is None:
+            return np.zeros(3)
+        k = self.gains.brake_gain_per_s
+        blind_s = max(0.0, now_s - self.intake.received_s)
+        v = vs.velocity_ned * math.exp(-k * blind_s)
+        u = -k * v
         peak = float(np.abs(u).max())
         if peak > self.gains.accel_limit_mps2:
             u = u * (self.gains.accel_limit_mps2 / peak)

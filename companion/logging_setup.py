@@ -50,13 +50,35 @@ def _dumps(obj: Any, **kw) -> str:
         return json.dumps(obj, **kw)
 
 
+class _NeverRaising:
+    """A text stream wrapper whose writes never raise (a closed or broken stdout must not take the
+    control loop down with it); lines that could not be written are counted."""
+
+    def __init__(self, stream: TextIO):
+        self.stream = stream
+        self.lost_lines = 0
+
+    def write(self, text: str) -> int:
+        try:
+            return self.stream.write(text)
+        except (OSError, ValueError):
+            self.lost_lines += 1
+            return 0
+
+    def flush(self) -> None:
+        try:
+            self.stream.flush()
+        except (OSError, ValueError):
+            pass
+
+
 def configure_logging(level: str = "info", stream: TextIO | None = None) -> None:
     """Send structlog and stdlib logging at `level` and above (debug|info|warning|error) to `stream`
     (default: sys.stdout at call time) as JSON lines. Calling it again reconfigures."""
     if level not in LEVELS:
         raise ValueError(f"log level {level!r} is invalid: must be one of {', '.join(LEVELS)}")
     levelno = LEVELS[level]
-    stream = sys.stdout if stream is None else stream
+    stream = _NeverRaising(sys.stdout if stream is None else stream)
     shared = [
         structlog.contextvars.merge_contextvars,
         structlog.processors.add_log_level,

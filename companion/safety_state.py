@@ -6,9 +6,11 @@ States and what the daemon sends to the vehicle while in them:
 | ------------ | ----------------------------------------------------------------- | ------------------------------- |
 | passthrough  | the filter is disabled in the config                              | the pilot's setpoints unchanged |
 | idle         | no setpoint stream from a GCS (never started, or it stopped and   | nothing: PX4's own offboard-    |
-|              | the brake-to-hover window has passed)                             | loss failsafe is in charge      |
+|              | the brake-to-hover window has passed), or odometry lost for       | loss failsafe is in charge      |
+|              | longer than that window                                           |                                 |
 | filtering    | setpoints fresh, odometry fresh, a map, the filter deciding       | filtered setpoints              |
-| degraded     | setpoints fresh but odometry stale, no map, or the filter errored | braking setpoints u = -k v      |
+| degraded     | setpoints fresh but odometry stale (for up to `brake_hover_s`),   | braking setpoints u = -k v      |
+|              | no map, or the filter errored                                     | (v propagated while blind)      |
 | braking      | the setpoint stream stopped less than `brake_hover_s` ago         | braking setpoints u = -k v      |
 
 Transitions are evaluated on every safety tick from `SafetyInputs`; each change is returned as a
@@ -96,6 +98,10 @@ class SafetyStateMachine:
             ):
                 return SafetyState.BRAKING, "setpoint stream stopped: braking to hover"
             return SafetyState.IDLE, "no setpoint stream"
+        if i.odometry_age_s > self.odometry_timeout_s + self.brake_hover_s:
+            # Braking blind beyond the window would only guess; PX4's own estimator and
+            # offboard-loss failsafe are better placed, so the daemon goes silent.
+            return SafetyState.IDLE, "odometry lost: silent, PX4 failsafe in charge"
         if i.odometry_age_s > self.odometry_timeout_s:
             return SafetyState.DEGRADED, "odometry stale: braking"
         if not i.map_ready:

@@ -117,21 +117,22 @@ def test_odometry_stale_brakes_instead_of_the_pilot_and_tells_the_gcs(tmp_path):
                                since, timeout_s=20)
         assert text.severity == mavlink.MAV_SEVERITY_CRITICAL
         assert daemon.core.machine.state is SafetyState.DEGRADED
-        brake = _expected_brake(daemon)  # the last velocity the daemon knows, times -k
+        brake = _expected_brake(daemon)  # -k times the last velocity the daemon knows
         assert brake[1] < -0.5
         sent_before = daemon.counters.commands_sent
         wait_until(lambda: daemon.counters.commands_sent > sent_before + 10, timeout_s=20)
         sp = vehicle.setpoint
-        # The vehicle gets the brake, not the pilot's +1 m/s^2 east (which is still streaming).
+        # The vehicle gets braking (decaying from -k v as the blind velocity estimate does), not the
+        # pilot's +1 m/s^2 east, which is still streaming.
         assert np.all(np.isnan(sp.velocity_ned)) and np.all(np.isnan(sp.position_ned))
-        assert np.allclose(sp.accel_ned, brake, atol=1e-4), (sp.accel_ned, brake)
+        assert brake[1] - 1e-4 <= sp.accel_ned[1] < 0.0, (sp.accel_ned, brake)
         assert daemon.core.machine.state is SafetyState.DEGRADED
 
 
 def test_odometry_stale_braking_does_not_fly_the_vehicle_backwards(tmp_path):
-    # "Braking" with the last velocity known keeps pushing against a motion that has already stopped:
-    # while the pilot keeps streaming, nothing may accelerate the vehicle beyond the speed it had
-    # when its odometry was lost, in any direction.
+    # Braking with the last velocity known would keep pushing against a motion that has already
+    # stopped: while the pilot keeps streaming, nothing may accelerate the vehicle beyond the speed it
+    # had when its odometry was lost, in any direction.
     with rig(tmp_path) as (vehicle, daemon, ports), _client(ports["gcs"]) as client:
         _offboard_with(client, daemon, (0.0, 1.0, 0.0))
         wait_until(lambda: vehicle.truth().v_ned[1] > 0.5, timeout_s=30, what="moving east")
@@ -141,7 +142,10 @@ def test_odometry_stale_braking_does_not_fly_the_vehicle_backwards(tmp_path):
         speed_at_loss = float(np.linalg.norm(daemon.intake.state.velocity_ned))
         t_end = vehicle.truth().t_s + 4.0
         wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=60)
-        assert vehicle.truth().mode == "OFFBOARD"  # the daemon's setpoints kept it there
+        # Blind longer than the brake window: the daemon went silent and PX4's offboard-loss
+        # failsafe holds the vehicle, although the pilot is still streaming.
+        client.wait_msg("STATUSTEXT", lambda m: m.text.startswith("SafeSplat idle: odometry lost"), since, 20)
+        assert vehicle.truth().mode != "OFFBOARD"
         t_loss = t_end - 4.0
     log = read_log(tmp_path / "truth.csv")
     after = log["t_s"] >= t_loss

@@ -97,8 +97,8 @@ def test_stale_odometry_no_map_and_stream_loss_brake_and_then_go_silent():
     core = _core()
     core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
     core.on_setpoint(accel((1.0, 0, 0)), 0.0)
-    cmd = core.tick(0.3)  # odometry 0.3 s old > 0.2 s
-    assert cmd.state is SafetyState.DEGRADED and cmd.u_ned[0] == pytest.approx(-2.0)
+    cmd = core.tick(0.3)  # odometry 0.3 s old > 0.2 s: brake, with v propagated by the braking law
+    assert cmd.state is SafetyState.DEGRADED and cmd.u_ned[0] == pytest.approx(-2.0 * math.exp(-2.0 * 0.3))
     core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.3)
     core.map_ready = False
     assert core.tick(0.35).state is SafetyState.DEGRADED
@@ -109,6 +109,24 @@ def test_stale_odometry_no_map_and_stream_loss_brake_and_then_go_silent():
     assert cmd.state is SafetyState.BRAKING and cmd.u_ned[0] < 0
     core.intake.update(odometry((0, 0, -1), (0.0, 0, 0)), 2.1)
     cmd = core.tick(2.1)
+    assert cmd.state is SafetyState.IDLE and cmd.u_ned is None
+
+
+def test_braking_blind_decays_to_a_hold_then_goes_silent():
+    core = _core()
+    core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
+    core.on_setpoint(accel((1.0, 0, 0)), 0.0)
+    v, u_seen, t = 1.0, [], 0.22
+    while t < 1.7:  # stream fresh, odometry stale: degraded; integrate what the vehicle is told
+        core.on_setpoint(accel((1.0, 0, 0)), t)
+        u = core.tick(t).u_ned
+        u_seen.append(u[0])
+        v += u[0] * 0.02
+        t += 0.02
+    assert all(x < 0 for x in u_seen) and abs(u_seen[-1]) < 0.2 * abs(u_seen[0])
+    assert v > -0.05  # it stopped; it was not flown backwards
+    core.on_setpoint(accel((1.0, 0, 0)), 1.8)
+    cmd = core.tick(1.8)  # odometry 1.8 s old: beyond timeout + window
     assert cmd.state is SafetyState.IDLE and cmd.u_ned is None
 
 

@@ -30,7 +30,7 @@ def test_starts_idle_and_filters_once_everything_is_fresh():
     "kw, reason",
     [
         (dict(odometry_age_s=0.5), "odometry stale"),
-        (dict(odometry_age_s=math.inf), "odometry stale"),
+        (dict(odometry_age_s=1.6), "odometry stale"),  # within the 1.5 s brake window past the timeout
         (dict(map_ready=False), "no map"),
         (dict(filter_error=True), "filter could not decide"),
     ],
@@ -75,3 +75,12 @@ def test_disabled_filter_is_passthrough_and_reported_active():
 def test_bad_timeouts_are_rejected():
     with pytest.raises(ValueError):
         SafetyStateMachine(0.0, 0.2, 1.0)
+
+
+def test_odometry_lost_beyond_the_brake_window_goes_silent():
+    sm = _sm()
+    sm.step(_inputs())
+    assert sm.step(_inputs(odometry_age_s=0.3)).new is SafetyState.DEGRADED
+    t = sm.step(_inputs(odometry_age_s=1.8))  # 0.2 s timeout + 1.5 s window passed
+    assert t.new is SafetyState.IDLE and "PX4 failsafe" in t.reason
+    assert sm.step(_inputs(odometry_age_s=math.inf)) is None
