@@ -72,12 +72,18 @@ def _run_daemon(path: str) -> int:
         print(f"safer-splat: map: {exc}", file=sys.stderr)
         return 2
 
+    try:
+        daemon = Daemon(cfg, start_map)
+    except (ValueError, OSError) as exc:
+        print(f"safer-splat: {exc}", file=sys.stderr)
+        return 2
+
     async def main_async() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, stop.set)
-        await Daemon(cfg, start_map).run(stop)
+        await daemon.run(stop)
 
     asyncio.run(main_async())
     return 0

@@ -27,6 +27,7 @@ from .router import Relay
 from .safety_state import SafetyStateMachine
 from .setpoints import Action, acceleration_setpoint, classify
 from .state_intake import StateIntake
+from .tlog import TlogWriter
 
 log = structlog.get_logger("safer_splat")
 
@@ -89,6 +90,10 @@ class Daemon:
         self._last_command: Command | None = None
         self._last_refusal_text: dict[str, float] = {}
         self.links_up = False  # set once every endpoint is bound / connecting
+        self.tlog = TlogWriter(cfg.telemetry.tlog_path) if cfg.telemetry.tlog_path else None
+        if any(g.signing_key_hex for g in cfg.ground_stations):
+            raise ValueError("ground_stations[].signing_key_hex: MAVLink 2 signing is not implemented yet; "
+                             "remove the key (signed frames are relayed unchanged but not checked)")
 
     # -- map -------------------------------------------------------------------------------------
 
@@ -101,6 +106,8 @@ class Daemon:
     # -- the intercept: every frame passes here first ----------------------------------------------
 
     def _intercept(self, frame, from_endpoint: str) -> bool:
+        if self.tlog is not None:
+            self.tlog.write(frame.raw)
         msg = frame.message()
         if msg is None:
             return False
@@ -141,16 +148,21 @@ class Daemon:
         if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
             ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0,
                                                       frame.src_system, frame.src_component)
-            self.relay.send_own(ack.pack(self.mav), from_endpoint)
+            self._send_own(ack.pack(self.mav), from_endpoint)
         now = self.clock()
         if now - self._last_refusal_text.get(kind, -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
             self._last_refusal_text[kind] = now
             log.warning("message_refused", kind=kind, reason=reason, endpoint=from_endpoint,
                         src_system=frame.src_system, count=self.counters.refused[kind])
             text = telemetry.statustext(f"SafeSplat refused {kind}", mavlink.MAV_SEVERITY_WARNING)
-            self.relay.send_own(text.pack(self.mav), from_endpoint)
+            self._send_own(text.pack(self.mav), from_endpoint)
 
     # -- commands to the vehicle, and telemetry ----------------------------------------------------
+
+    def _send_own(self, raw: bytes, endpoint: str) -> None:
+        self.relay.send_own(raw, endpoint)
+        if self.tlog is not None:
+            self.tlog.write(raw)
 
     def _time_boot_ms(self) -> int:
         return int((self.clock() - self._t0) * 1000)
@@ -162,7 +174,7 @@ class Daemon:
             log.info("safety_state", old=t.old.value, new=t.new.value, reason=t.reason)
             text = telemetry.transition_text(t).pack(self.mav)
             for name in self.gcs_names:
-                self.relay.send_own(text, name)
+                self._send_own(text, name)
             sdnotify.status(f"{t.new.value}: {t.reason}")
         self._last_command = cmd
         if self.recorder is not None:
@@ -170,7 +182,7 @@ class Daemon:
         if cmd.u_ned is None:
             return
         sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target)
-        self.relay.send_own(sp.pack(self.mav), VEHICLE)
+        self._send_own(sp.pack(self.mav), VEHICLE)
         self.counters.commands_sent += 1
 
     async def _safety_tick(self) -> None:
@@ -190,7 +202,7 @@ class Daemon:
         while True:
             hb = telemetry.heartbeat(self.core.machine.state).pack(self.mav)
             for name in [VEHICLE, *self.gcs_names]:
-                self.relay.send_own(hb, name)
+                self._send_own(hb, name)
             await asyncio.sleep(1.0 / self.cfg.companion.heartbeat_hz)
 
     async def _telemetry(self) -> None:
@@ -203,7 +215,7 @@ class Daemon:
                                             self.clock() - self._map_time):
                 raw = m.pack(self.mav)
                 for name in self.gcs_names:
-                    self.relay.send_own(raw, name)
+                    self._send_own(raw, name)
             await asyncio.sleep(1.0 / self.cfg.telemetry.rate_hz)
 
     # -- lifecycle -------------------------------------------------------------------------------
@@ -228,4 +240,6 @@ class Daemon:
                 t.cancel()
             await asyncio.gather(*tasks, waiter, return_exceptions=True)
             await self.relay.close()
+            if self.tlog is not None:
+                self.tlog.close()
             log.info("daemon_stopped", counters=vars(self.counters), relay=self.relay.counters.as_dict())

@@ -36,6 +36,8 @@ ground_stations:
     url: udpin:0.0.0.0:14550
     # MAVLink 2 signing key for this link: null (unsigned) or 64 hex characters (32 bytes), in
     # quotes. Generate with `openssl rand -hex 32`; keep the file readable by the service only.
+    # NOT IMPLEMENTED YET: `safer-splat run` refuses to start with a key set (signed frames are
+    # relayed unchanged, but not checked or signed).
     signing_key_hex: null
 
 # This daemon as a MAVLink component (same system id as the vehicle).

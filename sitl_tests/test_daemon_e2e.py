@@ -166,3 +166,27 @@ def test_gcs_silence_brakes_to_hover_then_hands_over_to_px4_failsafe(tmp_path):
         # The daemon went silent; PX4's offboard-loss failsafe leaves OFFBOARD for hold.
         wait_until(lambda: vehicle.truth().mode != "OFFBOARD", timeout_s=20)
         assert abs(vehicle.truth().v_ned[0]) < 0.3  # it had braked to (near) hover
+
+
+def test_tlog_records_the_traffic_in_the_format_pymavlink_reads(tmp_path):
+    from pymavlink import mavutil
+
+    tlog = tmp_path / "flight.tlog"
+    with loopback(tmp_path, telemetry={"tlog_path": str(tlog)}) as (vehicle, daemon, client):
+        _offboard_with(client, daemon, (0.0, 0.2, 0.0))
+        wait_until(lambda: daemon.counters.commands_sent > 20, timeout_s=20)
+    reader = mavutil.mavlink_connection(str(tlog))
+    seen = {}
+    while (m := reader.recv_match()) is not None:
+        seen.setdefault((m.get_type(), m.get_srcComponent()), 0)
+        seen[(m.get_type(), m.get_srcComponent())] += 1
+    assert seen.get(("ODOMETRY", 1), 0) > 10  # the vehicle's telemetry
+    assert seen.get(("SET_POSITION_TARGET_LOCAL_NED", 191), 0) > 10  # the daemon's filtered setpoints
+    assert seen.get(("HEARTBEAT", 191), 0) >= 1
+
+
+def test_a_signing_key_is_refused_until_signing_is_implemented():
+    cfg = config_from_dict({"ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14999",
+                                                 "signing_key_hex": "ab" * 32}]})
+    with pytest.raises(ValueError, match="signing is not implemented"):
+        Daemon(cfg, None)
