@@ -364,7 +364,8 @@ class PolicyConfig:
 
     velocity_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
     position_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
-    global_setpoints: str = _setting("refuse", choice(*CONVERT_OR_REFUSE))
+    # Converting global setpoints needs the local frame's global origin: not implemented, so refuse only.
+    global_setpoints: str = _setting("refuse", choice("refuse"))
     attitude_targets: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     manual_control: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     rc_override: str = _setting("refuse", choice(*REFUSE_OR_PASS))

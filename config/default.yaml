@@ -117,7 +117,8 @@ policy:
   velocity_setpoints: convert
   # SET_POSITION_TARGET_LOCAL_NED with position fields: convert or refuse.
   position_setpoints: convert
-  # SET_POSITION_TARGET_GLOBAL_INT: convert or refuse.
+  # SET_POSITION_TARGET_GLOBAL_INT: refuse (converting needs the global origin of the local frame;
+  # not implemented yet).
   global_setpoints: refuse
   # SET_ATTITUDE_TARGET: refuse or pass.
   attitude_targets: refuse
