@@ -34,6 +34,7 @@ log = structlog.get_logger("safer_splat")
 VEHICLE = "vehicle"
 _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
 _REFUSAL_TEXT_PERIOD_S = 1.0
+COUNTERS_LOG_PERIOD_S = 10.0
 
 
 def make_endpoint(name: str, url: LinkUrl):
@@ -218,12 +219,28 @@ class Daemon:
                     self._send_own(raw, name)
             await asyncio.sleep(1.0 / self.cfg.telemetry.rate_hz)
 
+    def counters_snapshot(self) -> dict:
+        """Per-endpoint link counters, relay counters and the daemon's own, as plain dicts."""
+        return {
+            "links": {name: ep.counters.as_dict() for name, ep in self.relay.endpoints.items()},
+            "relay": self.relay.counters.as_dict(),
+            "daemon": vars(self.counters),
+            "refusals": dict(self.core.refusals),
+            "state_rejected": dict(self.intake.rejected),
+        }
+
+    async def _log_counters(self) -> None:
+        while True:
+            await asyncio.sleep(COUNTERS_LOG_PERIOD_S)
+            log.info("counters", state=self.core.machine.state.value, **self.counters_snapshot())
+
     # -- lifecycle -------------------------------------------------------------------------------
 
     async def run(self, stop: asyncio.Event) -> None:
         await self.relay.start()
         self.links_up = True
-        tasks = [asyncio.create_task(coro) for coro in (self._safety_tick(), self._heartbeat(), self._telemetry())]
+        tasks = [asyncio.create_task(coro) for coro in (self._safety_tick(), self._heartbeat(), self._telemetry(),
+                                                          self._log_counters())]
         log.info("daemon_started", endpoints=list(self.relay.endpoints), map_size=self.safety_filter.map_size,
                  filter_enabled=self.cfg.control.enabled)
         try:
@@ -242,4 +259,4 @@ class Daemon:
             await self.relay.close()
             if self.tlog is not None:
                 self.tlog.close()
-            log.info("daemon_stopped", counters=vars(self.counters), relay=self.relay.counters.as_dict())
+            log.info("daemon_stopped", **self.counters_snapshot())

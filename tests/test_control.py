@@ -169,3 +169,16 @@ def test_slow_setpoint_stream_cannot_carry_the_vehicle_through_a_wall():
         p, v = p + v * dt + 0.5 * u * dt * dt, v + u * dt
         min_gap = min(min_gap, 2.0 - p[0])
     assert min_gap >= 0.3 - 0.01  # robot radius + eps, less a zero-order-hold allowance
+
+
+def test_daemon_counter_snapshot_has_every_link_and_stage():
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14998"},
+                            "ground_stations": [{"name": "a", "url": "udpin:127.0.0.1:14997"},
+                                                {"name": "b", "url": "udpout:127.0.0.1:14996"}]})
+    snap = Daemon(cfg, None).counters_snapshot()
+    assert set(snap["links"]) == {"vehicle", "a", "b"}
+    assert {"rx_msgs", "rx_bytes", "crc_errors", "seq_gaps", "drops"} <= set(snap["links"]["a"])
+    assert "forwarded" in snap["relay"] and "setpoints_filtered" in snap["daemon"]
