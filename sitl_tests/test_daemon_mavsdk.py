@@ -26,25 +26,12 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa:
 from sitl_tests.ground_truth import read_log  # noqa: E402
 from sitl_tests.test_daemon_failures import rig  # noqa: E402
 from sitl_tests.vehicle_testing import RawClient, wait_until  # noqa: E402
+from sitl_tests.vehicle_testing import async_wait_for as wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
 
 PUSH_MPS2 = 2.5  # straight north, at the wall face 3 m ahead
 PUSH_S = 4.0  # sim seconds of pushing
-
-
-async def wait_for(cond, timeout_s: float = 30.0, poll_s: float = 0.05, what: str = "condition"):
-    async def loop():
-        while True:
-            v = await cond()
-            if v:
-                return v
-            await asyncio.sleep(poll_s)
-
-    try:
-        return await asyncio.wait_for(loop(), timeout_s)
-    except asyncio.TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
 
 
 async def _first(agen, timeout_s: float = 30.0, what: str = "stream"):

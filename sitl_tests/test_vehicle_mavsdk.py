@@ -23,25 +23,12 @@ from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
 from sitl_tests.ground_truth import read_log  # noqa: E402
-from sitl_tests.vehicle import SimVehicle, VehicleConfig  # noqa: E402
+from sitl_tests.vehicle import SimVehicle, VehicleConfig
+from sitl_tests.vehicle_testing import async_wait_for as wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 
 ACCEL_MAX = 2.0  # m/s^2, the box pilot's own limit
-
-
-async def wait_for(cond, timeout_s: float = 30.0, poll_s: float = 0.05, what: str = "condition"):
-    async def loop():
-        while True:
-            v = await cond()
-            if v:
-                return v
-            await asyncio.sleep(poll_s)
-
-    try:
-        return await asyncio.wait_for(loop(), timeout_s)
-    except asyncio.TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
 
 
 async def fly_to(tele: TelemetryAsync, off: OffboardAsync, wp, tol_m=0.15, timeout_s=40.0):

@@ -8,6 +8,8 @@ asserts on wall-clock speed.
 
 from __future__ import annotations
 
+import asyncio
+
 import threading
 import time
 from typing import Callable
@@ -151,3 +153,18 @@ class RawClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+async def async_wait_for(cond, timeout_s: float = 30.0, poll_s: float = 0.05, what: str = "condition"):
+    """Await cond() (a coroutine function) until it is truthy; return its value or raise at the deadline."""
+    async def loop():
+        while True:
+            v = await cond()
+            if v:
+                return v
+            await asyncio.sleep(poll_s)
+
+    try:
+        return await asyncio.wait_for(loop(), timeout_s)
+    except asyncio.TimeoutError:
+        raise AssertionError(f"timed out waiting for {what}") from None
