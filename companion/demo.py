@@ -61,6 +61,9 @@ def run_demo(scene: str = "room", duration_s: float = 90.0, seed: int = 0, out_d
     from sitl_tests.scenes import load_scene
     from sitl_tests.vehicle import SimVehicle, VehicleConfig
 
+    from .logging_setup import configure_logging
+
+    configure_logging("warning")  # the demo speaks in its own lines; warnings (refusals) still show
     say = (lambda *a: None) if quiet else (lambda *a: print("demo:", *a, flush=True))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
