@@ -190,3 +190,31 @@ def test_a_signing_key_is_refused_until_signing_is_implemented():
                                                  "signing_key_hex": "ab" * 32}]})
     with pytest.raises(ValueError, match="signing is not implemented"):
         Daemon(cfg, None)
+
+
+REFUSED_ROWS = {
+    "manual_control": (lambda m: m.manual_control_send(1, 500, 0, 500, 0, 0), "manual_control"),
+    "attitude_target": (lambda m: m.set_attitude_target_send(0, 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.6), "setpoints"),
+    "rc_override": (lambda m: m.rc_channels_override_send(1, 1, *([1600] * 8)), "ignored_rc_channels_override"),
+    "global_setpoint": (lambda m: m.set_position_target_global_int_send(
+        0, 1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3135, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0), "setpoints"),
+    "mission_start": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0),
+                      "command_300"),
+    "auto_mode": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 4, 0, 0, 0, 0),
+                  "command_176"),
+}
+
+
+def test_every_refused_row_of_the_policy_table_never_reaches_the_vehicle(tmp_path):
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        for kind, (send, vehicle_counter) in REFUSED_ROWS.items():
+            before = vehicle.counters().get(vehicle_counter, 0)
+            for _ in range(5):
+                client.send(send)
+            wait_until(lambda kind=kind: daemon.counters.refused.get(kind, 0) >= 5, timeout_s=20, what=kind)
+            # A command the daemon passes, sent after: once its ack is back, the refused ones would have
+            # arrived too if they had been forwarded.
+            assert client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION).result == 0
+            assert vehicle.counters().get(vehicle_counter, 0) == before, kind
+        land = client.command(mavlink.MAV_CMD_NAV_LAND)  # PX4's own land passes
+        assert land.result == mavlink.MAV_RESULT_ACCEPTED
