@@ -47,7 +47,7 @@ def query_ball(position: np.ndarray, velocity: np.ndarray, u: np.ndarray, rho: f
 def static_ball(position: np.ndarray, velocity: np.ndarray, u_max: float, rho: float, alpha: float, beta: float):
     """Centre and radius of D(p, v) of (P2): contains the ball of (P1) for every |u| <= u_max."""
     k = alpha * beta
-    speed = float(np.linalg.norm(velocity))
+    speed = math.sqrt(float(velocity @ velocity))
     radius = u_max / k + math.sqrt(((alpha + beta) * speed + u_max) ** 2 / (k * k) + rho * rho)
     return position + (alpha + beta) * velocity / k, radius
 

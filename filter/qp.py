@@ -13,6 +13,7 @@ and, for the hard QP, satisfies every row to `ROW_TOLERANCE`.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -30,9 +31,14 @@ class QPOutcome(NamedTuple):
     status: str  # "optimal", "infeasible" or "failed: <reason>"
 
 
+def row_norms(a: np.ndarray) -> np.ndarray:
+    """|a_i| for rows (K,3)."""
+    return np.sqrt(np.einsum("ij,ij->i", a, a))
+
+
 def row_slack(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> np.ndarray:
     """a u - b scaled to the row tolerance: a row is satisfied iff the value is >= -1."""
-    scale = ROW_TOLERANCE * (1.0 + np.abs(b) + np.linalg.norm(a, axis=1) * float(np.linalg.norm(u)))
+    scale = ROW_TOLERANCE * (1.0 + np.abs(b) + row_norms(a) * math.sqrt(float(u @ u)))
     return (a @ u - b) / scale
 
 
@@ -65,7 +71,7 @@ def _polish(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, u: np
     and it stays in the box (the caller checks the rows); otherwise the solver's answer stands.
     """
     resid = a @ u - b
-    rows = np.flatnonzero(resid <= 1e-6 * (1.0 + np.abs(b) + np.sqrt((a * a).sum(1)) * float(np.sqrt(u @ u))))
+    rows = np.flatnonzero(resid <= 1e-6 * (1.0 + np.abs(b) + row_norms(a) * math.sqrt(float(u @ u))))
     upper, lower = np.flatnonzero(u >= u_max * (1 - 1e-9)), np.flatnonzero(u <= -u_max * (1 - 1e-9))
     n_active = rows.size + upper.size + lower.size
     if n_active == 0 or n_active > 3:

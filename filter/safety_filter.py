@@ -282,7 +282,8 @@ class _Step:
         """Ellipsoids whose bounding sphere meets B(centre, radius), or a superset of them: the
         answer of an earlier query of this step whose ball contains this one is reused."""
         for c0, r0, idx in self._balls:
-            if float(np.linalg.norm(centre - c0)) + radius <= r0:
+            d = centre - c0
+            if math.sqrt(float(d @ d)) + radius <= r0:
                 return idx
         idx = self.m.index.query(centre, radius)
         self._balls.append((centre, radius, idx))
@@ -335,7 +336,7 @@ class _Step:
         while True:
             new = self.cache.missing(cand)
             if new.size > c.eval_batch:
-                reach = np.linalg.norm(self.m.means[new] - centre, axis=1) - self.m.radii[new]
+                reach = qp.row_norms(self.m.means[new] - centre) - self.m.radii[new]
                 new = np.sort(new[np.argpartition(reach, c.eval_batch)[: c.eval_batch]])
             self.evaluate(new)
             pending = self.cache.missing(cand)
@@ -345,7 +346,7 @@ class _Step:
             fresh = (qp.row_slack(a, b, u) < -1.0) & ~np.isin(known, active)
             if fresh.any():
                 # Most violated first, by distance to the row's half-space in command space.
-                depth = (b[fresh] - a[fresh] @ u) / (np.linalg.norm(a[fresh], axis=1) + 1e-300)
+                depth = (b[fresh] - a[fresh] @ u) / (qp.row_norms(a[fresh]) + 1e-300)
                 return known[fresh][np.argsort(-depth, kind="stable")[: c.rows_per_round]]
             if pending.size == 0:
                 return known[:0]
@@ -426,7 +427,7 @@ class _Step:
         variant applies the same exact rule.
         """
         m, robot, c = self.m, self.robot, self.c
-        speed = float(np.linalg.norm(self.v_f))
+        speed = math.sqrt(float(self.v_f @ self.v_f))
         a_brake = c.accel_limit_mps2 * robot.min_stretch
         tol = c.stop_speed_tolerance_mps * robot.min_stretch
         if speed <= tol:
@@ -436,7 +437,7 @@ class _Step:
         if idx.size == 0:
             return False
         to_centre = m.means[idx] - self.p_f
-        dist_c = np.linalg.norm(to_centre, axis=1)
+        dist_c = qp.row_norms(to_centre)
         radii = m.radii[idx]
         with np.errstate(divide="ignore", invalid="ignore"):
             cos_to_centre = np.clip((to_centre @ self.v_f) / (dist_c * speed), -1.0, 1.0)
@@ -450,7 +451,7 @@ class _Step:
         pos = self.evaluate(maybe)
         outside = self.cache.phi[pos] > 0
         a_f = self.cache.a_filter[pos][outside]  # 2 (p - y*) in the filter frame
-        dist = 0.5 * np.linalg.norm(a_f, axis=1)
+        dist = 0.5 * qp.row_norms(a_f)
         closing = -(a_f @ self.v_f) / np.maximum(2.0 * dist, 1e-300)
         gap = np.maximum(dist - robot.rho, 0.0)
         return bool(np.any((closing > 0) & (closing * closing > 2.0 * a_brake * gap + tol * tol)))
