@@ -32,6 +32,12 @@ from .tlog import TlogWriter
 log = structlog.get_logger("safer_splat")
 
 VEHICLE = "vehicle"
+#: Message ids of everything in the policy table (setpoints, attitude, sticks, RC override, commands).
+VEHICLE_MOVING_IDS = frozenset({
+    mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT,
+    mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL,
+    mavlink.MAVLINK_MSG_ID_RC_CHANNELS_OVERRIDE, mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
+})
 _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
 _REFUSAL_TEXT_PERIOD_S = 1.0
 COUNTERS_LOG_PERIOD_S = 10.0
@@ -111,6 +117,10 @@ class Daemon:
             self.tlog.write(frame.raw)
         msg = frame.message()
         if msg is None:
+            # A vehicle-moving message that does not decode must not slip through unfiltered.
+            if from_endpoint != VEHICLE and self.cfg.control.enabled and frame.msgid in VEHICLE_MOVING_IDS:
+                self.counters.refused["undecodable"] = self.counters.refused.get("undecodable", 0) + 1
+                return True
             return False
         now = self.clock()
         if from_endpoint == VEHICLE:

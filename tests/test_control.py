@@ -182,3 +182,26 @@ def test_daemon_counter_snapshot_has_every_link_and_stage():
     assert set(snap["links"]) == {"vehicle", "a", "b"}
     assert {"rx_msgs", "rx_bytes", "crc_errors", "seq_gaps", "drops"} <= set(snap["links"]["a"])
     assert "forwarded" in snap["relay"] and "setpoints_filtered" in snap["daemon"]
+
+
+def test_a_vehicle_moving_frame_that_does_not_decode_is_dropped_not_relayed(monkeypatch):
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+    from companion.mavlink_frames import FrameSplitter
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14995"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14994"}]})
+    daemon = Daemon(cfg, None)
+    mav = mavlink.MAVLink(None, srcSystem=245, srcComponent=190)
+    frame = FrameSplitter().feed(accel((3.0, 0, 0)).pack(mav), final=True)[0]
+    hb = FrameSplitter().feed(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3).pack(mav), final=True)[0]
+
+    class Broken:
+        def decode(self, raw):
+            raise mavlink.MAVError("payload does not decode")
+
+    monkeypatch.setattr("companion.mavlink_frames._decoder", lambda dialect: Broken())
+    assert frame.message() is None and hb.message() is None
+    assert daemon._intercept(frame, "gcs") is True
+    assert daemon.counters.refused == {"undecodable": 1}
+    assert daemon._intercept(hb, "gcs") is False  # anything else is relayed as a router would
