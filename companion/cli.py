@@ -44,9 +44,33 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise")
     dm.add_argument("--out", default="demo_out", help="folder for demo.png, report.json, truth.csv")
     dm.add_argument("--quiet", action="store_true", help="print only the report")
+    st = sub.add_parser("status", help="print the counters a running daemon wrote to telemetry.status_path")
+    st.add_argument("file", help="the status JSON file (config telemetry.status_path)")
     rn = sub.add_parser("run", help="run the companion daemon")
     rn.add_argument("--config", required=True, help="the YAML config file (see config/default.yaml)")
     return parser
+
+
+def _print_status(path: str) -> int:
+    """`safer-splat status FILE`: the daemon's last counters, per link; exit 2 if unreadable."""
+    import json
+    import time
+
+    try:
+        snap = json.loads(open(path, encoding="utf-8").read())
+        links = snap["links"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"safer-splat: {path}: not a daemon status file ({exc})", file=sys.stderr)
+        return 2
+    age = time.time() - float(snap.get("time_unix_s", 0.0))
+    print(f"state {snap.get('state', '?')}, written {age:.0f} s ago")
+    keys = ["rx_msgs", "tx_msgs", "crc_errors", "parse_errors", "seq_gaps", "drops", "rx_drops"]
+    print(f"{'link':<12}" + "".join(f"{k:>13}" for k in keys))
+    for name, c in links.items():
+        print(f"{name:<12}" + "".join(f"{c.get(k, 0):>13}" for k in keys))
+    print("relay: " + ", ".join(f"{k}={v}" for k, v in snap.get("relay", {}).items()))
+    print("daemon: " + ", ".join(f"{k}={v}" for k, v in snap.get("daemon", {}).items()))
+    return 0
 
 
 def _run_daemon(path: str) -> int:
@@ -126,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "run":
         return _run_daemon(args.config)
+    if args.command == "status":
+        return _print_status(args.file)
     if args.command == "demo":
         from .demo import run_demo
 

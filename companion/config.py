@@ -408,6 +408,7 @@ class MapConfig:
 class TelemetryConfig:
     rate_hz: float = _setting(4.0, number(0.0, 50.0, lo_open=True, unit="Hz"))
     tlog_path: str | None = _setting(None, optional_path)
+    status_path: str | None = _setting(None, optional_path)
 
 
 LOG_LEVELS = ("debug", "info", "warning", "error")

@@ -8,10 +8,13 @@ Telemetry from the vehicle feeds the state intake on the way through (it is stil
 from __future__ import annotations
 
 import asyncio
+import json
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import structlog
@@ -41,6 +44,17 @@ VEHICLE_MOVING_IDS = frozenset({
 _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
 _REFUSAL_TEXT_PERIOD_S = 1.0
 COUNTERS_LOG_PERIOD_S = 10.0
+
+
+def write_status(path: str, snapshot: dict) -> None:
+    """Replace the status file atomically (write a sibling, then rename); errors are logged, not raised."""
+    target = Path(path)
+    tmp = target.with_name(target.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps({"time_unix_s": time.time(), **snapshot}, default=str))
+        os.replace(tmp, target)
+    except OSError as exc:
+        log.warning("status_write_failed", path=path, error=str(exc))
 
 
 def make_endpoint(name: str, url: LinkUrl):
@@ -242,7 +256,10 @@ class Daemon:
     async def _log_counters(self) -> None:
         while True:
             await asyncio.sleep(COUNTERS_LOG_PERIOD_S)
-            log.info("counters", state=self.core.machine.state.value, **self.counters_snapshot())
+            snap = {"state": self.core.machine.state.value, **self.counters_snapshot()}
+            log.info("counters", **snap)
+            if self.cfg.telemetry.status_path:
+                write_status(self.cfg.telemetry.status_path, snap)
 
     # -- lifecycle -------------------------------------------------------------------------------
 

@@ -153,6 +153,9 @@ telemetry:
   # MAVLink telemetry log (.tlog) of every message, or null for none. On the drone use
   # /var/log/safer-splat/flight.tlog (the service may only write there and in /var/lib/safer-splat).
   tlog_path: null
+  # JSON file the daemon rewrites every 10 s with its counters (per link, relay, refusals, safety state),
+  # or null for none; `safer-splat status FILE` prints it. On the drone: /var/lib/safer-splat/status.json.
+  status_path: null
 
 logging:
   # JSON-lines log level on stdout (journald): debug, info, warning or error.

@@ -205,3 +205,20 @@ def test_a_vehicle_moving_frame_that_does_not_decode_is_dropped_not_relayed(monk
     assert daemon._intercept(frame, "gcs") is True
     assert daemon.counters.refused == {"undecodable": 1}
     assert daemon._intercept(hb, "gcs") is False  # anything else is relayed as a router would
+
+
+def test_status_file_round_trip_through_safer_splat_status(tmp_path, capsys):
+    from companion.cli import main
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon, write_status
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14993"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14992"}]})
+    path = tmp_path / "status.json"
+    write_status(str(path), {"state": "idle", **Daemon(cfg, None).counters_snapshot()})
+    assert main(["status", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "state idle" in out and "vehicle" in out and "gcs" in out and "crc_errors" in out
+    path.write_text("{broken")
+    assert main(["status", str(path)]) == 2
+    assert "not a daemon status file" in capsys.readouterr().err
