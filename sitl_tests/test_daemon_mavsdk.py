@@ -26,6 +26,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa:
 from sitl_tests.ground_truth import read_log  # noqa: E402
 from sitl_tests.test_daemon_failures import rig  # noqa: E402
 from sitl_tests.vehicle_testing import RawClient, wait_until  # noqa: E402
+from sitl_tests.vehicle_testing import arm_and_start_offboard  # noqa: E402
 from sitl_tests.vehicle_testing import async_wait_for as wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(150)
@@ -71,14 +72,7 @@ async def _fly(vehicle, daemon, port: int) -> dict:
             mode = await _first(tele.subscribe_flight_mode(), what="flight_mode")
             assert mode == FlightMode.HOLD
 
-            await action.arm()
-            await wait_for(tele.armed, what="armed telemetry")
-            await off.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))  # setpoints first
-            await off.start()
-
-            async def in_offboard():
-                return await tele.flight_mode() == FlightMode.OFFBOARD
-            await wait_for(in_offboard, what="offboard mode")
+            await arm_and_start_offboard(action, off, tele)
             assert vehicle.truth().mode == "OFFBOARD"
 
             t_end = vehicle.truth().t_s + PUSH_S

@@ -24,6 +24,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryA
 
 from sitl_tests.ground_truth import read_log  # noqa: E402
 from sitl_tests.vehicle import SimVehicle, VehicleConfig
+from sitl_tests.vehicle_testing import arm_and_start_offboard  # noqa: E402
 from sitl_tests.vehicle_testing import async_wait_for as wait_for  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
@@ -88,14 +89,7 @@ async def _box_flight(vehicle: SimVehicle) -> None:
         assert await param.get_param_float("COM_OF_LOSS_T") == pytest.approx(1.0)
         assert await param.get_param_int("SYS_HITL") == 0
 
-        await action.arm()
-        await wait_for(tele.armed, what="armed telemetry")
-        await off.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))  # setpoints first
-        await off.start()
-
-        async def in_offboard():
-            return await tele.flight_mode() == FlightMode.OFFBOARD
-        await wait_for(in_offboard, what="offboard mode")
+        await arm_and_start_offboard(action, off, tele)
 
         for wp in ((0, 0, -2), (2, 0, -2), (2, 2, -2), (0, 2, -2), (0, 0, -2)):
             await fly_to(tele, off, wp)

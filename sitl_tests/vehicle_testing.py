@@ -168,3 +168,20 @@ async def async_wait_for(cond, timeout_s: float = 30.0, poll_s: float = 0.05, wh
         return await asyncio.wait_for(loop(), timeout_s)
     except asyncio.TimeoutError:
         raise AssertionError(f"timed out waiting for {what}") from None
+
+
+async def arm_and_start_offboard(action, offboard, telemetry) -> None:
+    """MAVSDK: arm, send a first (zero) acceleration setpoint as PX4 requires, start offboard, and
+    wait until the vehicle reports OFFBOARD."""
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed
+    from mavsdk.asyncio.plugins.telemetry import FlightMode
+
+    await action.arm()
+    await async_wait_for(telemetry.armed, what="armed telemetry")
+    await offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
+    await offboard.start()
+
+    async def in_offboard():
+        return await telemetry.flight_mode() == FlightMode.OFFBOARD
+
+    await async_wait_for(in_offboard, what="offboard mode")
