@@ -8,10 +8,11 @@ or a malformed header raise `PlyError` with what is wrong.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .gaussians import Gaussians
 
 _TYPES = {
     "char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
@@ -20,40 +21,13 @@ _TYPES = {
 }
 _REQUIRED = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
              "rot_0", "rot_1", "rot_2", "rot_3"]
-SH_C0 = 0.28209479177387814  # degree-0 spherical harmonic; colour = 0.5 + SH_C0 * f_dc
 
 
 class PlyError(ValueError):
     """A PLY file that is not a readable 3DGS map; the message says why."""
 
 
-@dataclass(frozen=True)
-class GaussianPly:
-    """Raw 3DGS parameters as stored: means (K,3), log_scales (K,3), quats_wxyz (K,4), opacity_logits (K,),
-    f_dc (K,3), f_rest (K,M) (SH coefficients beyond degree 0, may have M = 0)."""
-
-    means: np.ndarray
-    log_scales: np.ndarray
-    quats_wxyz: np.ndarray
-    opacity_logits: np.ndarray
-    f_dc: np.ndarray
-    f_rest: np.ndarray
-
-    def __len__(self) -> int:
-        return self.means.shape[0]
-
-    def semi_axes(self, confidence_scale: float = 1.0) -> np.ndarray:
-        """1-sigma semi-axes in metres, times the confidence factor (SPEC.md section 3)."""
-        return np.exp(self.log_scales) * confidence_scale
-
-    def opacities(self) -> np.ndarray:
-        return 1.0 / (1.0 + np.exp(-self.opacity_logits))
-
-    def colours(self) -> np.ndarray:
-        return np.clip(0.5 + SH_C0 * self.f_dc, 0.0, 1.0)
-
-
-def read_ply(path: str | Path) -> GaussianPly:
+def read_ply(path: str | Path) -> Gaussians:
     data = Path(path).read_bytes()
     end = data.find(b"end_header\n")
     if not data.startswith(b"ply\n") or end < 0:
@@ -95,7 +69,7 @@ def read_ply(path: str | Path) -> GaussianPly:
     def cols(keys):
         return np.stack([v[k].astype(np.float64) for k in keys], axis=1) if keys else np.zeros((count, 0))
 
-    return GaussianPly(
+    return Gaussians(
         means=cols(["x", "y", "z"]),
         log_scales=cols(["scale_0", "scale_1", "scale_2"]),
         quats_wxyz=cols(["rot_0", "rot_1", "rot_2", "rot_3"]),
@@ -105,7 +79,7 @@ def read_ply(path: str | Path) -> GaussianPly:
     )
 
 
-def write_ply(path: str | Path, g: GaussianPly) -> None:
+def write_ply(path: str | Path, g: Gaussians) -> None:
     """Write the INRIA layout, float32 properties, normals zero."""
     k = len(g)
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from companion.map_source import load_map
-from mapping.ply import GaussianPly, PlyError, write_ply
+from mapping.gaussians import Gaussians
+from mapping.ply import PlyError, write_ply
 
 
 def test_scene_map_has_flat_splats_on_the_scene():
@@ -14,7 +15,7 @@ def test_scene_map_has_flat_splats_on_the_scene():
 
 
 def test_ply_map_applies_exp_sigmoid_and_the_confidence_scale(tmp_path):
-    g = GaussianPly(np.zeros((2, 3)), np.log(np.full((2, 3), 0.1)), np.array([[2.0, 0, 0, 0], [0, 0, 0, 0]]),
+    g = Gaussians(np.zeros((2, 3)), np.log(np.full((2, 3), 0.1)), np.array([[2.0, 0, 0, 0], [0, 0, 0, 0]]),
                     np.zeros(2), np.zeros((2, 3)), np.zeros((2, 0)))
     write_ply(tmp_path / "m.ply", g)
     emap = load_map("ply", ply_path=str(tmp_path / "m.ply"), confidence_scale=2.0)

@@ -3,13 +3,14 @@
 import numpy as np
 import pytest
 
-from mapping.ply import GaussianPly, PlyError, read_ply, write_ply
+from mapping.gaussians import Gaussians
+from mapping.ply import PlyError, read_ply, write_ply
 
 
 def _random(k, n_rest, seed=0):
     rng = np.random.default_rng(seed)
     f32 = lambda a: a.astype(np.float32).astype(np.float64)  # noqa: E731 - what float32 storage keeps
-    return GaussianPly(f32(rng.normal(size=(k, 3))), f32(rng.normal(size=(k, 3)) - 4), f32(rng.normal(size=(k, 4))),
+    return Gaussians(f32(rng.normal(size=(k, 3))), f32(rng.normal(size=(k, 3)) - 4), f32(rng.normal(size=(k, 4))),
                        f32(rng.normal(size=k)), f32(rng.normal(size=(k, 3))), f32(rng.normal(size=(k, n_rest))))
 
 
