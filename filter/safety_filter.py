@@ -144,7 +144,8 @@ class FilterResult:
 
 
 class _PreparedMap:
-    """The map in the filter frame for one variant, with its spatial index (immutable once built)."""
+    """The map in the filter frame for one variant, with its spatial index (immutable once built),
+    and the scratch arrays the steps against it use to find their rows."""
 
     def __init__(self, ellipsoids: EllipsoidSet, config: FilterConfig, robot: RobotShape):
         keep = ellipsoids.opacities >= config.min_opacity
@@ -169,6 +170,17 @@ class _PreparedMap:
             radii = self.axes[:, 0] if self.n else np.zeros(0)
         self.radii = radii
         self.index = SpatialIndex(self.means, radii) if config.variant != "full" else None
+        self.stamps = np.zeros(self.n, dtype=np.int32)
+        self.slots = np.zeros(self.n, dtype=np.int32)
+        self._stamp = 0
+
+    def next_stamp(self) -> int:
+        """A fresh step id: a row belongs to the current step iff stamps[i] equals it."""
+        if self._stamp == np.iinfo(np.int32).max:
+            self.stamps[:] = 0
+            self._stamp = 0
+        self._stamp += 1
+        return self._stamp
 
     def curvature(self, idx: np.ndarray, p_f: np.ndarray, v_f: np.ndarray) -> Curvature:
         """Distance data of ellipsoids `idx` for the robot at p_f moving at v_f (filter frame)."""
@@ -179,35 +191,51 @@ class _PreparedMap:
 
 class _RowCache:
     """Rows evaluated during one step, looked up by ellipsoid index: world-frame a, b; h; and the
-    filter-frame gradient with phi for the recovery check."""
+    filter-frame gradient with phi for the recovery check.
 
-    def __init__(self):
-        self.idx = np.zeros(0, dtype=np.int64)
-        self.a = np.zeros((0, 3))
-        self.b = np.zeros(0)
-        self.h = np.zeros(0)
-        self.a_filter = np.zeros((0, 3))
-        self.phi = np.zeros(0)
+    Membership is a per-map stamp array (ellipsoid -> step that evaluated it) and a slot array
+    (ellipsoid -> row position), so lookups are gathers, not searches; rows are appended in place.
+    A map's arrays serve one step at a time (`SafetyFilter.filter` is not re-entrant).
+    """
+
+    _FIELDS = {"a": ((3,), np.float64), "a_filter": ((3,), np.float64), "b": ((), np.float64),
+               "h": ((), np.float64), "phi": ((), np.float64), "active": ((), np.bool_)}
+
+    def __init__(self, m: "_PreparedMap"):
+        self.stamps, self.slots = m.stamps, m.slots
+        self.stamp = m.next_stamp()
+        self.count = 0
+        for name, (shape, dtype) in self._FIELDS.items():
+            setattr(self, name, np.empty((256,) + shape, dtype=dtype))
+
+    def _grow(self, capacity: int):
+        for name in self._FIELDS:
+            old = getattr(self, name)
+            new = np.empty((capacity,) + old.shape[1:], dtype=old.dtype)
+            new[: self.count] = old[: self.count]
+            setattr(self, name, new)
 
     def add(self, idx: np.ndarray, rows: BarrierRows, a_world: np.ndarray, phi: np.ndarray):
-        idx_all = np.concatenate([self.idx, idx])
-        order = np.argsort(idx_all, kind="stable")
-        self.idx = idx_all[order]
-        self.a = np.concatenate([self.a, a_world])[order]
-        self.b = np.concatenate([self.b, rows.b])[order]
-        self.h = np.concatenate([self.h, rows.h])[order]
-        self.a_filter = np.concatenate([self.a_filter, rows.a])[order]
-        self.phi = np.concatenate([self.phi, phi])[order]
+        k = idx.size
+        if self.count + k > self.b.shape[0]:
+            self._grow(max(2 * self.b.shape[0], self.count + k))
+        sl = slice(self.count, self.count + k)
+        self.a[sl], self.b[sl], self.h[sl], self.a_filter[sl], self.phi[sl] = a_world, rows.b, rows.h, rows.a, phi
+        self.active[sl] = False
+        self.stamps[idx] = self.stamp
+        self.slots[idx] = np.arange(self.count, self.count + k, dtype=self.slots.dtype)
+        self.count += k
 
     def missing(self, idx: np.ndarray) -> np.ndarray:
-        """Indices of the sorted array `idx` that have no row yet."""
-        if not self.idx.size:
-            return idx
-        pos = np.minimum(np.searchsorted(self.idx, idx), self.idx.size - 1)
-        return idx[self.idx[pos] != idx]
+        """The entries of `idx` that have no row yet (order kept)."""
+        return idx[self.stamps[idx] != self.stamp]
 
     def lookup(self, idx: np.ndarray) -> np.ndarray:
-        return np.searchsorted(self.idx, idx)
+        """Row positions of `idx`; every entry must have a row."""
+        return self.slots[idx]
+
+    def h_min(self) -> float:
+        return float(self.h[: self.count].min()) if self.count else math.inf
 
 
 class SafetyFilter:
@@ -275,19 +303,29 @@ class _Step:
         self.box_status = "unchanged" if np.array_equal(self.u_box, ud) else "clipped"
         self.p_f = self.robot.to_filter_frame(p)
         self.v_f = self.robot.to_filter_frame(v)
-        self.cache = _RowCache()
+        self.cache = _RowCache(m)
         self._balls: list[tuple[np.ndarray, float, np.ndarray]] = []
 
     def near(self, centre: np.ndarray, radius: float) -> np.ndarray:
-        """Ellipsoids whose bounding sphere meets B(centre, radius), or a superset of them: the
-        answer of an earlier query of this step whose ball contains this one is reused."""
+        """Sorted indices of the ellipsoids whose bounding sphere meets B(centre, radius).
+
+        Index answers are kept for the step: a later ball inside an earlier one is answered by
+        filtering that answer instead of another tree query."""
         for c0, r0, idx in self._balls:
             d = centre - c0
             if math.sqrt(float(d @ d)) + radius <= r0:
-                return idx
-        idx = self.m.index.query(centre, radius)
-        self._balls.append((centre, radius, idx))
-        return idx
+                break
+        else:
+            idx = self.m.index.query(centre, radius)
+            self._balls.append((centre, radius, idx))
+            return idx
+        d = self.m.means[idx] - centre
+        return idx[np.einsum("ki,ki->k", d, d) <= (radius + self.m.radii[idx]) ** 2]
+
+    def activate(self, active: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """The active set grown by `fresh` (sorted, unique); marks their cached rows."""
+        self.cache.active[self.cache.lookup(fresh)] = True
+        return np.union1d(active, fresh)
 
     def run(self, warm: tuple[np.ndarray, np.ndarray] | None) -> FilterResult:
         m, c, robot = self.m, self.c, self.robot
@@ -300,9 +338,10 @@ class _Step:
         elif warm is not None:
             # Last step's binding rows, plus what meets the ball of last step's command (where this
             # step's answer usually lands), evaluated in one batch.
-            active, u_last = warm
+            warm_active, u_last = warm
             centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last), robot.rho, c.alpha, c.beta)
-            self.evaluate(np.union1d(active, self.near(centre, radius)))
+            self.evaluate(np.union1d(warm_active, self.near(centre, radius)))
+            active = self.activate(active, warm_active)
         u, relaxed = self.u_box, False
         for rounds in range(1, c.max_refinements + 1):
             if active.size:
@@ -314,10 +353,10 @@ class _Step:
                 cand = self.near(centre, radius)
             else:
                 centre, cand = self.p_f, every
-            fresh = self.violated_rows(cand, centre, u, active)
+            fresh = self.violated_rows(cand, centre, u)
             if fresh.size == 0:
                 return self.result(u, relaxed, active, rounds)
-            active = np.union1d(active, fresh)
+            active = self.activate(active, fresh)
         # The active set did not settle: one QP over every ellipsoid that can ever bind here (P2).
         if every is not None:
             return self.solve_all(every)
@@ -325,30 +364,31 @@ class _Step:
         centre, radius = static_ball(self.p_f, self.v_f, u_max_filter, robot.rho, c.alpha, c.beta)
         return self.solve_all(m.index.query(centre, radius))
 
-    def violated_rows(self, cand: np.ndarray, centre: np.ndarray, u: np.ndarray, active: np.ndarray) -> np.ndarray:
+    def violated_rows(self, cand: np.ndarray, centre: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Up to `rows_per_round` rows of `cand` violated at u and not yet active, most violated first.
 
         Candidates are evaluated lazily, those reaching deepest into the ball first (most likely
         violated), in batches: once a batch shows fresh violations the rest waits for the next
         command. An empty result means every candidate was evaluated and holds at u.
         """
-        c = self.c
+        c, cache = self.c, self.cache
         while True:
-            new = self.cache.missing(cand)
+            new = cache.missing(cand)
             if new.size > c.eval_batch:
                 reach = qp.row_norms(self.m.means[new] - centre) - self.m.radii[new]
                 new = np.sort(new[np.argpartition(reach, c.eval_batch)[: c.eval_batch]])
             self.evaluate(new)
-            pending = self.cache.missing(cand)
-            known = np.setdiff1d(cand, pending, assume_unique=True) if pending.size else cand
-            pos = self.cache.lookup(known)
-            a, b = self.cache.a[pos], self.cache.b[pos]
-            fresh = (qp.row_slack(a, b, u) < -1.0) & ~np.isin(known, active)
+            done = cache.stamps[cand] == cache.stamp
+            complete = bool(done.all())
+            known = cand if complete else cand[done]
+            pos = cache.lookup(known)
+            a, b = cache.a[pos], cache.b[pos]
+            fresh = (qp.row_slack(a, b, u) < -1.0) & ~cache.active[pos]
             if fresh.any():
                 # Most violated first, by distance to the row's half-space in command space.
                 depth = (b[fresh] - a[fresh] @ u) / (qp.row_norms(a[fresh]) + 1e-300)
                 return known[fresh][np.argsort(-depth, kind="stable")[: c.rows_per_round]]
-            if pending.size == 0:
+            if complete:
                 return known[:0]
 
     def binding(self, result: FilterResult) -> np.ndarray:
@@ -394,9 +434,9 @@ class _Step:
         cache = self.cache
         if self.m.n and self.beyond_recovery():
             res = self.sf.brake(self.v, "braking: cannot stop before the barrier", at_limit=True)
-            res.h_min, res.n_candidates = float(cache.h.min()), int(cache.idx.size)
+            res.h_min, res.n_candidates = cache.h_min(), cache.count
             return res
-        h_min = float(cache.h.min()) if cache.h.size else math.inf
+        h_min = cache.h_min()
         if u is self.u_box:
             status = self.box_status
             out = self.ud if status == "unchanged" else self.u_box
@@ -405,7 +445,7 @@ class _Step:
             status = "relaxed" if relaxed else "filtered"
             out = u
             n_rows = int(active.size)
-        return FilterResult(np.array(out, dtype=np.float64), status != "unchanged", h_min, int(cache.idx.size),
+        return FilterResult(np.array(out, dtype=np.float64), status != "unchanged", h_min, cache.count,
                             n_rows, status, rounds, active)
 
     def beyond_recovery(self) -> bool:
