@@ -70,27 +70,36 @@ def _polish(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, u: np
     optimum is u = u_des + G^T lam with lam = (G G^T)^-1 (d - G u_des). It is kept only if lam >= 0
     and it stays in the box (the caller checks the rows); otherwise the solver's answer stands.
     """
-    resid = a @ u - b
-    rows = np.flatnonzero(resid <= 1e-6 * (1.0 + np.abs(b) + row_norms(a) * math.sqrt(float(u @ u))))
-    upper, lower = np.flatnonzero(u >= u_max * (1 - 1e-9)), np.flatnonzero(u <= -u_max * (1 - 1e-9))
-    n_active = rows.size + upper.size + lower.size
+    speed = math.sqrt(float(u @ u))
+    rows = np.flatnonzero(a @ u - b <= 1e-6 * (1.0 + np.abs(b) + row_norms(a) * speed))
+    upper, lower = u >= u_max * (1 - 1e-9), u <= -u_max * (1 - 1e-9)
+    n_active = rows.size + int(upper.sum()) + int(lower.sum())
     if n_active == 0 or n_active > 3:
         return u
-    g = np.empty((n_active, 3))
-    d = np.empty(n_active)
-    g[: rows.size], d[: rows.size] = a[rows], b[rows]
-    for k, (axis, sign) in enumerate([(i, -1.0) for i in upper] + [(i, 1.0) for i in lower], start=rows.size):
-        g[k] = 0.0
-        g[k, axis] = sign
-        d[k] = -u_max
-    try:
-        lam = np.linalg.solve(g @ g.T, d - g @ u_des)
-    except np.linalg.LinAlgError:
+    g = np.concatenate([a[rows], -_EYE3[upper], _EYE3[lower]])
+    d = np.concatenate([b[rows], np.full(n_active - rows.size, -u_max)])
+    lam = _solve_spd(g @ g.T, d - g @ u_des)
+    if lam is None:
         return u
     polished = u_des + g.T @ lam
     if not np.isfinite(polished).all() or lam.min() < -1e-9 or np.abs(polished).max() > u_max * (1 + 1e-12):
         return u
     return np.clip(polished, -u_max, u_max)
+
+
+_EYE3 = np.eye(3)
+
+
+def _solve_spd(m: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+    """Solve the Gram system m x = r of at most 3 unknowns; None if m is (nearly) singular."""
+    n = r.shape[0]
+    if n == 1:
+        return r / m[0, 0] if m[0, 0] > 1e-300 else None
+    # Gram matrices: det >= 0, and tiny relative to the diagonal's product means dependent rows.
+    det = float(np.linalg.det(m))
+    if not det > 1e-12 * float(np.prod(np.diag(m))):
+        return None
+    return np.linalg.solve(m, r)
 
 
 def solve_slack(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, penalty: float) -> QPOutcome:
