@@ -68,6 +68,8 @@ def _print_status(path: str) -> int:
     print(f"{'link':<12}" + "".join(f"{k:>13}" for k in keys))
     for name, c in links.items():
         print(f"{name:<12}" + "".join(f"{c.get(k, 0):>13}" for k in keys))
+    for name, c in snap.get("signing", {}).items():
+        print(f"signing {name}: " + ", ".join(f"{k}={v}" for k, v in c.items()))
     print("relay: " + ", ".join(f"{k}={v}" for k, v in snap.get("relay", {}).items()))
     print("daemon: " + ", ".join(f"{k}={v}" for k, v in snap.get("daemon", {}).items()))
     return 0

@@ -18,10 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import hashlib
 import importlib.util
 import io
 import ipaddress
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +32,8 @@ from typing import Any, Callable
 import yaml
 
 from filter import FilterConfig
+
+KEY_LEN = 32  # bytes of a MAVLink 2 signing key
 
 
 class ConfigError(ValueError):
@@ -277,19 +281,135 @@ def _name(v, key):
     return v
 
 
-def _signing_key(v, key):
+# --- MAVLink 2 signing
+
+#: Messages an endpoint may accept without a signature: telemetry radios inject them unsigned (the
+#: MAVLink signing spec suggests RADIO_STATUS), and none of them can command the vehicle.
+UNSIGNED_ACCEPTABLE = ("RADIO_STATUS", "RADIO")
+_KEY_SOURCES = ("key_hex", "key_file", "passphrase")
+
+
+def _hex_key(text: str, key: str, what: str) -> bytes:
+    """32 bytes from 64 hex characters; the message says what is wrong, never what the key is."""
+    if not re.fullmatch(r"[0-9A-Fa-f]{64}", text):
+        raise ConfigError(key, f"{what} must be 64 hex characters (32 bytes), got {len(text)} characters"
+                               + ("" if re.fullmatch(r"[0-9A-Fa-f]*", text) else " with non-hex characters"))
+    return bytes.fromhex(text)
+
+
+def _nonzero(secret: bytes, key: str) -> bytes:
+    if not any(secret):
+        raise ConfigError(key, "is all zeros (SETUP_SIGNING's \"signing off\"): use a random key, "
+                               "e.g. `openssl rand -hex 32`")
+    return secret
+
+
+def _key_hex(v, key):
     if v is None:
         return None
-    # The key is a secret: the message says what is wrong with it, never what it is.
     if not isinstance(v, str):
         raise ConfigError(key, f"must be null or a quoted string of 64 hex characters, got a {type(v).__name__} "
                                "(quote the key: YAML reads an all-digit key as a number)")
-    if not re.fullmatch(r"[0-9A-Fa-f]{64}", v):
-        raise ConfigError(key, f"must be null or 64 hex characters (32 bytes), got {len(v)} characters"
-                               + ("" if re.fullmatch(r"[0-9A-Fa-f]*", v) else " with non-hex characters"))
-    if int(v, 16) == 0:
-        raise ConfigError(key, "is all zeros: use a random key (e.g. `openssl rand -hex 32`)")
+    _nonzero(_hex_key(v, key, "the key"), key)
     return v.lower()
+
+
+def read_key_file(path: str, key: str = "key_file") -> bytes:
+    """The key in a key file: 64 hex characters (surrounding whitespace ignored) or 32 raw bytes.
+    The file must not be readable by every user. Raises ConfigError naming `key`."""
+    try:
+        st = os.stat(path)
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ConfigError(key, f"{path!r}: cannot read the key file: {exc.strerror}") from exc
+    if st.st_mode & 0o004:
+        raise ConfigError(key, f"{path!r}: the key file is readable by every user: `chmod 600 {path}` "
+                               "(and owned by the service user)")
+    if len(data) == KEY_LEN and not re.fullmatch(rb"\s*[0-9A-Fa-f]*\s*", data):
+        return _nonzero(data, key)
+    try:
+        text = data.decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise ConfigError(key, f"{path!r}: must hold 64 hex characters or exactly {KEY_LEN} raw bytes, "
+                               f"got {len(data)} bytes") from None
+    return _nonzero(_hex_key(text, key, f"{path!r}: the key file"), key)
+
+
+def _key_file(v, key):
+    if v is None:
+        return None
+    path = optional_path(v, key)
+    read_key_file(path, key)
+    return path
+
+
+def _passphrase(v, key):
+    if v is None:
+        return None
+    if not isinstance(v, str) or not v:
+        raise ConfigError(key, f"must be null or a non-empty quoted string, got a {type(v).__name__}")
+    return v
+
+
+def _unsigned_names(v, key):
+    allowed = "a list of message names, each one of " + ", ".join(UNSIGNED_ACCEPTABLE) + " (or [] for none)"
+    if not isinstance(v, (list, tuple)) or not all(isinstance(n, str) for n in v):
+        raise _invalid(key, v, allowed)
+    for n in v:
+        if n not in UNSIGNED_ACCEPTABLE:
+            raise _invalid(key, v, allowed + f"; {n} could be forged by anyone on the link")
+    return tuple(dict.fromkeys(v))
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    """MAVLink 2 signing on one endpoint; off unless exactly one key source is set.
+
+    key_hex (64 hex characters), key_file (a file holding 64 hex characters or 32 raw bytes) or
+    passphrase (hashed with SHA-256 into the key, as QGroundControl and MAVProxy do). link_id: the
+    link id of the frames the daemon signs on this endpoint. accept_unsigned: messages accepted
+    without a signature (see UNSIGNED_ACCEPTABLE). The secret is never printed (repr=False).
+    """
+
+    key_hex: str | None = field(default=None, repr=False, metadata={"check": _key_hex})
+    key_file: str | None = _setting(None, _key_file)
+    passphrase: str | None = field(default=None, repr=False, metadata={"check": _passphrase})
+    link_id: int = _setting(200, integer(0, 255))
+    accept_unsigned: tuple[str, ...] = _setting(("RADIO_STATUS",), _unsigned_names)
+
+    @property
+    def enabled(self) -> bool:
+        return any(getattr(self, k) is not None for k in _KEY_SOURCES)
+
+    @property
+    def key_source(self) -> str | None:
+        return next((k for k in _KEY_SOURCES if getattr(self, k) is not None), None)
+
+    def secret_key(self, key: str = "signing") -> bytes | None:
+        """The 32-byte key (None when signing is off); reads key_file now. Raises ConfigError."""
+        if self.key_hex is not None:
+            return bytes.fromhex(self.key_hex)
+        if self.key_file is not None:
+            return read_key_file(self.key_file, f"{key}.key_file")
+        if self.passphrase is not None:
+            return hashlib.sha256(self.passphrase.encode("utf-8")).digest()
+        return None
+
+    def describe(self) -> str:
+        """'unsigned' or 'signed (passphrase, link id 200, unsigned accepted: RADIO_STATUS)': no secret."""
+        if not self.enabled:
+            return "unsigned"
+        return (f"signed ({self.key_source.replace('_', ' ')}, link id {self.link_id}, unsigned accepted: "
+                f"{', '.join(self.accept_unsigned) or 'nothing'})")
+
+
+def _signing(v, key):
+    cfg = _build(SigningConfig, v, key)
+    given = [k for k in _KEY_SOURCES if getattr(cfg, k) is not None]
+    if len(given) > 1:
+        raise ConfigError(f"{key}.{given[1]}", f"is set together with {key}.{given[0]}: give one key source "
+                                               f"({', '.join(_KEY_SOURCES)}), or none for an unsigned link")
+    return cfg
 
 
 @dataclass(frozen=True)
@@ -299,24 +419,21 @@ class VehicleConfig:
     url: LinkUrl = _setting(LinkUrl("udpin", "0.0.0.0", 14540), _vehicle_url)
     system_id: int = _setting(1, integer(1, 255))
     autopilot_component_id: int = _setting(1, integer(1, 255))
+    signing: SigningConfig = _setting(None, _signing, SigningConfig)
 
 
 @dataclass(frozen=True)
 class GroundStationConfig:
-    """One ground-station / teleop endpoint. signing_key_hex: MAVLink 2 signing key (None: unsigned)."""
+    """One ground-station / teleop endpoint, with its MAVLink 2 signing (off by default)."""
 
     name: str = _setting("gcs", _name)
     url: LinkUrl = _setting(LinkUrl("udpin", "0.0.0.0", 14550), _gcs_url)
-    signing_key_hex: str | None = field(default=None, repr=False, metadata={"check": _signing_key})
-
-    @property
-    def signing_key(self) -> bytes | None:
-        return None if self.signing_key_hex is None else bytes.fromhex(self.signing_key_hex)
+    signing: SigningConfig = _setting(None, _signing, SigningConfig)
 
 
 def _ground_stations(v, key):
     if not isinstance(v, list) or not v:
-        raise ConfigError(key, f"must be a list of at least one {{name, url, signing_key_hex}}, got {v!r}")
+        raise ConfigError(key, f"must be a list of at least one {{name, url, signing}}, got {v!r}")
     stations = []
     for i, item in enumerate(v):
         where = f"{key}[{i}]"
@@ -334,6 +451,7 @@ class CompanionConfig:
 
     component_id: int = _setting(191, integer(1, 255))
     heartbeat_hz: float = _setting(1.0, number(0.0, 10.0, lo_open=True, unit="Hz"))
+    signing_timestamp_path: str | None = _setting(None, optional_path)
 
 
 @dataclass(frozen=True)
@@ -492,14 +610,22 @@ class DaemonConfig:
     def defaults() -> DaemonConfig:
         return DaemonConfig()
 
+    @property
+    def signing_enabled(self) -> bool:
+        return self.vehicle.signing.enabled or any(g.signing.enabled for g in self.ground_stations)
+
     def summary(self) -> list[str]:
         """A few human lines for `check-config` and the start-up log (never the signing keys)."""
         f, c, v = self.filter, self.control, self.vehicle
         robot = (f"ellipsoid {f.robot_semi_axes_m} m" if f.robot_semi_axes_m is not None
                  else f"sphere r={f.robot_radius_m:g} m")
-        lines = [f"vehicle: {v.url} (system {v.system_id}, autopilot component {v.autopilot_component_id})"]
+        lines = [f"vehicle: {v.url} (system {v.system_id}, autopilot component {v.autopilot_component_id}), "
+                 f"{v.signing.describe()}"]
         for g in self.ground_stations:
-            lines.append(f"ground station {g.name}: {g.url} ({'signed' if g.signing_key_hex else 'unsigned'})")
+            lines.append(f"ground station {g.name}: {g.url}, {g.signing.describe()}")
+        if self.signing_enabled:
+            lines.append("signing timestamps: " + (self.companion.signing_timestamp_path
+                                                   or "not persisted (wall clock only)"))
         lines.append(f"companion: component {self.companion.component_id}, heartbeat {self.companion.heartbeat_hz:g} Hz")
         lines.append(f"filter: {f.variant}, {robot} + eps {f.epsilon_m:g} m, alpha {f.alpha:g}/s, beta {f.beta:g}/s, "
                      f"accel limit {f.accel_limit_mps2:g} m/s^2")

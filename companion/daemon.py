@@ -1,8 +1,13 @@
 """The companion daemon: links, relay, setpoint interception, safety tick, telemetry, systemd.
 
-Data flows one way: link -> frame -> relay -> (intercept -> policy -> control core -> filter ->
-pack) -> vehicle link. Every other frame is relayed unchanged by the routing rules of `router`.
-Telemetry from the vehicle feeds the state intake on the way through (it is still relayed).
+Data flows one way: link -> frame -> (signing check) -> relay -> (intercept -> policy -> control
+core -> filter -> pack -> sign) -> vehicle link. Every other frame is relayed unchanged by the routing
+rules of `router`. Telemetry from the vehicle feeds the state intake on the way through (it is still
+relayed).
+
+MAVLink 2 signing is optional per endpoint (config `signing`; rules in `companion.signing`): a frame
+refused by its endpoint's signing never reaches the intercept, so nothing unsigned or wrongly signed
+on a signed link can move the vehicle; the daemon's own frames are signed for every endpoint with a key.
 """
 
 from __future__ import annotations
@@ -26,9 +31,11 @@ from . import sdnotify, telemetry
 from .config import DaemonConfig, LinkUrl
 from .control import Command, ControlCore, ControlGains
 from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
+from .mavlink_frames import _default_dialect as frame_dialect
 from .router import Relay
 from .safety_state import SafetyStateMachine
 from .setpoints import Action, acceleration_setpoint, classify
+from .signing import LinkSigning, SigningClock, StreamTable, strip_signature
 from .state_intake import StateIntake
 from .tlog import TlogWriter
 
@@ -103,8 +110,11 @@ class Daemon:
         self.core.map_ready = start_map is not None
         self.gcs_names = [g.name for g in cfg.ground_stations]
         endpoints = [make_endpoint(VEHICLE, cfg.vehicle.url)] + [make_endpoint(g.name, g.url) for g in cfg.ground_stations]
-        self.relay = Relay(endpoints, intercept=self._intercept)
+        self.signing_clock: SigningClock | None = None
+        self.signing = self._make_signing(cfg)
+        self.relay = Relay(endpoints, intercept=self._intercept, signing=self.signing, trusted=(VEHICLE,))
         self.mav = mavlink.MAVLink(None, srcSystem=cfg.vehicle.system_id, srcComponent=cfg.companion.component_id)
+        self._encoders: dict[tuple[str, int, int], mavlink.MAVLink] = {}  # per (endpoint, system, component)
         self.counters = DaemonCounters()
         self.vehicle_seen = asyncio.Event()
         self._target = (cfg.vehicle.system_id, cfg.vehicle.autopilot_component_id)
@@ -112,9 +122,22 @@ class Daemon:
         self._last_refusal_text: dict[str, float] = {}
         self.links_up = False  # set once every endpoint is bound / connecting
         self.tlog = TlogWriter(cfg.telemetry.tlog_path) if cfg.telemetry.tlog_path else None
-        if any(g.signing_key_hex for g in cfg.ground_stations):
-            raise ValueError("ground_stations[].signing_key_hex: MAVLink 2 signing is not implemented yet; "
-                             "remove the key (signed frames are relayed unchanged but not checked)")
+
+    def _make_signing(self, cfg: DaemonConfig) -> dict[str, LinkSigning]:
+        """The LinkSigning of every endpoint with a key, sharing one clock and one stream table."""
+        links = [(VEHICLE, "vehicle.signing", cfg.vehicle.signing)] + [
+            (g.name, f"ground_stations[{i}].signing", g.signing) for i, g in enumerate(cfg.ground_stations)]
+        if not any(s.enabled for _, _, s in links):
+            return {}
+        self.signing_clock = SigningClock(cfg.companion.signing_timestamp_path)
+        streams = StreamTable()
+        ids = {name: getattr(frame_dialect, f"MAVLINK_MSG_ID_{name}") for _, _, s in links for name in s.accept_unsigned}
+        out = {}
+        for name, key, s in links:
+            if s.enabled:
+                out[name] = LinkSigning(name, s.secret_key(key), s.link_id, self.signing_clock, streams,
+                                        [ids[n] for n in s.accept_unsigned], system_id=cfg.vehicle.system_id)
+        return out
 
     # -- map -------------------------------------------------------------------------------------
 
@@ -128,7 +151,7 @@ class Daemon:
 
     def _intercept(self, frame, from_endpoint: str) -> bool:
         if self.tlog is not None:
-            self.tlog.write(frame.raw)
+            self.tlog.write(strip_signature(frame.raw) if frame.signed else frame.raw)
         msg = frame.message()
         if msg is None:
             # A vehicle-moving message that does not decode must not slip through unfiltered.
@@ -173,18 +196,31 @@ class Daemon:
         if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
             ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0,
                                                       frame.src_system, frame.src_component)
-            self._send_own(ack.pack(self.mav), from_endpoint)
+            self._send_own(ack, from_endpoint)
         now = self.clock()
         if now - self._last_refusal_text.get(kind, -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
             self._last_refusal_text[kind] = now
             log.warning("message_refused", kind=kind, reason=reason, endpoint=from_endpoint,
                         src_system=frame.src_system, count=self.counters.refused[kind])
             text = telemetry.statustext(f"SafeSplat refused {kind}", mavlink.MAV_SEVERITY_WARNING)
-            self._send_own(text.pack(self.mav), from_endpoint)
+            self._send_own(text, from_endpoint)
+
+    def _pack(self, msg, endpoint: str, identity: tuple[int, int] | None = None) -> bytes:
+        """`msg` packed (unsigned: the relay signs it per endpoint) as the companion, or as `identity`
+        (system, component), with a sequence number of its own per endpoint and identity, so that each
+        receiver sees an unbroken sequence (pymavlink's pack() does not advance it)."""
+        key = (endpoint, *(identity or (self.mav.srcSystem, self.mav.srcComponent)))
+        enc = self._encoders.get(key)
+        if enc is None:
+            enc = self._encoders[key] = mavlink.MAVLink(None, srcSystem=key[1], srcComponent=key[2])
+        raw = msg.pack(enc)
+        enc.seq = (enc.seq + 1) % 256
+        return raw
 
     # -- commands to the vehicle, and telemetry ----------------------------------------------------
 
-    def _send_own(self, raw: bytes, endpoint: str) -> None:
+    def _send_own(self, msg, endpoint: str, identity: tuple[int, int] | None = None) -> None:
+        raw = self._pack(msg, endpoint, identity)
         self.relay.send_own(raw, endpoint)
         if self.tlog is not None:
             self.tlog.write(raw)
@@ -197,7 +233,7 @@ class Daemon:
             t = cmd.transition
             self.counters.transitions += 1
             log.info("safety_state", old=t.old.value, new=t.new.value, reason=t.reason)
-            text = telemetry.transition_text(t).pack(self.mav)
+            text = telemetry.transition_text(t)
             for name in self.gcs_names:
                 self._send_own(text, name)
             sdnotify.status(f"{t.new.value}: {t.reason}")
@@ -207,7 +243,7 @@ class Daemon:
         if cmd.u_ned is None:
             return
         sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target)
-        self._send_own(sp.pack(self.mav), VEHICLE)
+        self._send_own(sp, VEHICLE)
         self.counters.commands_sent += 1
 
     async def _safety_tick(self) -> None:
@@ -225,7 +261,7 @@ class Daemon:
 
     async def _heartbeat(self) -> None:
         while True:
-            hb = telemetry.heartbeat(self.core.machine.state).pack(self.mav)
+            hb = telemetry.heartbeat(self.core.machine.state)
             for name in [VEHICLE, *self.gcs_names]:
                 self._send_own(hb, name)
             await asyncio.sleep(1.0 / self.cfg.companion.heartbeat_hz)
@@ -238,9 +274,8 @@ class Daemon:
             du = float(np.linalg.norm(cmd.u_ned - cmd.u_des_ned)) if res is not None else 0.0
             for m in telemetry.named_values(self._time_boot_ms(), h_min, du, self.safety_filter.map_size,
                                             self.clock() - self._map_time):
-                raw = m.pack(self.mav)
                 for name in self.gcs_names:
-                    self._send_own(raw, name)
+                    self._send_own(m, name)
             await asyncio.sleep(1.0 / self.cfg.telemetry.rate_hz)
 
     def counters_snapshot(self) -> dict:
@@ -251,6 +286,7 @@ class Daemon:
             "daemon": vars(self.counters),
             "refusals": dict(self.core.refusals),
             "state_rejected": dict(self.intake.rejected),
+            "signing": {name: sg.counters.as_dict() for name, sg in self.signing.items()},
         }
 
     async def _log_counters(self) -> None:
@@ -270,6 +306,13 @@ class Daemon:
                                                           self._log_counters())]
         log.info("daemon_started", endpoints=list(self.relay.endpoints), map_size=self.safety_filter.map_size,
                  filter_enabled=self.cfg.control.enabled)
+        for name, sg in self.signing.items():
+            log.info("signing_enabled", endpoint=name, link_id=sg.link_id,
+                     accept_unsigned=sorted(sg.accept_unsigned_ids))
+        if self.signing and not self.cfg.companion.signing_timestamp_path:
+            log.warning("signing_timestamp_not_persisted",
+                        advice="set companion.signing_timestamp_path so signing timestamps never go back "
+                               "across restarts when the clock is not set (no RTC, no NTP)")
         try:
             waiter = asyncio.create_task(self.vehicle_seen.wait())
             stopper = asyncio.create_task(stop.wait())

@@ -58,7 +58,8 @@ class Frame:
     """One complete MAVLink frame as received, plus the header fields the router needs.
 
     target_system / target_component are 0 (broadcast) when the message has no such field or its id
-    is unknown.
+    is unknown. signed: the frame carries a MAVLink 2 signature; verified: that signature was checked
+    against the receiving endpoint's key and accepted (companion.signing).
     """
 
     __slots__ = (
@@ -71,6 +72,7 @@ class Frame:
         "target_system",
         "target_component",
         "signed",
+        "verified",
         "known",
         "_dialect",
         "_msg",
@@ -99,6 +101,7 @@ class Frame:
         self.target_system = target_system
         self.target_component = target_component
         self.signed = signed
+        self.verified = False
         self.known = known
         self._dialect = dialect
         self._msg: Any = None
@@ -118,7 +121,7 @@ class Frame:
             f"Frame(v{self.version} msgid={self.msgid} seq={self.seq} "
             f"src={self.src_system}/{self.src_component} "
             f"target={self.target_system}/{self.target_component} len={len(self.raw)}"
-            f"{' signed' if self.signed else ''}{'' if self.known else ' unknown'})"
+            f"{' verified' if self.verified else ' signed' if self.signed else ''}{'' if self.known else ' unknown'})"
         )
 
 

@@ -16,6 +16,11 @@ seen as the *source* of a frame, and a frame with a target is sent only where th
    still be reached).
 
 Every destination appears once, in `all_endpoints` order.
+
+MAVLink 2 signing (companion.signing) sits at both ends of the relay: a frame received on an endpoint
+with a key is first admitted by that endpoint's `LinkSigning` (a refused frame goes nowhere: its
+source is not learned, the intercept never sees it), and the bytes sent to an endpoint with a key
+are chosen by `signing.relay_bytes` (relayed) or signed for it (the daemon's own frames).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
 from companion.mavlink_frames import Frame, parse_frame
+from companion.signing import LinkSigning, relay_bytes
 
 log = logging.getLogger(__name__)
 
@@ -106,13 +112,16 @@ def _take_none(frame: Frame, endpoint: str) -> bool:
 
 @dataclass
 class RelayCounters:
-    """frames_in: frames received on all links. forwarded: frame copies handed to a link's send.
+    """frames_in: frames received on all links. unauthenticated: frames an endpoint's signing refused
+    (bad or missing signature, replayed; the per-endpoint reasons are in the signing counters).
+    forwarded: frame copies handed to a link's send.
     tx_refused: copies a link refused (congested, not connected, no peer). intercepted: frames the
     daemon claimed. intercept_errors: frames dropped because the intercept raised (fail closed: a
     setpoint whose filtering crashed must not reach the vehicle). no_route: frames with no
     destination. own_sent / own_unparsable: the daemon's own messages."""
 
     frames_in: int = 0
+    unauthenticated: int = 0
     forwarded: int = 0
     tx_refused: int = 0
     intercepted: int = 0
@@ -131,6 +140,10 @@ class Relay:
     intercept(frame, from_endpoint) sees every frame first; returning True means the daemon takes it
     and it is not forwarded (the source is still learned). The daemon's own packed messages go out
     with `send_own`.
+
+    signing: the `LinkSigning` of each endpoint that has a key; trusted: the endpoints whose unsigned
+    frames the daemon signs for a signed endpoint (the vehicle link), see `signing.relay_bytes`.
+    "Forwarded unchanged" then means: unchanged except for a signature where a signed link needs one.
     """
 
     def __init__(
@@ -138,6 +151,8 @@ class Relay:
         endpoints: Sequence[Endpoint],
         intercept: Intercept | None = None,
         table: RouteTable | None = None,
+        signing: dict[str, LinkSigning] | None = None,
+        trusted: Iterable[str] = (),
     ) -> None:
         names = [e.name for e in endpoints]
         if len(set(names)) != len(names):
@@ -146,6 +161,11 @@ class Relay:
         self.intercept: Intercept = intercept or _take_none
         self.table = table if table is not None else RouteTable()
         self.counters = RelayCounters()
+        self.signing: dict[str, LinkSigning] = dict(signing or {})
+        unknown = set(self.signing) - set(names)
+        if unknown:
+            raise ValueError(f"signing for endpoints that do not exist: {sorted(unknown)}")
+        self.trusted = frozenset(trusted)
         self._tasks: list[asyncio.Task[None]] = []
 
     async def start(self) -> None:
@@ -174,9 +194,13 @@ class Relay:
                 log.exception("relay_handle_failed endpoint=%s frame=%r", ep.name, frame)
 
     def handle(self, from_endpoint: str, frame: Frame) -> list[str]:
-        """Learn, offer to the intercept, forward. Returns the endpoints the frame was sent to."""
+        """Admit (signing), learn, offer to the intercept, forward. Returns the endpoints the frame was sent to."""
         c = self.counters
         c.frames_in += 1
+        guard = self.signing.get(from_endpoint)
+        if guard is not None and not guard.admit(frame):
+            c.unauthenticated += 1
+            return []
         self.table.learn(from_endpoint, frame.src_system, frame.src_component)
         try:
             taken = self.intercept(frame, from_endpoint)
@@ -196,17 +220,25 @@ class Relay:
         )
         if not dests:
             self.counters.no_route += 1
+        source = self.signing.get(from_endpoint) if from_endpoint is not None else None
         for name in dests:
-            if self.endpoints[name].send(frame.raw):
+            dest = self.signing.get(name)
+            if from_endpoint is None:
+                raw = dest.sign(frame.raw) if dest is not None else frame.raw
+            else:
+                raw = relay_bytes(frame, source, dest, from_endpoint in self.trusted)
+            if self.endpoints[name].send(raw):
                 self.counters.forwarded += 1
             else:
                 self.counters.tx_refused += 1
         return dests
 
     def send_own(self, raw: bytes, endpoint: str | None = None) -> list[str]:
-        """Send one of the daemon's own packed messages: to `endpoint`, or routed by its target."""
+        """Send one of the daemon's own packed (unsigned) messages: to `endpoint`, or routed by its
+        target; signed for every endpoint that has a key."""
         if endpoint is not None:
-            ok = self.endpoints[endpoint].send(raw)
+            dest = self.signing.get(endpoint)
+            ok = self.endpoints[endpoint].send(dest.sign(raw) if dest is not None else raw)
             self.counters.own_sent += 1
             if not ok:
                 self.counters.tx_refused += 1

@@ -25,6 +25,20 @@ vehicle:
   system_id: 1
   # Component id of the autopilot, 1..255 (MAV_COMP_ID_AUTOPILOT1 = 1).
   autopilot_component_id: 1
+  # MAVLink 2 signing on the vehicle link: the same keys as a ground station's signing below. Leave it
+  # off for a wire on the drone (TELEM2 to the companion); with a key, PX4 must sign with the same one
+  # (or every vehicle frame is refused: no odometry, the daemon brakes and never reports READY).
+  signing:
+    # The 32-byte key as 64 hex characters in quotes, or null.
+    key_hex: null
+    # Or a file holding the key (64 hex characters, or 32 raw bytes), not readable by every user.
+    key_file: null
+    # Or a passphrase, in quotes, turned into the key with SHA-256 as QGroundControl and MAVProxy do.
+    passphrase: null
+    # Link id of the frames the daemon signs on this link, 0..255.
+    link_id: 200
+    # Messages accepted without a signature: a list of RADIO_STATUS, RADIO (or [] for none).
+    accept_unsigned: [RADIO_STATUS]
 
 # Ground stations / teleop clients (QGroundControl, MAVProxy, MAVSDK). At least one; every message
 # from the vehicle is relayed to each of them and theirs to the vehicle (through the filter).
@@ -34,11 +48,29 @@ ground_stations:
     # udpin, udpout or tcp (see above). QGroundControl listens on 14550: with udpin here, QGC
     # connects to the companion's address on this port.
     url: udpin:0.0.0.0:14550
-    # MAVLink 2 signing key for this link: null (unsigned) or 64 hex characters (32 bytes), in
-    # quotes. Generate with `openssl rand -hex 32`; keep the file readable by the service only.
-    # NOT IMPLEMENTED YET: `safer-splat run` refuses to start with a key set (signed frames are
-    # relayed unchanged, but not checked or signed).
-    signing_key_hex: null
+    # MAVLink 2 signing of this link (mavlink.io/en/guide/message_signing.html). Off unless exactly one
+    # of key_hex, key_file, passphrase is set; the GCS must then sign with the same key. On a signed
+    # link, a frame without a valid signature, or with a timestamp not newer than the last one of its
+    # stream (a replay), is dropped before anything else looks at it (it never moves the vehicle) and
+    # counted per link (`safer-splat status`). Everything the daemon sends here is signed: its own
+    # messages, and the vehicle's traffic when the vehicle link is unsigned; frames that arrive signed
+    # with this same key (end-to-end signing with PX4) keep their own signature. See the README,
+    # "MAVLink 2 signing", for the combinations of signed and unsigned links.
+    signing:
+      # The 32-byte key as 64 hex characters in quotes (e.g. from `openssl rand -hex 32`), or null.
+      key_hex: null
+      # Or a file holding the key (64 hex characters, or 32 raw bytes): readable by the service, never
+      # by every user (chmod 600), e.g. /etc/safer-splat/gcs.key. Checked by check-config.
+      key_file: null
+      # Or a passphrase, in quotes: the key is its SHA-256, as QGroundControl and MAVProxy
+      # (`signing setup PASSPHRASE`) derive it. A long random one: captured frames allow offline guessing.
+      passphrase: null
+      # Link id in the signature of the frames the daemon signs on this link, 0..255. Choose one the
+      # autopilot does not sign with itself (PX4 uses its MAVLink instance number, 0..3).
+      link_id: 200
+      # Messages accepted without a signature: a list of RADIO_STATUS, RADIO (telemetry radios inject
+      # them unsigned; neither can command the vehicle), or [] for none.
+      accept_unsigned: [RADIO_STATUS]
 
 # This daemon as a MAVLink component (same system id as the vehicle).
 companion:
@@ -46,6 +78,10 @@ companion:
   component_id: 191
   # Rate of the companion's HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER), Hz, in (0, 10].
   heartbeat_hz: 1.0
+  # File in which MAVLink 2 signing reserves its timestamps ahead of use, so they never go back after
+  # a restart even when the clock is wrong (no RTC, no NTP yet), or null (the wall clock alone; a
+  # warning at start when a link is signed). On the drone: /var/lib/safer-splat/signing-timestamp.
+  signing_timestamp_path: null
 
 # The CBF safety filter (filter.FilterConfig). Defaults are for indoor multirotor flight at 1-3 m/s.
 filter:

@@ -14,8 +14,13 @@ ground_stations:
   # QGroundControl on the WiFi network connects to <drone IP>:14550.
   - name: wifi-gcs
     url: udpin:0.0.0.0:14550
-    # Sign the WiFi link: the same key is set in the GCS. Generate with `openssl rand -hex 32`.
-    signing_key_hex: null
+    # Sign the WiFi link: the GCS needs the same key. QGroundControl and MAVProxy take a passphrase
+    # and use its SHA-256 as the key; the key file for that passphrase is
+    #   printf %s 'PASSPHRASE' | sha256sum | cut -c1-64 > /etc/safer-splat/wifi-gcs.key
+    #   chmod 600 /etc/safer-splat/wifi-gcs.key
+    # Then uncomment (config/default.yaml documents every signing key):
+    # signing:
+    #   key_file: /etc/safer-splat/wifi-gcs.key
   # The teleop / planner running on the companion itself (e.g. MAVSDK at udpin://:14541 on localhost).
   - name: local-teleop
     url: udpout:127.0.0.1:14541
@@ -27,3 +32,7 @@ map:
 
 telemetry:
   tlog_path: /var/log/safer-splat/flight.tlog
+
+companion:
+  # Where MAVLink 2 signing keeps its timestamp across restarts (used once a link is signed).
+  signing_timestamp_path: /var/lib/safer-splat/signing-timestamp

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import socket
 import threading
+import time
 from contextlib import contextmanager
 
 import numpy as np
@@ -54,7 +56,9 @@ def daemon_running(cfg, start_map):
 
 
 @contextmanager
-def loopback(tmp_path, scene="wall", **daemon_overrides):
+def loopback(tmp_path, scene="wall", gcs_signing=None, client_key=None, **daemon_overrides):
+    """Simulated vehicle + daemon + a RawClient on the daemon's GCS port. gcs_signing: the GCS
+    endpoint's `signing` section; client_key: the client signs (and checks signatures) with it."""
     vehicle = SimVehicle(VehicleConfig(
         mavlink_url="udpin:127.0.0.1:0", log_path=str(tmp_path / "truth.csv"), scene_name=scene,
         initial_position_ned_m=(0.0, 0.0, -1.5), start_armed=True, disarm_preflight_s=0.0,
@@ -62,13 +66,14 @@ def loopback(tmp_path, scene="wall", **daemon_overrides):
     gcs_port = _free_udp_port()
     cfg = config_from_dict({
         "vehicle": {"url": f"udpout:127.0.0.1:{vehicle.port}"},
-        "ground_stations": [{"name": "gcs", "url": f"udpin:127.0.0.1:{gcs_port}"}],
+        "ground_stations": [{"name": "gcs", "url": f"udpin:127.0.0.1:{gcs_port}",
+                             **({"signing": gcs_signing} if gcs_signing else {})}],
         "map": {"source": "scene", "scene": scene},
         **daemon_overrides,
     })
     with daemon_running(cfg, load_map("scene", scene=scene)) as daemon:
         wait_until(lambda: daemon.links_up, timeout_s=30)
-        client = RawClient(gcs_port)
+        client = RawClient(gcs_port, signing_key=client_key, link_id=3)
         try:
             client.wait_msg("ATTITUDE", timeout_s=30)  # relayed from the vehicle through the daemon
             yield vehicle, daemon, client
@@ -185,11 +190,58 @@ def test_tlog_records_the_traffic_in_the_format_pymavlink_reads(tmp_path):
     assert seen.get(("HEARTBEAT", 191), 0) >= 1
 
 
-def test_a_signing_key_is_refused_until_signing_is_implemented():
-    cfg = config_from_dict({"ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14999",
-                                                 "signing_key_hex": "ab" * 32}]})
-    with pytest.raises(ValueError, match="signing is not implemented"):
-        Daemon(cfg, None)
+PASSPHRASE = "a loopback passphrase, only for this test"
+
+
+def test_a_signed_gcs_flies_and_an_unsigned_injector_never_reaches_the_vehicle(tmp_path):
+    key = hashlib.sha256(PASSPHRASE.encode()).digest()  # what QGroundControl / MAVProxy derive
+    ts_path = tmp_path / "signing-timestamp"
+    with loopback(tmp_path, gcs_signing={"passphrase": PASSPHRASE}, client_key=key,
+                  companion={"signing_timestamp_path": str(ts_path)}) as (vehicle, daemon, client):
+        # The vehicle link is unsigned; the client accepts only correctly signed frames, so the
+        # telemetry it got (ATTITUDE, waited for by the harness) was signed by the daemon for this link.
+        hb = client.wait_msg("HEARTBEAT", lambda m: m.get_srcComponent() == 191, timeout_s=10)
+        assert hb.get_signed() and hb.get_link_id() == 200 and client.refused == 0
+        assert int(ts_path.read_text()) > 0  # the signing clock reserved its timestamps
+        gcs = daemon.signing["gcs"].counters
+
+        with RawClient(_gcs_port(daemon), sysid=66, compid=190) as injector:
+            injector.stream(lambda: injector.setpoint(ACCEL_ONLY_MASK, acc=(3.0, 0.0, 0.0)), rate_hz=20)
+            _offboard_with(client, daemon, (0.0, 0.25, -0.125))  # signed setpoints and a signed mode command
+            land_before = vehicle.counters().get("command_21", 0)
+            for _ in range(5):
+                injector.send(lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0))
+            wait_until(lambda: gcs.unsigned_rejected > 40, timeout_s=20, what="injected frames refused")
+            t_end = vehicle.truth().t_s + 2.0
+            while vehicle.truth().t_s < t_end:  # the vehicle only ever gets the signed pilot's setpoint
+                sp = vehicle.setpoint
+                assert sp is None or sp.accel_ned[0] == 0.0, sp
+                time.sleep(0.05)
+            assert tuple(vehicle.setpoint.accel_ned) == (0.0, 0.25, -0.125)
+            assert vehicle.counters().get("command_21", 0) == land_before
+            assert not daemon.relay.table.carries_system("gcs", 66)
+
+            # A signed frame captured on the link and sent again is a replay.
+            replays = gcs.replays
+            raw = client.mav.set_position_target_local_ned_encode(
+                0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, ACCEL_ONLY_MASK, 0, 0, 0, 0, 0, 0, 3.0, 0, 0, 0, 0).pack(client.mav)
+            with client._send_lock:
+                client.link.write(raw)
+            injector.link.write(raw)
+            wait_until(lambda: gcs.replays > replays, timeout_s=10, what="replay refused")
+
+            # A refused command is answered DENIED, signed.
+            ack = client.command(mavlink.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 0, 0, 0, target=(1, 1))
+            assert ack.result == mavlink.MAV_RESULT_DENIED and ack.get_signed()
+        assert gcs.signature_errors == 0 and client.refused == 0
+        assert daemon.relay.counters.intercept_errors == 0
+    log = read_log(tmp_path / "truth.csv")
+    assert np.abs(log["x_m"]).max() < 0.1  # the injector's 3 m/s^2 north never moved it
+    assert log["y_m"].max() > 0.1  # the signed pilot's east push did
+
+
+def _gcs_port(daemon) -> int:
+    return daemon.relay.endpoints["gcs"].local_address[1]
 
 
 REFUSED_ROWS = {

@@ -34,12 +34,32 @@ def wait_until(cond: Callable[[], object], timeout_s: float = 20.0, poll_s: floa
 
 
 class RawClient:
-    """A pymavlink client of the vehicle (udpout to its port)."""
+    """A pymavlink client of the vehicle (udpout to its port).
 
-    def __init__(self, port: int, sysid: int = 245, compid: int = 190, host: str = "127.0.0.1"):
+    With `signing_key` it behaves like a GCS that enforces MAVLink 2 signing: everything it sends is
+    signed by pymavlink (link id `link_id`), and a received frame is kept only if pymavlink's own
+    check accepts it (valid signature, fresh timestamp; unsigned only RADIO_STATUS); `refused`
+    counts the others.
+    """
+
+    def __init__(self, port: int, sysid: int = 245, compid: int = 190, host: str = "127.0.0.1",
+                 signing_key: bytes | None = None, link_id: int = 1):
         self.link = UdpLink(f"udpout:{host}:{port}")
         self.mav = mavlink.MAVLink(self.link, srcSystem=sysid, srcComponent=compid)
         self.sysid, self.compid = sysid, compid
+        self._verifier = None
+        self.refused = 0
+        if signing_key is not None:
+            now = int((time.time() - 1420070400) * 1e5)
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.link_id = link_id
+            self.mav.signing.timestamp = now
+            self.mav.signing.sign_outgoing = True
+            self._verifier = mavlink.MAVLink(None)
+            self._verifier.signing.secret_key = signing_key
+            self._verifier.signing.timestamp = now
+            self._verifier.signing.allow_unsigned_callback = (
+                lambda mav, msgid: msgid == mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
         self._msgs: list = []
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()
@@ -55,9 +75,20 @@ class RawClient:
                 got = self.link.recv(0.05)
             except OSError:
                 return
-            if got:
+            msgs = [m for m, _ in got]
+            if self._verifier is not None:
+                msgs = [v for v in map(self._verified, msgs) if v is not None]
+            if msgs:
                 with self._lock:
-                    self._msgs.extend(m for m, _ in got)
+                    self._msgs.extend(msgs)
+
+    def _verified(self, m):
+        """The message as pymavlink decodes it with the signing key (get_signed() set), or None."""
+        try:
+            return self._verifier.decode(bytearray(m.get_msgbuf()))
+        except mavlink.MAVError:
+            self.refused += 1
+            return None
 
     def close(self) -> None:
         self.stop_stream()

@@ -49,7 +49,8 @@ def _fields_tree(cls):
 
 def _yaml_tree(doc):
     if isinstance(doc, dict):
-        return {k: (_yaml_tree(v) if isinstance(v, (dict, list)) and k != "robot_rotation_wxyz" else None)
+        return {k: (_yaml_tree(v) if isinstance(v, dict) or (isinstance(v, list) and v and isinstance(v[0], dict))
+                    else None)
                 for k, v in doc.items()}
     return [_yaml_tree(item) for item in doc]
 
@@ -77,7 +78,8 @@ def test_defaults_follow_the_spec():
     d = DaemonConfig.defaults()
     assert d.vehicle.url == LinkUrl("udpin", "0.0.0.0", 14540)
     assert (d.vehicle.system_id, d.vehicle.autopilot_component_id) == (1, 1)
-    assert d.ground_stations == (GroundStationConfig("gcs", LinkUrl("udpin", "0.0.0.0", 14550), None),)
+    assert d.ground_stations == (GroundStationConfig("gcs", LinkUrl("udpin", "0.0.0.0", 14550)),)
+    assert not d.ground_stations[0].signing.enabled and not d.vehicle.signing.enabled and not d.signing_enabled
     assert (d.companion.component_id, d.companion.heartbeat_hz) == (191, 1.0)
     assert d.filter == FilterConfig()
     assert d.control.safety_tick_hz == 50 and d.control.enabled
@@ -121,6 +123,7 @@ def test_typo_in_a_key_is_an_error_with_a_suggestion():
     assert _error({"controls": {}}).key == "controls"
     assert _error({"ground_stations": [{"name": "a", "url": "udpin:0.0.0.0:1", "signing_key": KEY}]}).key == \
         "ground_stations[0].signing_key"
+    assert _error({"vehicle": {"signing": {"key": KEY}}}).key == "vehicle.signing.key"
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), True, "1.0", None, [1.0]])
@@ -273,19 +276,75 @@ def test_odometry_timeout_must_cover_two_safety_ticks():
 # --- signing keys
 
 
+def _gcs_signing(signing) -> dict:
+    return {"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:1", "signing": signing}]}
+
+
 def test_signing_key_is_parsed_and_never_shown():
-    cfg = config_from_dict({"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:1", "signing_key_hex": KEY.upper()}]})
-    assert cfg.ground_stations[0].signing_key == bytes.fromhex(KEY)
-    assert KEY not in repr(cfg) and KEY not in "\n".join(cfg.summary())
+    cfg = config_from_dict(_gcs_signing({"key_hex": KEY.upper()}))
+    s = cfg.ground_stations[0].signing
+    assert s.enabled and s.key_source == "key_hex" and s.secret_key() == bytes.fromhex(KEY)
+    assert (s.link_id, s.accept_unsigned) == (200, ("RADIO_STATUS",))
+    assert KEY not in repr(cfg) and KEY.upper() not in repr(cfg) and KEY not in "\n".join(cfg.summary())
+    assert "signed (key hex, link id 200, unsigned accepted: RADIO_STATUS)" in "\n".join(cfg.summary())
     bad = KEY[:-1] + "g"
-    e = _error({"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:1", "signing_key_hex": bad}]})
-    assert e.key == "ground_stations[0].signing_key_hex" and bad not in str(e) and "64 hex" in str(e)
+    e = _error(_gcs_signing({"key_hex": bad}))
+    assert e.key == "ground_stations[0].signing.key_hex" and bad not in str(e) and "64 hex" in str(e)
+
+
+def test_passphrase_becomes_the_sha256_key_qgroundcontrol_and_mavproxy_derive():
+    import hashlib
+
+    cfg = config_from_dict({"vehicle": {"signing": {"passphrase": "correct horse battery staple"}}})
+    assert cfg.vehicle.signing.secret_key() == hashlib.sha256(b"correct horse battery staple").digest()
+    assert "correct horse" not in repr(cfg) and "correct horse" not in "\n".join(cfg.summary())
+    assert cfg.signing_enabled and "signing timestamps: not persisted" in "\n".join(cfg.summary())
+
+
+@pytest.mark.parametrize("content", [KEY.encode() + b"\n", bytes(range(1, 33))])
+def test_key_file_holds_hex_or_32_raw_bytes(tmp_path, content):
+    path = tmp_path / "gcs.key"
+    path.write_bytes(content)
+    path.chmod(0o600)
+    s = config_from_dict(_gcs_signing({"key_file": str(path)})).ground_stations[0].signing
+    assert s.secret_key() == (bytes.fromhex(KEY) if len(content) > 32 else content)
+
+
+def test_key_file_that_is_missing_malformed_or_world_readable_names_the_key(tmp_path):
+    path = tmp_path / "gcs.key"
+    e = _error(_gcs_signing({"key_file": str(path)}))
+    assert e.key == "ground_stations[0].signing.key_file" and "cannot read" in str(e)
+    path.write_text("not a key\n")
+    path.chmod(0o600)
+    assert "64 hex" in str(_error(_gcs_signing({"key_file": str(path)})))
+    path.write_text(KEY)
+    path.chmod(0o644)
+    e = _error(_gcs_signing({"key_file": str(path)}))
+    assert "readable by every user" in str(e) and KEY not in str(e)
 
 
 @pytest.mark.parametrize("value", [KEY[:62], 1234, "0" * 64])
 def test_bad_signing_keys(value):
-    e = _error({"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:1", "signing_key_hex": value}]})
-    assert e.key == "ground_stations[0].signing_key_hex"
+    e = _error(_gcs_signing({"key_hex": value}))
+    assert e.key == "ground_stations[0].signing.key_hex"
+
+
+def test_only_one_key_source_per_endpoint():
+    e = _error(_gcs_signing({"key_hex": KEY, "passphrase": "also"}))
+    assert e.key == "ground_stations[0].signing.passphrase" and "one key source" in str(e)
+
+
+@pytest.mark.parametrize("value", [["COMMAND_LONG"], ["HEARTBEAT"], "RADIO_STATUS", [1]])
+def test_only_radio_messages_may_be_accepted_unsigned(value):
+    e = _error(_gcs_signing({"passphrase": "p", "accept_unsigned": value}))
+    assert e.key == "ground_stations[0].signing.accept_unsigned" and "RADIO_STATUS" in str(e)
+    assert config_from_dict(_gcs_signing({"passphrase": "p", "accept_unsigned": []})).ground_stations[0] \
+        .signing.accept_unsigned == ()
+
+
+def test_link_id_is_a_byte():
+    assert _error(_gcs_signing({"passphrase": "p", "link_id": 256})).key == "ground_stations[0].signing.link_id"
+    assert config_from_dict(_gcs_signing({"link_id": 0})).ground_stations[0].signing.link_id == 0
 
 
 # --- files
@@ -341,3 +400,16 @@ def test_check_config_missing_or_broken_file_exits_2(tmp_path, capsys, content):
     assert main(["check-config", str(p)]) == 2
     err = capsys.readouterr().err
     assert str(p) in err and ("cannot read" in err or "not valid YAML" in err)
+
+
+def test_status_prints_the_signing_counters_of_signed_links(tmp_path, capsys):
+    from companion.daemon import Daemon, write_status
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14991"},
+                            "ground_stations": [{"name": "wifi", "url": "udpin:127.0.0.1:14990",
+                                                 "signing": {"passphrase": "p"}}]})
+    path = tmp_path / "status.json"
+    write_status(str(path), {"state": "idle", **Daemon(cfg, None).counters_snapshot()})
+    assert main(["status", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "signing wifi: signed_rx=0" in out and "signature_errors=0" in out and "signing vehicle" not in out

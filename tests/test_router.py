@@ -397,3 +397,116 @@ def test_link_that_refuses_is_counted():
 def test_duplicate_endpoint_names_are_refused():
     with pytest.raises(ValueError):
         Relay([FakeLink(GCS1), FakeLink(GCS1)])
+
+
+# ---------------------------------------------------------------- relay with MAVLink 2 signing
+
+KEY_G, KEY_V = bytes(range(1, 33)), bytes(range(50, 82))
+
+
+def signed_relay(keys: dict, intercept=None):
+    """A relay whose endpoints in `keys` sign with those keys (one clock, one stream table, as the
+    daemon builds them); the vehicle link is trusted."""
+    from companion.signing import LinkSigning, SigningClock, StreamTable
+
+    clock, streams = SigningClock(), StreamTable()
+    signing = {name: LinkSigning(name, key, 200, clock, streams, [mav2.MAVLINK_MSG_ID_RADIO_STATUS], system_id=1)
+               for name, key in keys.items()}
+    links = {n: FakeLink(n) for n in ALL}
+    return Relay(list(links.values()), intercept=intercept, signing=signing, trusted=(VEHICLE,)), links
+
+
+def pymavlink_verifies(raw: bytes, key: bytes):
+    """The message pymavlink decodes from `raw` when it checks signatures with `key` (raises if refused)."""
+    mav = mav2.MAVLink(None)
+    mav.signing.secret_key = key
+    return mav.decode(bytearray(raw))
+
+
+def signing_encoder(sys_id, comp_id, key):
+    import time
+
+    from companion.signing import ticks_from_unix
+
+    mav = encoder(sys_id, comp_id, key=key)
+    mav.signing.timestamp = ticks_from_unix(time.time())
+    return mav
+
+
+def test_on_a_signed_endpoint_unsigned_or_badly_signed_frames_go_nowhere():
+    seen = []
+    relay, links = signed_relay({GCS1: KEY_G}, intercept=lambda f, e: seen.append(f) and False)
+    relay.handle(VEHICLE, parse_frame(heartbeat(encoder(1, 1))))
+    for link in links.values():
+        link.sent.clear()
+    seen.clear()
+    injected = [accel_setpoint(encoder(66, 190)),                       # unsigned
+                accel_setpoint(signing_encoder(67, 190, KEY_V)),          # another key
+                command_long(encoder(68, 190), 1, 1)]                     # unsigned command
+    for raw in injected:
+        assert relay.handle(GCS1, parse_frame(raw)) == []
+    assert seen == [] and links[VEHICLE].sent == [] and links[GCS2].sent == []
+    assert not any(relay.table.carries_system(GCS1, s) for s in (66, 67, 68))
+    c = relay.signing[GCS1].counters
+    assert (c.unsigned_rejected, c.signature_errors) == (2, 1) and relay.counters.unauthenticated == 3
+    good = accel_setpoint(signing_encoder(245, 190, KEY_G))
+    relay.handle(GCS1, parse_frame(good))
+    assert len(seen) == 1 and seen[0].verified and links[VEHICLE].sent == [good]  # kept its own signature
+
+
+def test_own_frames_are_signed_for_each_signed_endpoint_with_its_own_key():
+    relay, links = signed_relay({GCS1: KEY_G, VEHICLE: KEY_V})
+    hb = heartbeat(encoder(1, 191))
+    assert relay.send_own(hb) == ALL
+    assert links[GCS2].sent == [hb]  # no key there: as packed
+    assert pymavlink_verifies(links[GCS1].sent[0], KEY_G).get_type() == "HEARTBEAT"
+    assert pymavlink_verifies(links[VEHICLE].sent[0], KEY_V).get_type() == "HEARTBEAT"
+    sp = accel_setpoint(encoder(1, 191))
+    relay.send_own(sp, endpoint=VEHICLE)
+    assert pymavlink_verifies(links[VEHICLE].sent[-1], KEY_V).afx == 0.5
+
+
+def test_unsigned_vehicle_traffic_is_signed_for_a_signed_gcs():
+    relay, links = signed_relay({GCS1: KEY_G})
+    hb = heartbeat(encoder(1, 1))
+    relay.handle(VEHICLE, parse_frame(hb))
+    assert links[GCS2].sent == [hb]
+    out = links[GCS1].sent[0]
+    assert len(out) == len(hb) + 13 and pymavlink_verifies(out, KEY_G).get_srcComponent() == 1
+
+
+def test_signed_frames_keep_their_own_signature_when_both_ends_share_the_key():
+    relay, links = signed_relay({GCS1: KEY_G, VEHICLE: KEY_G})
+    from_px4 = heartbeat(signing_encoder(1, 1, KEY_G))
+    relay.handle(VEHICLE, parse_frame(from_px4))
+    assert links[GCS1].sent == [from_px4]
+    relay.handle(GCS1, parse_frame(heartbeat(signing_encoder(245, 190, KEY_G))))
+    cmd = command_long(signing_encoder(245, 190, KEY_G), 1, 1)
+    relay.handle(GCS1, parse_frame(cmd))
+    assert links[VEHICLE].sent[-1] == cmd
+
+
+def test_a_frame_verified_under_one_key_is_signed_again_for_a_link_with_another():
+    relay, links = signed_relay({GCS1: KEY_G, VEHICLE: KEY_V})
+    relay.handle(VEHICLE, parse_frame(heartbeat(signing_encoder(1, 1, KEY_V))))
+    assert pymavlink_verifies(links[GCS1].sent[0], KEY_G).get_type() == "HEARTBEAT"
+    cmd = command_long(signing_encoder(245, 190, KEY_G), 1, 1)
+    relay.handle(GCS1, parse_frame(cmd))
+    assert pymavlink_verifies(links[VEHICLE].sent[-1], KEY_V).command == 400
+
+
+def test_frames_from_an_unsigned_gcs_are_never_vouched_for_toward_a_signed_vehicle():
+    relay, links = signed_relay({VEHICLE: KEY_V})
+    relay.handle(VEHICLE, parse_frame(heartbeat(signing_encoder(1, 1, KEY_V))))
+    cmd = command_long(encoder(245, 190), 1, 1)
+    relay.handle(GCS1, parse_frame(cmd))
+    assert links[VEHICLE].sent == [cmd]  # unsigned as received: a PX4 that enforces signing refuses it
+    with pytest.raises(mav2.MAVError):
+        pymavlink_verifies(links[VEHICLE].sent[0], KEY_V)
+
+
+def test_signing_for_an_endpoint_that_does_not_exist_is_refused():
+    from companion.signing import LinkSigning, SigningClock
+
+    with pytest.raises(ValueError, match="do not exist"):
+        Relay([FakeLink(GCS1)], signing={"nope": LinkSigning("nope", KEY_G, 1, SigningClock())})
