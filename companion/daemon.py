@@ -8,6 +8,12 @@ relayed).
 MAVLink 2 signing is optional per endpoint (config `signing`; rules in `companion.signing`): a frame
 refused by its endpoint's signing never reaches the intercept, so nothing unsigned or wrongly signed
 on a signed link can move the vehicle; the daemon's own frames are signed for every endpoint with a key.
+
+A command the daemon refuses is answered with COMMAND_ACK DENIED *in the name of the component it
+was addressed to* (the autopilot, usually), not from 191: the daemon consumed the command, so that
+component never sees it, and MAVSDK and QGroundControl accept an ack only from the component they
+sent the command to (an ack from 191 is ignored and the GCS retries until it times out). The
+STATUSTEXT that goes with the refusal comes from 191 and says who refused.
 """
 
 from __future__ import annotations
@@ -196,7 +202,7 @@ class Daemon:
         if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
             ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0,
                                                       frame.src_system, frame.src_component)
-            self._send_own(ack, from_endpoint)
+            self._send_own(ack, from_endpoint, self.answering_identity(frame))
         now = self.clock()
         if now - self._last_refusal_text.get(kind, -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
             self._last_refusal_text[kind] = now
@@ -204,6 +210,12 @@ class Daemon:
                         src_system=frame.src_system, count=self.counters.refused[kind])
             text = telemetry.statustext(f"SafeSplat refused {kind}", mavlink.MAV_SEVERITY_WARNING)
             self._send_own(text, from_endpoint)
+
+    def answering_identity(self, frame) -> tuple[int, int]:
+        """(system, component) a refusal ack comes from: the command's target, the vehicle's system and
+        autopilot for a 0 (broadcast) target (see the module docstring for why not 191)."""
+        v = self.cfg.vehicle
+        return frame.target_system or v.system_id, frame.target_component or v.autopilot_component_id
 
     def _pack(self, msg, endpoint: str, identity: tuple[int, int] | None = None) -> bytes:
         """`msg` packed (unsigned: the relay signs it per endpoint) as the companion, or as `identity`

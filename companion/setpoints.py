@@ -17,6 +17,10 @@ The policy table (config section `policy`; "filter" rows are not configurable wh
 | COMMAND_LONG/INT NAV_LAND, NAV_TAKEOFF, DO_SET_MODE  | pass     | pass, refuse     | forwarded: PX4's own land / takeoff / hold     |
 |   to LAND / TAKEOFF / LOITER                         |          |                  |                                                |
 
+"COMMAND_ACK denied" is sent in the name of the component the command was addressed to (the autopilot
+for a broadcast component 0), because MAVSDK and QGroundControl accept an ack only from that component;
+the STATUSTEXT that says the daemon refused comes from the daemon's own component 191.
+
 Frames: MAV_FRAME_LOCAL_NED as is; MAV_FRAME_BODY_NED rotated into NED with the vehicle attitude
 (body -> NED). Any other frame, the force bit, or a non-finite value in a used field is refused.
 Tracking laws (gains from config `control`): velocity u = k_v (v_sp - v) + a_ff; position

@@ -146,7 +146,8 @@ control:
 
 # What happens to each message that can move the vehicle while control.enabled is true.
 # convert: turned into an acceleration demand by the tracking law above, then filtered.
-# refuse: dropped and counted (the sender gets a refusal where MAVLink has one, e.g. COMMAND_ACK).
+# refuse: dropped and counted (the sender gets a refusal where MAVLink has one: COMMAND_ACK DENIED,
+#   answered in the name of the component the command was for, as a GCS accepts no other).
 # pass: forwarded unfiltered: the filter cannot protect the vehicle from it.
 policy:
   # SET_POSITION_TARGET_LOCAL_NED with velocity fields: convert or refuse.

@@ -125,6 +125,16 @@ def test_refused_commands_are_denied_and_never_reach_the_vehicle(tmp_path):
         assert ack.result == mavlink.MAV_RESULT_DENIED
         assert daemon.counters.refused.get("reposition_command") == 1
         assert vehicle.counters().get("command_192", 0) == before
+        # The ack comes from the component the command was for (a GCS ignores one from elsewhere);
+        # a command to every component (0) is answered by the autopilot; the STATUSTEXT from 191.
+        assert (ack.get_srcSystem(), ack.get_srcComponent()) == (1, 1)
+        ack = client.command(mavlink.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 0, 0, 0, target=(1, 0))
+        assert ack.result == mavlink.MAV_RESULT_DENIED and (ack.get_srcSystem(), ack.get_srcComponent()) == (1, 1)
+        ack = client.command(mavlink.MAV_CMD_MISSION_START, 0, 0, target=(1, 100))
+        assert ack.result == mavlink.MAV_RESULT_DENIED and (ack.get_srcSystem(), ack.get_srcComponent()) == (1, 100)
+        text = client.wait_msg("STATUSTEXT", lambda m: m.text.startswith("SafeSplat refused reposition"))
+        assert text.get_srcComponent() == 191
+        assert vehicle.counters().get("command_192", 0) == before
 
 
 VEL_ONLY_MASK = 0b1101_1100_0111  # velocity used; position, acceleration, yaw ignored
@@ -230,9 +240,10 @@ def test_a_signed_gcs_flies_and_an_unsigned_injector_never_reaches_the_vehicle(t
             injector.link.write(raw)
             wait_until(lambda: gcs.replays > replays, timeout_s=10, what="replay refused")
 
-            # A refused command is answered DENIED, signed.
+            # A refused command is answered DENIED, signed, by the component it was addressed to.
             ack = client.command(mavlink.MAV_CMD_DO_REPOSITION, -1, 0, 0, 0, 0, 0, 0, target=(1, 1))
             assert ack.result == mavlink.MAV_RESULT_DENIED and ack.get_signed()
+            assert (ack.get_srcSystem(), ack.get_srcComponent()) == (1, 1)
         assert gcs.signature_errors == 0 and client.refused == 0
         assert daemon.relay.counters.intercept_errors == 0
     log = read_log(tmp_path / "truth.csv")

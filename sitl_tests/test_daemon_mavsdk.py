@@ -160,3 +160,48 @@ def test_mavsdk_through_the_daemon_pushes_at_the_wall_without_collision(tmp_path
     span_s = hbs[-1][0] - hbs[0][0]
     assert len(hbs) <= span_s * 1.0 + 2, (len(hbs), span_s)
     assert all(json.loads(f)["autopilot"] in (12, "MAV_AUTOPILOT_PX4") for _, f in hbs)
+
+
+REPOSITION_COUNTER = "command_192"  # what the vehicle counts for MAV_CMD_DO_REPOSITION
+
+
+async def _goto_results(port: int, attempts: int) -> list[tuple[object, float]]:
+    """(ActionResult, seconds) of `attempts` MAVSDK goto_location calls (MAV_CMD_DO_REPOSITION, which the
+    daemon refuses by default)."""
+    from mavsdk.asyncio.plugins.action import ActionError
+
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    out = []
+    async with Mavsdk(config) as drone:
+        await drone.add_any_connection(f"udpout://127.0.0.1:{port}")
+        system = await drone.first_autopilot(timeout_s=30.0)
+        assert system is not None, "MAVSDK did not find the autopilot behind the daemon"
+        action = ActionAsync(system)
+        for _ in range(attempts):
+            t0 = time.monotonic()
+            try:
+                await action.goto_location(47.3977, 8.5456, 500.0, 0.0)
+                out.append(("SUCCESS", time.monotonic() - t0))
+            except ActionError as exc:
+                out.append((exc.result, time.monotonic() - t0))
+    return out
+
+
+def test_mavsdk_gets_a_prompt_denied_for_a_command_the_daemon_refuses(tmp_path, monkeypatch):
+    # MAVSDK matches an ack to its command by the ack's source: it must come from the component the
+    # command was sent to (mavlink_command_sender.cpp, receive_command_ack).
+    from mavsdk.asyncio.plugins.action import ActionResult
+
+    with rig(tmp_path) as (vehicle, daemon, ports):
+        results = asyncio.run(_goto_results(ports["gcs"], attempts=2))
+        assert [r for r, _ in results] == [ActionResult.COMMAND_DENIED] * 2, results
+        assert max(s for _, s in results) < 1.0, results  # the ack, not MAVSDK's retries and timeout
+        assert daemon.counters.refused.get("reposition_command", 0) >= 2
+        assert vehicle.counters().get(REPOSITION_COUNTER, 0) == 0
+
+        # Why the ack carries the autopilot's ids: the same refusal answered from 191 is ignored by
+        # MAVSDK, which retries and gives up with a timeout.
+        monkeypatch.setattr(type(daemon), "answering_identity", lambda self, frame: (1, 191))
+        results = asyncio.run(_goto_results(ports["gcs"], attempts=1))
+        assert [r for r, _ in results] == [ActionResult.TIMEOUT], results
+        assert vehicle.counters().get(REPOSITION_COUNTER, 0) == 0
