@@ -291,3 +291,44 @@ def test_clock_file_that_is_corrupt_is_ignored(tmp_path):
     path = tmp_path / "signing-timestamp"
     path.write_text("garbage\n")
     assert SigningClock(path, wall=lambda: NOW_S).next() >= NOW
+
+
+# --- the daemon on a signed vehicle link (no sockets)
+
+
+def test_daemon_takes_no_state_from_unsigned_vehicle_frames_and_signs_what_it_sends_the_vehicle():
+    from companion.config import config_from_dict
+    from companion.daemon import VEHICLE, Daemon
+    from companion.setpoints import acceleration_setpoint
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14989", "signing": {"key_hex": KEY.hex()}},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14988"}]})
+    daemon = Daemon(cfg, None)
+    sent = {VEHICLE: [], "gcs": []}
+
+    class Sink:
+        def __init__(self, name):
+            self.name = name
+
+        def send(self, raw):
+            sent[self.name].append(raw)
+            return True
+
+    daemon.relay.endpoints = {n: Sink(n) for n in sent}
+
+    def attitude(mav):
+        return mav2.MAVLink_attitude_message(10, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0).pack(mav)
+
+    spoofed = attitude(mav2.MAVLink(None, srcSystem=1, srcComponent=1))
+    daemon.relay.handle(VEHICLE, parse_frame(spoofed))
+    assert daemon.counters.state_messages == 0 and sent["gcs"] == []
+    assert daemon.signing[VEHICLE].counters.unsigned_rejected == 1
+    px4 = signer(sys_id=1, comp_id=1, link_id=0, timestamp=ticks_from_unix(time.time()))
+    genuine = attitude(px4)
+    daemon.relay.handle(VEHICLE, parse_frame(genuine))
+    assert daemon.counters.state_messages == 1 and sent["gcs"] == [genuine]  # unsigned GCS: as received
+
+    daemon._send_own(acceleration_setpoint([0.0, 0.5, 0.0], None, 0, 1, 1), VEHICLE)
+    msg = verifier(timestamp=ticks_from_unix(time.time())).decode(bytearray(sent[VEHICLE][-1]))
+    assert msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and msg.afy == 0.5 and msg.get_srcComponent() == 191
+    assert signature_fields(sent[VEHICLE][-1])[0] == 200
