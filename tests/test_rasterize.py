@@ -329,6 +329,55 @@ def test_auto_picks_cpu_without_cuda_and_logs_why_once():
     assert events[0]["backend"] == "cpu" and "cuda" in events[0]["reason"]
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_forcing_gsplat_without_cuda_raises_a_clear_error():
+    camera = forward_camera()
+    m, q, s, o, c, bg = random_scene(5, 9, camera, dtype=torch.float32)
+    with pytest.raises(RuntimeError, match="CUDA"):
+        rasterize(m, q, s, o, c, camera, bg, backend="gsplat")
+
+
+def test_gsplat_camera_shifts_the_principal_point_to_its_pixel_centres():
+    from mapping.raster_gsplat import gsplat_camera
+
+    s = math.sqrt(0.5)
+    camera = Camera.from_body_pose(SensorMount(Intrinsics(30.0, 31.0, 19.5, 14.5, 40, 30)),
+                                   np.array([1.0, 2.0, -3.0]), np.array([s, 0.0, 0.0, s]))
+    viewmat, K = gsplat_camera(camera, torch.float64)
+    x = np.array([[2.0, 5.0, -2.5], [0.5, 4.0, -3.2]])
+    x_cam = (viewmat[:3, :3] @ torch.tensor(x).T).T + viewmat[:3, 3]
+    np.testing.assert_allclose(x_cam.numpy(), camera.world_to_cam(x), atol=1e-12)
+    # gsplat's pixel (u, v) spans [u, u+1): the centre of our integer pixel u is at u + 0.5 there
+    np.testing.assert_allclose(K.numpy(), [[30.0, 0.0, 20.0], [0.0, 31.0, 15.0], [0.0, 0.0, 1.0]])
+
+
+def _gsplat_usable() -> bool:
+    if not torch.cuda.is_available():
+        return False
+    try:
+        import gsplat  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _gsplat_usable(), reason="needs CUDA and gsplat")
+def test_gsplat_backend_agrees_with_cpu_up_to_its_tails():
+    camera = forward_camera(48, 36, f=40.0)
+    inputs = random_scene(40, 11, camera, dtype=torch.float32, opacity_sd=1.0)
+    a, ga = grads(render_cpu, inputs, camera)
+    b, gb = grads(lambda *x: rasterize(*x, backend="gsplat"), inputs, camera)
+    assert b.backend == "gsplat"
+    # gsplat keeps the tails beyond 3 sigma inside touched tiles (alpha <= 0.011 each)
+    for name in ("rgb", "depth", "alpha"):
+        torch.testing.assert_close(getattr(b, name), getattr(a, name), atol=0.05, rtol=0.05)
+    (mu_a, mv_a), _ = image_moments(a.alpha.detach())
+    (mu_b, mv_b), _ = image_moments(b.alpha.detach())
+    assert (mu_b, mv_b) == (pytest.approx(mu_a, abs=0.05), pytest.approx(mv_a, abs=0.05))
+    for x, y in zip(ga[:5], gb[:5]):
+        assert float(torch.nn.functional.cosine_similarity(x.reshape(1, -1), y.reshape(1, -1))) > 0.95
+
+
 def test_forced_backends_agree_and_name_themselves():
     camera = forward_camera()
     m, q, s, o, c, bg = random_scene(10, 10, camera)
