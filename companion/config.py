@@ -482,8 +482,8 @@ class PolicyConfig:
 
     velocity_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
     position_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
-    # Converting global setpoints needs the local frame's global origin: not implemented, so refuse only.
-    global_setpoints: str = _setting("refuse", choice("refuse"))
+    # Converted about the vehicle's GPS_GLOBAL_ORIGIN (refused while it is unknown): companion.global_frame.
+    global_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
     attitude_targets: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     manual_control: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     rc_override: str = _setting("refuse", choice(*REFUSE_OR_PASS))

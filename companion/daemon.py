@@ -36,6 +36,7 @@ from filter import EllipsoidSet, SafetyFilter
 from . import sdnotify, telemetry
 from .config import DaemonConfig, LinkUrl
 from .control import Command, ControlCore, ControlGains
+from .global_frame import GlobalReference, local_from_global
 from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
 from .mavlink_frames import _default_dialect as frame_dialect
 from .router import Relay
@@ -55,6 +56,9 @@ VEHICLE_MOVING_IDS = frozenset({
     mavlink.MAVLINK_MSG_ID_RC_CHANNELS_OVERRIDE, mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
 })
 _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
+_GLOBAL_REFERENCE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION")
+#: How often the daemon asks the vehicle for GPS_GLOBAL_ORIGIN and HOME_POSITION: while unknown, once known.
+GLOBAL_REFERENCE_REQUEST_S = (2.0, 10.0)
 _REFUSAL_TEXT_PERIOD_S = 1.0
 COUNTERS_LOG_PERIOD_S = 10.0
 
@@ -105,6 +109,7 @@ class Daemon:
         self._map_time = clock()
         c = cfg.control
         self.intake = StateIntake()
+        self.global_ref = GlobalReference()
         self.core = ControlCore(
             self.safety_filter,
             SafetyStateMachine(c.setpoint_timeout_s, c.odometry_timeout_s, max(c.brake_hover_s, 1e-3)),
@@ -172,6 +177,8 @@ class Daemon:
                 if kind in _STATE_MESSAGES:
                     self.counters.state_messages += 1
                     self.intake.update(msg, now)
+                elif kind in _GLOBAL_REFERENCE_MESSAGES:
+                    self.global_ref.update(msg)
                 elif kind == "HEARTBEAT" and frame.src_component == self.cfg.vehicle.autopilot_component_id:
                     self.vehicle_seen.set()
             return False
@@ -185,7 +192,14 @@ class Daemon:
         if verdict.action is Action.REFUSE:
             self._refuse(msg, frame, from_endpoint, verdict.kind, verdict.reason)
             return True
-        cmd, why = self.core.on_setpoint(msg, now)
+        local = msg
+        if verdict.kind == "global_setpoint":
+            local, why = local_from_global(msg, self.global_ref)
+            if local is None:
+                self.core.refusals[why] = self.core.refusals.get(why, 0) + 1
+                self._refuse(msg, frame, from_endpoint, verdict.kind, why)
+                return True
+        cmd, why = self.core.on_setpoint(local, now)
         if cmd is None:
             self._refuse(msg, frame, from_endpoint, verdict.kind, why)
             return True
@@ -278,6 +292,20 @@ class Daemon:
                 self._send_own(hb, name)
             await asyncio.sleep(1.0 / self.cfg.companion.heartbeat_hz)
 
+    async def _request_global_reference(self) -> None:
+        """Ask the vehicle for GPS_GLOBAL_ORIGIN and HOME_POSITION (PX4 sends them on request and on
+        change): often while either is unknown, now and then afterwards to notice an origin reset."""
+        while True:
+            for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_HOME_POSITION):
+                req = mavlink.MAVLink_command_long_message(*self._target_autopilot(), mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                                           0, msg_id, 0, 0, 0, 0, 0, 0)
+                self._send_own(req, VEHICLE)
+            known = self.global_ref.origin is not None and self.global_ref.home_down_m is not None
+            await asyncio.sleep(GLOBAL_REFERENCE_REQUEST_S[known])
+
+    def _target_autopilot(self) -> tuple[int, int]:
+        return self.cfg.vehicle.system_id, self.cfg.vehicle.autopilot_component_id
+
     async def _telemetry(self) -> None:
         while True:
             cmd = self._last_command
@@ -298,6 +326,10 @@ class Daemon:
             "daemon": vars(self.counters),
             "refusals": dict(self.core.refusals),
             "state_rejected": dict(self.intake.rejected),
+            "global_reference": {"origin_known": self.global_ref.origin is not None,
+                                 "home_known": self.global_ref.home_down_m is not None,
+                                 "origin_changes": self.global_ref.origin_changes,
+                                 "rejected": self.global_ref.rejected},
             "signing": {name: sg.counters.as_dict() for name, sg in self.signing.items()},
         }
 
@@ -314,8 +346,10 @@ class Daemon:
     async def run(self, stop: asyncio.Event) -> None:
         await self.relay.start()
         self.links_up = True
-        tasks = [asyncio.create_task(coro) for coro in (self._safety_tick(), self._heartbeat(), self._telemetry(),
-                                                          self._log_counters())]
+        coros = [self._safety_tick(), self._heartbeat(), self._telemetry(), self._log_counters()]
+        if self.cfg.control.enabled and self.cfg.policy.global_setpoints == "convert":
+            coros.append(self._request_global_reference())
+        tasks = [asyncio.create_task(coro) for coro in coros]
         log.info("daemon_started", endpoints=list(self.relay.endpoints), map_size=self.safety_filter.map_size,
                  filter_enabled=self.cfg.control.enabled)
         for name, sg in self.signing.items():

@@ -7,7 +7,10 @@ The policy table (config section `policy`; "filter" rows are not configurable wh
 | SET_POSITION_TARGET_LOCAL_NED, acceleration only     | filter   | filter           | filtered, re-sent as an acceleration setpoint  |
 | SET_POSITION_TARGET_LOCAL_NED, velocity              | convert  | convert, refuse  | tracking law -> acceleration demand, filtered  |
 | SET_POSITION_TARGET_LOCAL_NED, position              | convert  | convert, refuse  | tracking law -> acceleration demand, filtered  |
-| SET_POSITION_TARGET_GLOBAL_INT                       | refuse   | refuse           | dropped, STATUSTEXT                            |
+| SET_POSITION_TARGET_GLOBAL_INT                       | convert  | convert, refuse  | projected into the local frame about the       |
+|   (GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT frames)       |          |                  | vehicle's GPS_GLOBAL_ORIGIN, then as the local |
+|                                                      |          |                  | setpoint above; refused while the origin (or,  |
+|                                                      |          |                  | for altitude above home, home) is unknown      |
 | SET_ATTITUDE_TARGET                                  | refuse   | refuse, pass     | dropped (attitude bypasses the filter)         |
 | MANUAL_CONTROL                                       | refuse   | refuse, pass     | dropped (stick modes bypass the filter)        |
 | RC_CHANNELS_OVERRIDE                                 | refuse   | refuse, pass     | dropped                                        |
@@ -20,6 +23,10 @@ The policy table (config section `policy`; "filter" rows are not configurable wh
 "COMMAND_ACK denied" is sent in the name of the component the command was addressed to (the autopilot
 for a broadcast component 0), because MAVSDK and QGroundControl accept an ack only from that component;
 the STATUSTEXT that says the daemon refused comes from the daemon's own component 191.
+
+Global setpoints (companion.global_frame): the position is projected about GPS_GLOBAL_ORIGIN as PX4 does it
+(terrain-relative altitude, a partly ignored position and unknown origin / home are refused); velocity,
+acceleration and yaw fields are NED already. The result is handled as a LOCAL_NED setpoint.
 
 Frames: MAV_FRAME_LOCAL_NED as is; MAV_FRAME_BODY_NED rotated into NED with the vehicle attitude
 (body -> NED). Any other frame, the force bit, or a non-finite value in a used field is refused.
@@ -85,7 +92,9 @@ def classify(msg, policy) -> Verdict:
             return Verdict(Action.FILTER if policy.position_setpoints == "convert" else Action.REFUSE, kind)
         return Verdict(Action.REFUSE, kind, "type mask asks for nothing the filter can check")
     if mtype == "SET_POSITION_TARGET_GLOBAL_INT":
-        return Verdict(Action.REFUSE, "global_setpoint", "global setpoints are not filtered")
+        if policy.global_setpoints == "convert":
+            return Verdict(Action.FILTER, "global_setpoint")
+        return Verdict(Action.REFUSE, "global_setpoint", "global setpoints are refused by the policy")
     if mtype == "SET_ATTITUDE_TARGET":
         return _configurable(policy.attitude_targets, "attitude_target")
     if mtype == "MANUAL_CONTROL":
@@ -174,12 +183,16 @@ def demand_from_local_setpoint(msg, state: VehicleState | None, k_vel_per_s: flo
 
     acc = field(ACC_BITS, (msg.afx, msg.afy, msg.afz))
     vel = field(VEL_BITS, (msg.vx, msg.vy, msg.vz))
-    pos = None
+    pos_err = None
     if kind == "position_setpoint":
-        pos = np.array((msg.x, msg.y, msg.z), dtype=np.float64)
-        if body:
-            pos = state.position_ned + rot @ pos
-    for v in (acc, vel, pos):
+        # Position error, NED; an ignored position axis has none (it is not tracked to 0).
+        used = np.array([not (mask & b) for b in _axis_bits(POS_BITS)])
+        target = np.where(used, np.array((msg.x, msg.y, msg.z), dtype=np.float64), 0.0)
+        if body:  # an offset from the vehicle along the body axes that are used
+            pos_err = rot @ target
+        else:
+            pos_err = np.where(used, target - state.position_ned, 0.0)
+    for v in (acc, vel, pos_err):
         if v is not None and not np.isfinite(v).all():
             return None, "non-finite value in a used field"
     a_ff = acc if acc is not None else np.zeros(3)
@@ -187,8 +200,8 @@ def demand_from_local_setpoint(msg, state: VehicleState | None, k_vel_per_s: flo
         u = a_ff
     else:
         v_cmd = vel if vel is not None else np.zeros(3)
-        if pos is not None:
-            v_cmd = k_pos_per_s * (pos - state.position_ned) + v_cmd
+        if pos_err is not None:
+            v_cmd = k_pos_per_s * pos_err + v_cmd
         u = k_vel_per_s * (v_cmd - state.velocity_ned) + a_ff
     yaw = None if mask & YAW_BIT else float(msg.yaw)
     yaw_rate = None if mask & YAW_RATE_BIT else float(msg.yaw_rate)

@@ -154,9 +154,11 @@ policy:
   velocity_setpoints: convert
   # SET_POSITION_TARGET_LOCAL_NED with position fields: convert or refuse.
   position_setpoints: convert
-  # SET_POSITION_TARGET_GLOBAL_INT: refuse (converting needs the global origin of the local frame;
-  # not implemented yet).
-  global_setpoints: refuse
+  # SET_POSITION_TARGET_GLOBAL_INT: convert or refuse. convert: the position is projected into the
+  # local frame about the vehicle's GPS_GLOBAL_ORIGIN (the daemon asks PX4 for it and for HOME_POSITION),
+  # then tracked and filtered like a local position setpoint; refused while the origin (or, for
+  # altitude above home, home) is unknown, and always for terrain-relative altitude.
+  global_setpoints: convert
   # SET_ATTITUDE_TARGET: refuse or pass.
   attitude_targets: refuse
   # MANUAL_CONTROL (joystick through the GCS): refuse or pass.

@@ -259,8 +259,9 @@ REFUSED_ROWS = {
     "manual_control": (lambda m: m.manual_control_send(1, 500, 0, 500, 0, 0), "manual_control"),
     "attitude_target": (lambda m: m.set_attitude_target_send(0, 1, 1, 0, [1, 0, 0, 0], 0, 0, 0, 0.6), "setpoints"),
     "rc_override": (lambda m: m.rc_channels_override_send(1, 1, *([1600] * 8)), "ignored_rc_channels_override"),
+    # converted by default, but never with a terrain-relative altitude (the daemon knows no terrain)
     "global_setpoint": (lambda m: m.set_position_target_global_int_send(
-        0, 1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3135, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0), "setpoints"),
+        0, 1, 1, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, 3135, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0), "setpoints"),
     "mission_start": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0),
                       "command_300"),
     "auto_mode": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 4, 0, 0, 0, 0),
@@ -281,3 +282,29 @@ def test_every_refused_row_of_the_policy_table_never_reaches_the_vehicle(tmp_pat
             assert vehicle.counters().get(vehicle_counter, 0) == before, kind
         land = client.command(mavlink.MAV_CMD_NAV_LAND)  # PX4's own land passes
         assert land.result == mavlink.MAV_RESULT_ACCEPTED
+
+
+POS_ONLY_MASK = 0b1101_1111_1000  # position used; velocity, acceleration, yaw ignored
+
+
+def test_a_global_position_setpoint_flies_to_the_place_it_names_through_the_filter(tmp_path):
+    from sitl_tests.px4_telemetry import ned_to_global
+
+    target = np.array([0.0, 1.0, -1.5])  # 1 m east of the start, same height
+    lat, lon, alt = ned_to_global(target)
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        # the daemon asked the vehicle for its origin and home
+        wait_until(lambda: daemon.global_ref.origin is not None and daemon.global_ref.home_down_m is not None,
+                   timeout_s=20, what="GPS_GLOBAL_ORIGIN and HOME_POSITION")
+        client.stream(lambda: client.send(lambda m: m.set_position_target_global_int_send(
+            0, 1, 1, mavlink.MAV_FRAME_GLOBAL_INT, POS_ONLY_MASK, round(lat * 1e7), round(lon * 1e7), alt,
+            0, 0, 0, 0, 0, 0, 0, 0)), rate_hz=10)
+        wait_until(lambda: daemon.counters.setpoints_filtered > 2, timeout_s=20)
+        assert client.set_offboard().result == mavlink.MAV_RESULT_ACCEPTED
+        wait_until(lambda: np.linalg.norm(vehicle.truth().p_ned - target) < 0.05
+                   and np.linalg.norm(vehicle.truth().v_ned) < 0.05, timeout_s=60, what="arrival")
+        sp = vehicle.setpoint
+        assert all(np.isnan(sp.position_ned)) and all(np.isnan(sp.velocity_ned))  # only filtered accelerations
+        assert daemon.counters.refused.get("global_setpoint", 0) == 0
+    log = read_log(tmp_path / "truth.csv")
+    assert np.nanmin(log["clearance_m"]) >= 0.0

@@ -84,7 +84,7 @@ def test_defaults_follow_the_spec():
     assert d.filter == FilterConfig()
     assert d.control.safety_tick_hz == 50 and d.control.enabled
     assert (d.control.odometry_timeout_s, d.control.setpoint_timeout_s, d.control.brake_hover_s) == (0.2, 0.5, 1.5)
-    assert d.policy.global_setpoints == "refuse" and d.policy.land_and_takeoff_commands == "pass"
+    assert d.policy.global_setpoints == "convert" and d.policy.land_and_takeoff_commands == "pass"
     assert d.policy.velocity_setpoints == "convert" and d.policy.manual_control == "refuse"
     assert (d.map.source, d.map.scene, d.map.ply_path) == ("scene", "room", None)
     assert (d.telemetry.rate_hz, d.telemetry.tlog_path, d.logging.level) == (4.0, None, "info")
@@ -139,6 +139,7 @@ def test_numbers_must_be_finite_numbers(value):
     ("control", "brake_gain_per_s", 0.0), ("map", "source", "file"), ("map", "confidence_scale", 0),
     ("telemetry", "rate_hz", -1), ("logging", "level", "verbose"), ("policy", "manual_control", "convert"),
     ("policy", "velocity_setpoints", "pass"), ("policy", "land_and_takeoff_commands", "convert"),
+    ("policy", "global_setpoints", "pass"),
 ])
 def test_bad_value_names_its_key_path(section, key, value):
     e = _error({section: {key: value}})
