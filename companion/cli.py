@@ -46,6 +46,22 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--quiet", action="store_true", help="print only the report")
     st = sub.add_parser("status", help="print the counters a running daemon wrote to telemetry.status_path")
     st.add_argument("file", help="the status JSON file (config telemetry.status_path)")
+    mp = sub.add_parser("map", help="offline map from a recording in TUM RGB-D layout, written as a 3DGS PLY")
+    mp.add_argument("--input", required=True, help="recording folder (rgb.txt, depth.txt, groundtruth.txt)")
+    mp.add_argument("--output", required=True, help="PLY file to write")
+    mp.add_argument("--iterations", type=int, default=30, help="refinement iterations per keyframe (default 30)")
+    mp.add_argument("--final-iterations", type=int, default=200, help="refinement after the last keyframe (default 200)")
+    mp.add_argument("--intrinsics", default=None,
+                    help="fx,fy,cx,cy,width,height for a recording without intrinsics.yaml")
+    mp.add_argument("--quiet", action="store_true", help="no progress line")
+    rd = sub.add_parser("render", help="render a PLY map from a pose to a PNG")
+    rd.add_argument("ply", help="the map (3DGS PLY)")
+    rd.add_argument("--pose", required=True, help="x,y,z[,yaw_deg] (NED m) or x,y,z,qw,qx,qy,qz (body attitude)")
+    rd.add_argument("--out", required=True, help="PNG to write")
+    rd.add_argument("--depth-out", default=None, help="also write the expected depth (16-bit PNG, value/5000 = m)")
+    rd.add_argument("--width", type=int, default=640)
+    rd.add_argument("--height", type=int, default=480)
+    rd.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view, deg (default 90)")
     rn = sub.add_parser("run", help="run the companion daemon")
     rn.add_argument("--config", required=True, help="the YAML config file (see config/default.yaml)")
     return parser
@@ -115,6 +131,32 @@ def _run_daemon(path: str) -> int:
     return 0
 
 
+def _map_commands(args) -> int:
+    """`map` and `render`; bad input (unreadable recording, corrupt PLY, bad pose) exits 2."""
+    from mapping.camera import Intrinsics
+    from mapping.ply import PlyError
+    from mapping.tum import RecordingError
+
+    from .offline_map import map_recording, render_map
+
+    try:
+        if args.command == "render":
+            render_map(args.ply, args.pose, args.out, args.width, args.height, args.hfov, args.depth_out)
+            return 0
+        k = None
+        if args.intrinsics:
+            try:
+                fx, fy, cx, cy, w, h = (float(v) for v in args.intrinsics.split(","))
+            except ValueError:
+                raise ValueError(f"--intrinsics {args.intrinsics!r}: expected fx,fy,cx,cy,width,height") from None
+            k = Intrinsics(fx, fy, cx, cy, int(w), int(h))
+        map_recording(args.input, args.output, max(0, args.iterations), max(0, args.final_iterations), k, args.quiet)
+        return 0
+    except (RecordingError, PlyError, ValueError, OSError) as exc:
+        print(f"safer-splat: {exc}", file=sys.stderr)
+        return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "bench" and args.bench == "filter":
@@ -154,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         return _run_daemon(args.config)
     if args.command == "status":
         return _print_status(args.file)
+    if args.command in ("map", "render"):
+        return _map_commands(args)
     if args.command == "demo":
         from .demo import run_demo
 
