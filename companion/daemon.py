@@ -161,6 +161,13 @@ class Daemon:
     # -- the intercept: every frame passes here first ----------------------------------------------
 
     def _intercept(self, frame, from_endpoint: str) -> bool:
+        if frame.msgid == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:
+            # It carries a signing key in clear: the signing spec says never forward it, never log it.
+            # Give the vehicle its key over USB.
+            self.counters.refused["setup_signing"] = self.counters.refused.get("setup_signing", 0) + 1
+            log.warning("setup_signing_dropped", endpoint=from_endpoint, src_system=frame.src_system,
+                        src_component=frame.src_component, count=self.counters.refused["setup_signing"])
+            return True
         if self.tlog is not None:
             self.tlog.write(strip_signature(frame.raw) if frame.signed else frame.raw)
         msg = frame.message()

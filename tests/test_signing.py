@@ -332,3 +332,31 @@ def test_daemon_takes_no_state_from_unsigned_vehicle_frames_and_signs_what_it_se
     msg = verifier(timestamp=ticks_from_unix(time.time())).decode(bytearray(sent[VEHICLE][-1]))
     assert msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and msg.afy == 0.5 and msg.get_srcComponent() == 191
     assert signature_fields(sent[VEHICLE][-1])[0] == 200
+
+
+def test_setup_signing_is_never_relayed_nor_logged(tmp_path):
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+
+    tlog = tmp_path / "flight.tlog"
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14985"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14984"}],
+                            "telemetry": {"tlog_path": str(tlog)}})
+    daemon = Daemon(cfg, None)
+    sent = []
+
+    class Sink:
+        def __init__(self, name):
+            self.name = name
+
+        def send(self, raw):
+            sent.append((self.name, raw))
+            return True
+
+    daemon.relay.endpoints = {n: Sink(n) for n in ("vehicle", "gcs")}
+    gcs = mav2.MAVLink(None, srcSystem=245, srcComponent=190)
+    setup = mav2.MAVLink_setup_signing_message(1, 1, list(KEY), NOW).pack(gcs)
+    assert daemon.relay.handle("gcs", parse_frame(setup)) == []
+    daemon.tlog.close()
+    assert sent == [] and daemon.counters.refused == {"setup_signing": 1}
+    assert KEY not in tlog.read_bytes()
