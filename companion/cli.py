@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--rounds", type=int, default=5,
                     help="alternating daemon / plain-relay segments per path (default 5)")
     bd.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    bm = bench_sub.add_parser("mapping", help="seeding time, refinement it/s, snapshot latency")
+    bm.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
     dm = sub.add_parser("demo", help="the whole loopback on a built-in scene with an adversarial MAVSDK pilot")
@@ -179,6 +181,11 @@ def main(argv: list[str] | None = None) -> int:
         from .bench_daemon import run as run_bench_daemon
 
         run_bench_daemon(args.seconds, args.other_rate, args.rounds, args.json)
+        return 0
+    if args.command == "bench" and args.bench == "mapping":
+        from .bench_mapping import run as run_bench_mapping
+
+        run_bench_mapping(args.json)
         return 0
     if args.command == "check-config":
         from .config import ConfigError, load_config
