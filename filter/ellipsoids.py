@@ -96,7 +96,8 @@ class EllipsoidSet:
             np.isfinite(means).all(1) & np.isfinite(quats).all(1) & np.isfinite(scales).all(1) & np.isfinite(opacities)
         )
         good_scale = (scales > 0).all(1)
-        qnorm = np.linalg.norm(np.where(np.isfinite(quats), quats, 0.0), axis=1)
+        safe_quats = quats if finite.all() else np.where(np.isfinite(quats), quats, 0.0)
+        qnorm = np.sqrt(np.einsum("ij,ij->i", safe_quats, safe_quats))
         good_quat = qnorm >= 1e-12
         keep = finite & good_scale & good_quat
         thin = keep & (scales < MIN_SEMI_AXIS_M).any(1)
@@ -109,10 +110,12 @@ class EllipsoidSet:
             n_raised_thin_axis=int(thin.sum()),
             n_clipped_opacity=int(clipped.sum()),
         )
-        self.means = np.ascontiguousarray(means[keep])
-        self.quats = np.ascontiguousarray(quats[keep] / qnorm[keep, None])
-        self.scales = np.ascontiguousarray(np.maximum(scales[keep], MIN_SEMI_AXIS_M))
-        self.opacities = np.ascontiguousarray(np.clip(opacities[keep], 0.0, 1.0))
+        if not keep.all():  # the common case keeps every row and skips the gathers
+            means, quats, scales, opacities, qnorm = means[keep], quats[keep], scales[keep], opacities[keep], qnorm[keep]
+        self.means = np.ascontiguousarray(means)
+        self.quats = np.ascontiguousarray(quats / qnorm[:, None])
+        self.scales = np.ascontiguousarray(np.maximum(scales, MIN_SEMI_AXIS_M))
+        self.opacities = np.ascontiguousarray(np.clip(opacities, 0.0, 1.0))
         for arr in (self.means, self.quats, self.scales, self.opacities):
             arr.setflags(write=False)
 
@@ -133,7 +136,7 @@ class EllipsoidSet:
 
 
 def _as_2d(arr, width: int, name: str) -> np.ndarray:
-    a = np.asarray(arr, dtype=np.float64)
+    a = np.array(arr, dtype=np.float64)  # always a copy: the set owns (and write-protects) its arrays
     if a.ndim == 1 and a.shape[0] == 0:
         a = a.reshape(0, width)
     if a.ndim != 2 or a.shape[1] != width:
