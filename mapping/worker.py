@@ -1,0 +1,598 @@
+"""The mapping worker: a spawned process that owns the mapper (torch, the optimiser), and the
+daemon-side handle that feeds it keyframes, watches it and restarts it.
+
+    worker = MappingWorker(WorkerConfig(prior_ply_path="prior.ply"))
+    worker.start()
+    follower = MapFollower(worker.reader, lambda emap, meta: safety_filter.update_map(emap)).start()
+    ...
+    worker.submit(keyframe)          # never blocks; drops the oldest queued keyframe when full
+    worker.poll()                    # periodically (e.g. 10 Hz): events, liveness, restarts
+    worker.request_save("map.ply")   # 3DGS PLY, written by the worker
+    ...
+    follower.stop(); worker.stop(save_path="map.ply")
+
+Process boundary (SPEC.md section 2): the parent and the child exchange only keyframes (plain
+arrays and frozen dataclasses), small tuples of numbers and strings, and the map itself through the
+shared-memory snapshot segment (`mapping.snapshot`). The parent creates and owns that segment, so it
+outlives any worker: if the worker dies, the last snapshot stays readable, the filter keeps using it,
+and the restarted worker is seeded from it (its geometry and colour; higher SH coefficients and the
+work since the last publish, at most 1 / publish_max_hz of mapping, are lost).
+
+Queues: keyframes wait in a bounded deque in the parent (drop-oldest, counted), and are handed to the
+child through a multiprocessing queue of size 1, with put_nowait only, so `submit` and `poll` never
+block on the child. Each worker incarnation gets fresh queues: a process killed while using a
+multiprocessing queue can leave it locked or holding a partial message, so the parent never reads a
+dead worker's keyframe queue, and the child's events are kept below PIPE_BUF (4096 bytes) so that
+every event is one atomic pipe write and the parent never sees half of one.
+
+Logs (structlog, from the parent, so they are in the daemon's JSON format): mapping_worker_started,
+mapping_worker_died (exitcode), mapping_worker_restarting, mapping_error, snapshot_capacity_exceeded,
+map_saved, map_save_failed, mapping_worker_stopped.
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib
+import multiprocessing as mp
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import structlog
+
+from .snapshot import (SnapshotCapacityError, SnapshotError, SnapshotReader, SnapshotWriter, to_gaussians)
+
+#: Child exit codes (anything else: a crash, or a signal as -signum).
+EXIT_OK = 0
+EXIT_FATAL = 2  # could not start: the mapper factory failed to import or construct, segment missing
+EXIT_MAPPER_FAILING = 3  # max_consecutive_errors mapper calls failed in a row
+EXIT_WRITER_TAKEN_OVER = 4  # another writer attached to the snapshot segment
+
+_EVENT_TEXT_MAX = 600  # characters of an error message in an event; keeps events under PIPE_BUF
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """How the mapping worker runs.
+
+    mapper_factory: "module:callable" (or a picklable top-level callable) called as
+        factory(mapper_config, prior) in the child, returning an object with add_keyframe(kf) -> int,
+        refine(iterations) -> None and gaussians() -> Gaussians. Imported in the child only.
+    mapper_config: passed to the factory as is (must pickle).
+    capacity: max Gaussians in a snapshot; a bigger map is not published (counted, logged).
+        Shared memory: 56 bytes x capacity x n_slots, reserved at start (1M x 3 = 168 MB).
+    n_slots: snapshot slots (>= 2); a reader is lapped only if it is slower than n_slots - 1 publishes.
+    queue_size: keyframes waiting for the worker (plus one in flight); the oldest is dropped when full.
+    publish_max_hz: snapshots per second at most, and only when the map changed. Each one costs the
+        daemon an EllipsoidSet and a filter index build (hundreds of ms at 300K Gaussians on 2 cores:
+        `mapping.snapshot.bench`), so keep it low.
+    refine_iterations: optimiser iterations per refine call (one after each keyframe, then idle ones).
+    idle_refine_calls: refine calls after the newest keyframe before the worker idles (0: never
+        refine without new keyframes).
+    confidence_scale: semi-axes = exp(log_scales) x this (SPEC.md section 3); divided out again when a
+        restarted worker is seeded from a snapshot.
+    torch_threads: torch intra-op threads in the worker (also OMP/MKL_NUM_THREADS); 1 leaves the
+        other core to the daemon on a 2-core computer.
+    nice: niceness increment of the worker process (0..19), so the control loop wins the CPU.
+    max_consecutive_errors: mapper calls failing in a row before the worker exits with
+        EXIT_MAPPER_FAILING and is restarted (each failure is logged and counted; one success resets it).
+    stop_timeout_s: how long stop() waits for a clean exit (and the final save) before terminating, s.
+    restart_backoff_s, restart_backoff_max_s: delay before restarting a worker that died within
+        stable_after_s of starting, doubling per such death up to the max, s. The first death of a
+        worker that ran stable_after_s restarts it at once.
+    stable_after_s: see restart_backoff_s, s.
+    prior_ply_path: a 3DGS PLY loaded as the prior map by a worker that has no snapshot to seed from.
+    idle_wait_s: how long an idle worker waits for a keyframe before checking commands again, s.
+    """
+
+    mapper_factory: Any = "mapping.mapper:Mapper"
+    mapper_config: Any = None
+    capacity: int = 1_000_000
+    n_slots: int = 3
+    queue_size: int = 4
+    publish_max_hz: float = 2.0
+    refine_iterations: int = 10
+    idle_refine_calls: int = 50
+    confidence_scale: float = 1.0
+    torch_threads: int = 1
+    nice: int = 10
+    max_consecutive_errors: int = 5
+    stop_timeout_s: float = 10.0
+    restart_backoff_s: float = 1.0
+    restart_backoff_max_s: float = 30.0
+    stable_after_s: float = 30.0
+    prior_ply_path: str | None = None
+    idle_wait_s: float = 0.05
+
+    def __post_init__(self):
+        def need(ok: bool, name: str, allowed: str):
+            if not ok:
+                raise ValueError(f"mapping worker {name}={getattr(self, name)!r}: must be {allowed}")
+
+        need(isinstance(self.mapper_factory, str) and ":" in self.mapper_factory or callable(self.mapper_factory),
+             "mapper_factory", "'module:callable' or a top-level callable")
+        need(self.capacity >= 1, "capacity", ">= 1")
+        need(self.n_slots >= 2, "n_slots", ">= 2")
+        need(self.queue_size >= 1, "queue_size", ">= 1")
+        need(self.publish_max_hz > 0, "publish_max_hz", "> 0")
+        need(self.refine_iterations >= 0, "refine_iterations", ">= 0")
+        need(self.idle_refine_calls >= 0, "idle_refine_calls", ">= 0")
+        need(self.confidence_scale > 0, "confidence_scale", "> 0")
+        need(self.torch_threads >= 1, "torch_threads", ">= 1")
+        need(0 <= self.nice <= 19, "nice", "in 0..19")
+        need(self.max_consecutive_errors >= 1, "max_consecutive_errors", ">= 1")
+        for name in ("stop_timeout_s", "restart_backoff_s", "restart_backoff_max_s", "stable_after_s", "idle_wait_s"):
+            need(getattr(self, name) >= 0, name, ">= 0")
+
+
+def resolve_factory(factory: Any) -> Callable:
+    """The callable named by "module:attr" (or the callable itself)."""
+    if callable(factory):
+        return factory
+    module, _, attr = str(factory).partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+class MappingWorker:
+    """Daemon-side handle of the mapping worker process (see the module docstring).
+
+    Creating it creates the snapshot segment (`snapshot_name`, read it through `reader`); `stop()`
+    removes it. All methods return promptly except `stop`, which waits up to stop_timeout_s.
+    `submit` may be called from any thread; `poll`, `request_save` and `stop` from one.
+    """
+
+    def __init__(self, config: WorkerConfig | None = None, snapshot_name: str | None = None):
+        self.config = config or WorkerConfig()
+        self._ctx = mp.get_context("spawn")
+        self._log = structlog.get_logger().bind(part="mapping_worker")
+        self._owner = SnapshotWriter(snapshot_name, self.config.capacity, self.config.n_slots)
+        self.snapshot_name = self._owner.name
+        self.reader = SnapshotReader(self.snapshot_name)
+        self._pending: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        self._proc = None
+        self._wire = self._commands = self._events = None
+        self._incarnation = 0
+        self._started_at = 0.0
+        self._restart_at: float | None = None
+        self._quick_deaths = 0
+        self._stopped = False
+        self._ready = False
+        self._save_results: dict[str, bool] = {}
+        self._c = dict(submitted=0, dropped=0, sent=0, restarts=0, snapshots_published=0, mapper_errors=0,
+                       publish_errors=0, saves_ok=0, saves_failed=0, keyframes_mapped=0, gaussians=0)
+        self._keyframes_before = 0  # keyframes mapped by earlier incarnations
+        self._keyframes_now = 0
+        self.last_error = ""
+        self.last_exitcode: int | None = None
+        self.last_saved_path = ""
+
+    # -- lifecycle -----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Spawn the worker (returns once the process is launched; it seeds and imports in the background)."""
+        if self._stopped:
+            raise RuntimeError("mapping worker was stopped; make a new MappingWorker")
+        if self._proc is not None and self._proc.exitcode is None:
+            return
+        self._incarnation += 1
+        wire, commands, events = self._ctx.Queue(maxsize=1), self._ctx.Queue(), self._ctx.Queue()
+        proc = self._ctx.Process(target=_child_main, name=f"mapping-worker-{self._incarnation}", daemon=True,
+                                 args=(self.config, self.snapshot_name, wire, commands, events, self._incarnation))
+        self._ready = False
+        proc.start()
+        with self._lock:  # submit() on another thread pumps into the new queue from now on
+            self._proc, self._wire, self._commands, self._events = proc, wire, commands, events
+        self._started_at = time.monotonic()
+        self._restart_at = None
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def is_alive(self) -> bool:
+        return self._proc is not None and self._proc.exitcode is None
+
+    @property
+    def ready(self) -> bool:
+        """The current worker has built its mapper and is taking keyframes."""
+        return self._ready and self.is_alive()
+
+    def submit(self, keyframe) -> bool:
+        """Queue a keyframe for the worker; never blocks. Drops (and counts) the oldest waiting one when
+        the queue is full. False (and counted as dropped) only after stop()."""
+        with self._lock:
+            self._c["submitted"] += 1
+            if self._stopped:
+                self._c["dropped"] += 1
+                return False
+            if len(self._pending) >= self.config.queue_size:
+                self._pending.popleft()
+                self._c["dropped"] += 1
+            self._pending.append(keyframe)
+            self._pump()
+        return True
+
+    def _pump(self) -> None:
+        """Hand waiting keyframes to the worker while its size-1 queue has room (put_nowait only)."""
+        wire, proc = self._wire, self._proc
+        if wire is None or proc is None or proc.exitcode is not None:
+            return
+        while self._pending:
+            try:
+                wire.put_nowait(self._pending[0])
+            except queue.Full:
+                return
+            except (ValueError, OSError):  # queue closed under us (stop); the frame stays pending
+                return
+            self._pending.popleft()
+            self._c["sent"] += 1
+
+    def poll(self) -> bool:
+        """Process the worker's events, notice a dead worker and restart it (with backoff), hand over
+        waiting keyframes. Call it periodically; returns whether a worker is running."""
+        if self._stopped:
+            return False
+        self._drain_events()
+        now = time.monotonic()
+        if self._proc is not None and self._proc.exitcode is not None and self._restart_at is None:
+            self._on_death(now)
+        if self._restart_at is not None and now >= self._restart_at:
+            self._c["restarts"] += 1
+            self.start()
+        with self._lock:
+            self._pump()
+        return self.is_alive()
+
+    def _on_death(self, now: float, restart: bool = True) -> None:
+        code = self._proc.exitcode
+        self.last_exitcode = code
+        self._drain_events()  # complete events only (atomic writes); the worker is gone
+        self._discard_queues()
+        self._ready = False
+        self._keyframes_before += self._keyframes_now
+        self._keyframes_now = 0
+        ran_s = now - self._started_at
+        if not restart:
+            self._log.error("mapping_worker_died", exitcode=code, pid=self._proc.pid, ran_s=round(ran_s, 3),
+                            restarts=self._c["restarts"], last_snapshot_version=self.reader.latest_version(),
+                            last_error=self.last_error, restart_in_s=None)
+            return
+        self._quick_deaths = self._quick_deaths + 1 if ran_s < self.config.stable_after_s else 1
+        delay = 0.0 if self._quick_deaths <= 1 else min(self.config.restart_backoff_max_s,
+                                                          self.config.restart_backoff_s * 2 ** (self._quick_deaths - 2))
+        self._restart_at = now + delay
+        self._log.error("mapping_worker_died", exitcode=code, pid=self._proc.pid, ran_s=round(ran_s, 3),
+                        restarts=self._c["restarts"], last_snapshot_version=self.reader.latest_version(),
+                        last_error=self.last_error, restart_in_s=delay)
+        if delay > 0:
+            self._log.warning("mapping_worker_restarting", delay_s=delay, quick_deaths=self._quick_deaths)
+
+    def _discard_queues(self) -> None:
+        with self._lock:
+            queues = (self._wire, self._commands, self._events)
+            self._wire = self._commands = self._events = None
+        for q in queues:
+            if q is not None:
+                q.cancel_join_thread()  # never wait at exit for a feeder blocked on a dead reader
+                q.close()
+
+    def request_save(self, path: str | os.PathLike) -> bool:
+        """Ask the worker to write its map as 3DGS PLY to `path` (atomically: temp file, then rename).
+        Returns False if no worker is running; the result arrives as a map_saved / map_save_failed
+        log line and in counters() (saves_ok, saves_failed, last_saved_path)."""
+        if not self.is_alive() or self._commands is None:
+            return False
+        self._commands.put(("save", str(path)))
+        return True
+
+    def save_result(self, path: str | os.PathLike) -> bool | None:
+        """True / False once the save to `path` finished / failed; None while pending."""
+        return self._save_results.get(str(path))
+
+    def stop(self, save_path: str | os.PathLike | None = None, timeout_s: float | None = None) -> None:
+        """Stop the worker: it saves the map to `save_path` (if given) and exits; after `timeout_s`
+        (default stop_timeout_s) it is terminated, then killed. If the worker could not save, the last
+        snapshot is saved instead (geometry and colour). Removes the snapshot segment. Idempotent."""
+        if self._stopped:
+            return
+        timeout_s = self.config.stop_timeout_s if timeout_s is None else timeout_s
+        self._drain_events()
+        if self._proc is not None and self._proc.exitcode is not None and self._restart_at is None \
+                and self._wire is not None:
+            self._on_death(time.monotonic(), restart=False)  # died since the last poll
+        if self.is_alive() and self._commands is not None:
+            self._commands.put(("stop", None if save_path is None else str(save_path)))
+            self._proc.join(timeout_s)
+            if self._proc.exitcode is None:
+                self._log.warning("mapping_worker_stop_timeout", timeout_s=timeout_s, pid=self._proc.pid)
+                self._proc.terminate()
+                self._proc.join(2.0)
+                if self._proc.exitcode is None:
+                    self._proc.kill()
+                    self._proc.join()
+        self._drain_events()
+        self._stopped = True
+        if save_path is not None and not self.save_result(save_path):
+            self._save_from_snapshot(str(save_path))
+        self._discard_queues()
+        self._log.info("mapping_worker_stopped", exitcode=None if self._proc is None else self._proc.exitcode,
+                       **self.counters())
+        self.reader.close()
+        self._owner.unlink()
+        self._owner.close()
+
+    def _save_from_snapshot(self, path: str) -> None:
+        from .ply import write_ply
+
+        try:
+            got = self.reader.read_copy()
+            if got is None:
+                raise SnapshotError("no snapshot was ever published")
+            g = to_gaussians(got[0], self.config.confidence_scale)
+            _write_atomically(path, g, write_ply)
+        except Exception as exc:  # noqa: BLE001 - reported, never raised out of shutdown
+            self._c["saves_failed"] += 1
+            self._log.error("map_save_failed", path=path, source="snapshot", error=f"{type(exc).__name__}: {exc}")
+            return
+        self._c["saves_ok"] += 1
+        self.last_saved_path = path
+        self._save_results[path] = True
+        self._log.info("map_saved", path=path, gaussians=len(g), source="snapshot", version=got[1].version)
+
+    # -- events from the worker ------------------------------------------------------------------
+
+    def _drain_events(self) -> None:
+        while self._events is not None:
+            try:
+                event = self._events.get_nowait()
+            except queue.Empty:
+                return
+            except (OSError, EOFError, ValueError):
+                return
+            self._on_event(event)
+
+    def _on_event(self, event: tuple) -> None:
+        kind, info = event[0], event[1]
+        c = self._c
+        if kind == "started":
+            self._ready = True
+            self._log.info("mapping_worker_started", **info)
+        elif kind == "published":
+            c["snapshots_published"] += 1
+            c["gaussians"], self._keyframes_now = info["gaussians"], info["keyframes"]
+            c["keyframes_mapped"] = self._keyframes_before + self._keyframes_now
+        elif kind == "error":
+            if info["where"] == "publish":
+                c["publish_errors"] += 1
+            else:
+                c["mapper_errors"] += 1
+            self.last_error = info["error"]
+            name = "snapshot_capacity_exceeded" if info.get("capacity") else "mapping_error"
+            self._log.error(name, **info)
+        elif kind == "saved":
+            self._save_results[info["path"]] = info["ok"]
+            if info["ok"]:
+                c["saves_ok"] += 1
+                self.last_saved_path = info["path"]
+                self._log.info("map_saved", source="worker", **info)
+            else:
+                c["saves_failed"] += 1
+                self._log.error("map_save_failed", source="worker", **info)
+        elif kind == "fatal":
+            self.last_error = info["error"]
+            self._log.error("mapping_worker_fatal", **info)
+
+    def counters(self) -> dict:
+        """Counts since creation: submitted, dropped (keyframes never handed to a worker), sent,
+        restarts, snapshots_published, mapper_errors, publish_errors, saves_ok, saves_failed,
+        keyframes_mapped and gaussians (as of the last publish), plus the current state."""
+        with self._lock:
+            queued = len(self._pending)
+        out = dict(self._c, queued=queued, alive=self.is_alive(), pid=self.pid, incarnation=self._incarnation,
+                   last_error=self.last_error, last_exitcode=self.last_exitcode, last_saved_path=self.last_saved_path)
+        if not self._stopped:
+            out["snapshot_version"] = self.reader.latest_version()
+            out["refused_publishes"] = self.reader.refused_publishes()
+        return out
+
+
+def _write_atomically(path: str, g, write_ply) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    try:
+        write_ply(tmp, g)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+# -- the worker process ------------------------------------------------------------------------------
+
+
+class _Child:
+    """State of the worker process's loop."""
+
+    def __init__(self, config: WorkerConfig, snapshot_name: str, wire, commands, events, incarnation: int):
+        self.c = config
+        self.wire, self.commands, self.events = wire, commands, events
+        self.incarnation = incarnation
+        self.writer = SnapshotWriter(snapshot_name, create=False)
+        self.mapper = None
+        self.changed = False
+        self.map_time_s = 0.0
+        self.keyframes = 0
+        self.refine_calls_left = 0
+        self.consecutive_errors = 0
+        self.last_publish = -float("inf")
+
+    def send(self, kind: str, **info) -> None:
+        for k, v in info.items():
+            if isinstance(v, str) and len(v) > _EVENT_TEXT_MAX:
+                info[k] = v[: _EVENT_TEXT_MAX - 3] + "..."
+        self.events.put((kind, info))
+
+    def build_mapper(self, snapshot_name: str) -> None:
+        prior, seeded_version, source = None, 0, "none"
+        with SnapshotReader(snapshot_name) as reader:
+            got = reader.read_copy()
+        if got is not None:
+            view, meta = got
+            prior, seeded_version, source = to_gaussians(view, self.c.confidence_scale), meta.version, "snapshot"
+            self.map_time_s = meta.timestamp_s
+        elif self.c.prior_ply_path:
+            from .ply import read_ply
+
+            prior, source = read_ply(self.c.prior_ply_path), "ply"
+            self.changed = True  # not in shared memory yet
+        factory = resolve_factory(self.c.mapper_factory)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(self.c.torch_threads)
+        self.mapper = factory(self.c.mapper_config, prior)
+        self.send("started", pid=os.getpid(), incarnation=self.incarnation, prior=source,
+                  prior_gaussians=0 if prior is None else len(prior), seeded_from_version=seeded_version)
+
+    def call(self, where: str, fn, *args) -> bool:
+        """Run a mapper call; a failure is reported and counted, repeated failures end the process."""
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - mapping must not die silently on one bad frame
+            self.failed(where, exc)
+            return False
+        self.consecutive_errors = 0
+        return True
+
+    def failed(self, where: str, exc: Exception) -> None:
+        self.consecutive_errors += 1
+        self.send("error", where=where, error=f"{type(exc).__name__}: {exc}",
+                  trace=traceback.format_exc(limit=4)[-400:], consecutive=self.consecutive_errors)
+        if self.consecutive_errors >= self.c.max_consecutive_errors:
+            raise SystemExit(EXIT_MAPPER_FAILING)
+
+    def add(self, kf) -> None:
+        self.keyframes += 1
+        if self.call("add_keyframe", self.mapper.add_keyframe, kf):
+            self.map_time_s = max(self.map_time_s, float(kf.t_s))
+            self.changed = True
+            self.refine_calls_left = self.c.idle_refine_calls
+            if self.c.refine_iterations:
+                self.call("refine", self.mapper.refine, self.c.refine_iterations)
+
+    def refine_idle(self) -> None:
+        self.refine_calls_left -= 1
+        if self.call("refine", self.mapper.refine, self.c.refine_iterations):
+            self.changed = True
+
+    def publish(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not self.changed or (not force and now - self.last_publish < 1.0 / self.c.publish_max_hz):
+            return
+        self.last_publish = now
+        try:
+            g = self.mapper.gaussians()
+            version = self.writer.publish_gaussians(g, self.map_time_s, self.c.confidence_scale)
+        except SnapshotCapacityError as exc:
+            self.changed = False  # retried when the map changes again, not in a hot loop
+            self.send("error", where="publish", error=str(exc), capacity=self.writer.capacity)
+            return
+        except SnapshotError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - e.g. gaussians() failed; counted like a mapper error
+            self.failed("gaussians", exc)
+            return
+        self.changed = False
+        self.send("published", version=version, gaussians=len(g), keyframes=self.keyframes,
+                  publish_s=time.monotonic() - now)
+
+    def save(self, path: str) -> None:
+        from .ply import write_ply
+
+        try:
+            g = self.mapper.gaussians()
+            _write_atomically(path, g, write_ply)
+        except Exception as exc:  # noqa: BLE001 - reported to the parent
+            self.send("saved", path=path, ok=False, error=f"{type(exc).__name__}: {exc}")
+            return
+        self.send("saved", path=path, ok=True, gaussians=len(g))
+
+    def run(self) -> int:
+        parent = mp.parent_process()
+        while True:
+            if parent is not None and not parent.is_alive():
+                return EXIT_OK  # the daemon is gone: nobody reads the map
+            while True:
+                try:
+                    cmd = self.commands.get_nowait()
+                except queue.Empty:
+                    break
+                if cmd[0] == "save":
+                    self.save(cmd[1])
+                elif cmd[0] == "stop":
+                    self.publish(force=True)
+                    if cmd[1] is not None:
+                        self.save(cmd[1])
+                    return EXIT_OK
+            busy = self.refine_calls_left > 0 and self.c.refine_iterations > 0
+            try:
+                kf = self.wire.get(timeout=self.c.idle_wait_s) if not busy else self.wire.get_nowait()
+            except queue.Empty:
+                kf = None
+            if kf is not None:
+                self.add(kf)
+            elif busy:
+                self.refine_idle()
+            self.publish()
+
+
+def _child_main(config: WorkerConfig, snapshot_name: str, wire, commands, events, incarnation: int) -> None:
+    """Entry point of the spawned worker process."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(config.torch_threads)  # read when torch / OpenMP initialise
+    # Ctrl-C in a terminal reaches the whole process group: the daemon's stop() ends the worker
+    # (saving the map first), so the worker does not die on its own under it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if config.nice:
+        try:
+            os.nice(config.nice)
+        except OSError:
+            pass
+    child = None
+    try:
+        child = _Child(config, snapshot_name, wire, commands, events, incarnation)
+        child.build_mapper(snapshot_name)
+    except Exception as exc:  # noqa: BLE001 - reported, then a nonzero exit makes the parent retry
+        events.put(("fatal", {"error": f"{type(exc).__name__}: {exc}"[:_EVENT_TEXT_MAX],
+                              "trace": traceback.format_exc(limit=4)[-400:]}))
+        _exit(events, EXIT_FATAL)
+    try:
+        code = child.run()
+    except SnapshotError as exc:
+        events.put(("fatal", {"error": f"{type(exc).__name__}: {exc}"[:_EVENT_TEXT_MAX]}))
+        code = EXIT_WRITER_TAKEN_OVER
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else EXIT_FATAL
+    child.writer.close()
+    _exit(events, code)
+
+
+def _exit(events, code: int) -> None:
+    parent = mp.parent_process()
+    if parent is not None and not parent.is_alive():
+        events.cancel_join_thread()  # nobody will read: do not wait on a full pipe
+    events.close()
+    events.join_thread()  # flush the events before the process is gone
+    sys.exit(code)
+
+
+__all__ = ["EXIT_FATAL", "EXIT_MAPPER_FAILING", "EXIT_OK", "EXIT_WRITER_TAKEN_OVER", "MappingWorker", "WorkerConfig",
+           "resolve_factory"]

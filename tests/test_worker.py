@@ -1,0 +1,274 @@
+"""The mapping worker process: bounded drop-oldest keyframe queue, snapshots, crash and restart, saving."""
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mapping.camera import Intrinsics, Keyframe, SensorMount
+from mapping.gaussians import Gaussians
+from mapping.ply import read_ply
+from mapping.worker import EXIT_FATAL, EXIT_MAPPER_FAILING, MappingWorker, WorkerConfig, resolve_factory
+
+PER_KEYFRAME = 3  # Gaussians the test mapper adds per keyframe
+
+
+class RecordingMapper:
+    """Deterministic test double of `mapping.mapper.Mapper`: keyframe t_s becomes PER_KEYFRAME Gaussians
+    at x = t_s (so a snapshot shows which keyframes arrived); t_s < 0 raises; refine changes nothing."""
+
+    def __init__(self, config, prior):
+        self.config = config or {}
+        self.g = prior if prior is not None else Gaussians.empty()
+        if self.config.get("fail_init"):
+            raise RuntimeError("mapper cannot start")
+
+    def add_keyframe(self, kf) -> int:
+        if kf.t_s < 0:
+            raise RuntimeError(f"bad keyframe at t={kf.t_s}")
+        means = np.stack([np.full(PER_KEYFRAME, kf.t_s), np.arange(PER_KEYFRAME), np.zeros(PER_KEYFRAME)], axis=1)
+        new = Gaussians.from_geometry(means, np.tile([1.0, 0, 0, 0], (PER_KEYFRAME, 1)),
+                                      np.full((PER_KEYFRAME, 3), 0.05), np.full(PER_KEYFRAME, 0.8),
+                                      np.full((PER_KEYFRAME, 3), 0.25))
+        self.g = Gaussians.concatenate([self.g, new])
+        return PER_KEYFRAME
+
+    def refine(self, iterations: int) -> None:
+        pass
+
+    def gaussians(self) -> Gaussians:
+        return self.g
+
+
+def _keyframe(t_s: float) -> Keyframe:
+    mount = SensorMount(Intrinsics(4.0, 4.0, 1.5, 1.5, 4, 4))
+    return Keyframe(t_s, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros((4, 4, 3), np.uint8), mount,
+                    np.ones((4, 4), np.float32), mount)
+
+
+def _config(**kw) -> WorkerConfig:
+    base = dict(mapper_factory=RecordingMapper, capacity=10_000, queue_size=3, publish_max_hz=50.0,
+                idle_refine_calls=0, refine_iterations=1, nice=0, stop_timeout_s=10.0, restart_backoff_s=0.2,
+                idle_wait_s=0.01)
+    base.update(kw)
+    return WorkerConfig(**base)
+
+
+def _shm_names() -> set:
+    return {n for n in os.listdir("/dev/shm") if n.startswith("ssplat_")} if os.path.isdir("/dev/shm") else set()
+
+
+@pytest.fixture
+def worker():
+    before = _shm_names()
+    handles = []
+
+    def make(**kw):
+        w = MappingWorker(_config(**kw))
+        handles.append(w)
+        return w
+
+    yield make
+    for w in handles:
+        w.stop(timeout_s=5.0)
+    assert _shm_names() - before == set(), "snapshot segments left in /dev/shm"
+
+
+def _until(w: MappingWorker, predicate, timeout_s: float = 60.0, what: str = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        w.poll()
+        if predicate():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what or predicate}; counters {w.counters()}")
+
+
+def _snapshot_times(w: MappingWorker) -> list:
+    got = w.reader.read_copy()
+    return [] if got is None else sorted(set(got[0].means[:, 0].tolist()))
+
+
+def _submit_in_thread(w: MappingWorker, frames) -> list:
+    """submit() from a thread that must finish: a blocked submit would fail here, not hang the suite."""
+    results = []
+    t = threading.Thread(target=lambda: results.extend(w.submit(f) for f in frames), daemon=True)
+    t.start()
+    t.join(10.0)
+    assert not t.is_alive(), "submit blocked"
+    return results
+
+
+def test_keyframes_reach_the_mapper_and_a_snapshot_appears(worker):
+    w = worker()
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    assert w.reader.latest_version() == 0  # an empty map is not published
+    assert _submit_in_thread(w, [_keyframe(1.0), _keyframe(2.0)]) == [True, True]
+    _until(w, lambda: _snapshot_times(w) == [1.0, 2.0], what="both keyframes in a snapshot")
+    view, meta = w.reader.read_copy()
+    assert view.count == 2 * PER_KEYFRAME and meta.timestamp_s == 2.0
+    c = w.counters()
+    assert c["submitted"] == 2 and c["dropped"] == 0 and c["sent"] == 2 and c["alive"]
+    emap, _ = w.reader.read_ellipsoids()
+    assert len(emap) == 2 * PER_KEYFRAME
+
+
+def test_submit_never_blocks_and_drops_the_oldest_while_the_worker_is_stalled(worker):
+    w = worker(queue_size=3)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    os.kill(w.pid, signal.SIGSTOP)  # a stalled worker: nothing leaves the queue
+    try:
+        results = _submit_in_thread(w, [_keyframe(float(t)) for t in range(1, 11)])
+        assert all(results)
+        c = w.counters()
+        # Frame 1 went to the worker's size-1 queue; 2..10 competed for 3 places: 2..7 dropped.
+        assert c["submitted"] == 10 and c["sent"] == 1 and c["queued"] == 3 and c["dropped"] == 6
+        w.poll()  # polling does not block on a stalled worker either
+    finally:
+        os.kill(w.pid, signal.SIGCONT)
+    _until(w, lambda: _snapshot_times(w) == [1.0, 8.0, 9.0, 10.0], what="the oldest dropped, the newest mapped")
+    assert w.counters()["dropped"] == 6
+
+
+def test_kill_9_is_noticed_restarted_from_the_last_snapshot_and_no_gaussian_is_lost(worker):
+    w = worker()
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(1.0))
+    w.submit(_keyframe(2.0))
+    _until(w, lambda: _snapshot_times(w) == [1.0, 2.0], what="first snapshot")
+    before, meta_before = w.reader.read_copy()
+    first_pid = w.pid
+    os.kill(first_pid, signal.SIGKILL)
+    deadline = time.monotonic() + 60
+    while not (w.counters()["restarts"] == 1 and w.ready):
+        assert time.monotonic() < deadline, w.counters()
+        w.poll()
+        # The last snapshot stays readable, unchanged, the whole time.
+        view, meta = w.reader.read_copy()
+        assert meta.version == meta_before.version and np.array_equal(view.means, before.means)
+        time.sleep(0.01)
+    c = w.counters()
+    assert c["last_exitcode"] == -signal.SIGKILL and w.pid != first_pid and c["incarnation"] == 2
+    w.submit(_keyframe(3.0))
+    _until(w, lambda: _snapshot_times(w) == [1.0, 2.0, 3.0], what="restarted worker maps on top of the old map")
+    after, meta_after = w.reader.read_copy()
+    assert meta_after.version > meta_before.version
+    assert after.count == before.count + PER_KEYFRAME
+    np.testing.assert_array_equal(after.means[: before.count], before.means)  # every old Gaussian kept
+    np.testing.assert_allclose(after.semi_axes[: before.count], before.semi_axes, rtol=1e-6)
+    np.testing.assert_allclose(after.opacity[: before.count], before.opacity, atol=1e-6)
+    np.testing.assert_allclose(after.colours[: before.count], before.colours, atol=1e-6)
+
+
+def test_a_mapper_exception_is_logged_counted_and_mapping_goes_on(worker):
+    w = worker(max_consecutive_errors=3)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(-1.0))
+    _until(w, lambda: w.counters()["mapper_errors"] == 1, what="the error reported")
+    w.submit(_keyframe(4.0))
+    _until(w, lambda: _snapshot_times(w) == [4.0], what="the next keyframe mapped")
+    c = w.counters()
+    assert "bad keyframe at t=-1.0" in c["last_error"] and c["restarts"] == 0 and c["alive"]
+
+
+def test_repeated_mapper_failure_exits_nonzero_and_the_worker_is_restarted(worker):
+    w = worker(max_consecutive_errors=2)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(-1.0))
+    _until(w, lambda: w.counters()["mapper_errors"] == 1, what="first error")
+    w.submit(_keyframe(-2.0))
+    _until(w, lambda: w.counters()["restarts"] == 1 and w.ready, what="restart after repeated failure")
+    assert w.counters()["last_exitcode"] == EXIT_MAPPER_FAILING
+    w.submit(_keyframe(5.0))
+    _until(w, lambda: _snapshot_times(w) == [5.0], what="mapping after the restart")
+
+
+def test_a_worker_that_cannot_start_is_retried_with_backoff(worker):
+    w = worker(mapper_config={"fail_init": True}, restart_backoff_s=0.2, stable_after_s=60.0)
+    w.start()
+    _until(w, lambda: w.counters()["restarts"] >= 2, what="retries")
+    c = w.counters()
+    assert c["last_exitcode"] == EXIT_FATAL and "mapper cannot start" in c["last_error"]
+
+
+def test_save_on_request_and_on_stop_writes_3dgs_ply(worker, tmp_path):
+    w = worker()
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(1.0))
+    _until(w, lambda: _snapshot_times(w) == [1.0], what="snapshot")
+    path = tmp_path / "on_request.ply"
+    assert w.request_save(path)
+    _until(w, lambda: w.save_result(path) is not None, what="save done")
+    assert w.save_result(path) is True and w.counters()["saves_ok"] == 1
+    g = read_ply(path)
+    assert len(g) == PER_KEYFRAME and np.allclose(g.means[:, 0], 1.0)
+    w.submit(_keyframe(2.0))
+    _until(w, lambda: w.counters()["sent"] == 2, what="second keyframe handed over")
+    final = tmp_path / "on_stop.ply"
+    w.stop(save_path=final)
+    g = read_ply(final)
+    assert len(g) == 2 * PER_KEYFRAME and sorted(set(g.means[:, 0])) == [1.0, 2.0]
+    assert not w.submit(_keyframe(3.0))  # stopped: refused and counted
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_stop_with_a_dead_worker_saves_the_last_snapshot(worker, tmp_path):
+    w = worker()
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(7.0))
+    _until(w, lambda: _snapshot_times(w) == [7.0], what="snapshot")
+    os.kill(w.pid, signal.SIGKILL)
+    while w.is_alive():
+        time.sleep(0.01)
+    path = tmp_path / "from_snapshot.ply"
+    w.stop(save_path=path)
+    assert w.counters()["last_exitcode"] == -signal.SIGKILL and w.counters()["saves_ok"] == 1
+    g = read_ply(path)
+    assert len(g) == PER_KEYFRAME and np.allclose(g.means[:, 0], 7.0)
+    np.testing.assert_allclose(g.semi_axes(), 0.05, rtol=1e-5)
+    np.testing.assert_allclose(g.colours(), 0.25, atol=1e-5)
+
+
+def test_a_map_bigger_than_the_capacity_is_refused_and_reported(worker):
+    w = worker(capacity=2 * PER_KEYFRAME)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(1.0))
+    w.submit(_keyframe(2.0))
+    _until(w, lambda: _snapshot_times(w) == [1.0, 2.0], what="a snapshot at the capacity")
+    w.submit(_keyframe(3.0))
+    _until(w, lambda: w.counters()["publish_errors"] >= 1, what="capacity error")
+    c = w.counters()
+    assert c["refused_publishes"] >= 1 and "exceeds the segment capacity" in c["last_error"] and c["alive"]
+    assert w.reader.read_copy()[0].count == 2 * PER_KEYFRAME  # the last snapshot that fitted stays
+
+
+def test_the_worker_process_runs_niced_so_the_control_loop_wins_the_cpu(worker):
+    w = worker(nice=5)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    assert os.getpriority(os.PRIO_PROCESS, w.pid) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 5)
+
+
+def test_config_is_validated_with_the_field_named():
+    with pytest.raises(ValueError, match="queue_size=0"):
+        WorkerConfig(queue_size=0)
+    with pytest.raises(ValueError, match="nice=25"):
+        WorkerConfig(nice=25)
+    with pytest.raises(ValueError, match="mapper_factory"):
+        WorkerConfig(mapper_factory="no_colon")
+
+
+def test_the_default_factory_is_the_real_mapper_imported_lazily():
+    assert WorkerConfig().mapper_factory == "mapping.mapper:Mapper"
+    assert resolve_factory("tests.test_worker:RecordingMapper") is RecordingMapper
