@@ -565,13 +565,16 @@ def explained_by(points: np.ndarray, existing: Gaussians, c: SeedingConfig) -> n
     near = ((m[:, 0] >= lo[0]) & (m[:, 0] <= hi[0]) & (m[:, 1] >= lo[1]) & (m[:, 1] <= hi[1])
             & (m[:, 2] >= lo[2]) & (m[:, 2] <= hi[2]))
     near &= existing.opacity_logits >= _logit(c.explained_min_opacity)
-    near = np.flatnonzero(near)
+    near = np.flatnonzero(near)  # NaN means and opacities fail the comparisons above
+    # a corrupt entry (what the filter would drop) must not hide a surface from seeding
+    qn = np.linalg.norm(existing.quats_wxyz[near], axis=1)
+    sound = np.isfinite(existing.log_scales[near]).all(axis=1) & np.isfinite(qn) & (qn > 1e-12)
+    near, qn = near[sound], qn[sound]
     out = np.zeros(len(points), dtype=bool)
     if len(near) == 0:
         return out
     means = m[near]
-    quats = existing.quats_wxyz[near]
-    quats = quats / np.maximum(np.linalg.norm(quats, axis=1, keepdims=True), 1e-12)
+    quats = existing.quats_wxyz[near] / qn[:, None]
     axes2 = (c.explained_sigmas * np.exp(existing.log_scales[near])) ** 2 + c.explained_tolerance_m ** 2
     tree = cKDTree(means, balanced_tree=False, compact_nodes=False)
     todo = np.arange(len(points))

@@ -202,6 +202,21 @@ def test_transparent_gaussians_explain_nothing(wall_keyframe, wall_seeds):
     assert len(seed_keyframe(wall_keyframe, ghost)) == len(g)
 
 
+def test_a_corrupt_existing_map_neither_crashes_nor_hides_the_surface(wall_keyframe, wall_seeds):
+    g = wall_seeds.new
+    n = len(g)
+    bad_scales = g.log_scales.copy()
+    bad_scales[: n // 3] = np.inf           # infinitely large: would "explain" everything
+    bad_scales[n // 3: n // 2] = np.nan
+    quats = g.quats_wxyz.copy()
+    quats[n // 2:] = 0.0                    # no rotation at all
+    corrupt = Gaussians(g.means, bad_scales, quats, g.opacity_logits, g.f_dc, g.f_rest)
+    new = seed_keyframe(wall_keyframe, corrupt)
+    np.testing.assert_allclose(new.means, g.means)
+    nan_means = Gaussians(np.full_like(g.means, np.nan), g.log_scales, g.quats_wxyz, g.opacity_logits, g.f_dc, g.f_rest)
+    assert len(seed_keyframe(wall_keyframe, nan_means)) == n
+
+
 def test_a_map_far_away_changes_nothing(wall_keyframe, wall_seeds):
     g = wall_seeds.new
     far = Gaussians(g.means + 100.0, g.log_scales, g.quats_wxyz, g.opacity_logits, g.f_dc, g.f_rest)
