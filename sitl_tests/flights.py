@@ -89,11 +89,15 @@ def tilted_mount_rotation(pitch_down_deg: float = 0.0, yaw_deg: float = 0.0) -> 
     return np.stack([right, down, axis])  # rows: cam x, y, z in body
 
 
-def survey_rig(scene: Scene, noise_std_m: float = 0.01, seed: int = 0) -> SensorRig:
+def survey_rig(scene: Scene, noise_std_m: float = 0.01, seed: int = 0, rgb_scale: float = 1.0) -> SensorRig:
     """The rig of the scripted flights: RGB on the nose (8 cm ahead, level), ToF 4 cm to its right
-    and 2 cm lower, tilted 10 deg down and yawed 3 deg right; default sensors otherwise."""
+    and 2 cm lower, tilted 10 deg down and yawed 3 deg right; default sensors otherwise. rgb_scale
+    shrinks the RGB image (same field of view) where only geometry is judged."""
     rgb, tof = default_rgb(), default_tof(noise_std_m)
-    rgb = SensorModel(rgb.intrinsics, R_FORWARD_CAMERA.copy(), np.array([0.08, 0.0, 0.0]),
+    k = rgb.intrinsics
+    if rgb_scale != 1.0:
+        k = PinholeIntrinsics.from_hfov(max(1, round(k.width * rgb_scale)), max(1, round(k.height * rgb_scale)), 90.0)
+    rgb = SensorModel(k, R_FORWARD_CAMERA.copy(), np.array([0.08, 0.0, 0.0]),
                       rgb.max_range_m, rgb.min_range_m, rgb.noise_std_m)
     tof = SensorModel(tof.intrinsics, tilted_mount_rotation(10.0, 3.0), np.array([0.07, 0.04, 0.02]),
                       tof.max_range_m, tof.min_range_m, tof.noise_std_m)

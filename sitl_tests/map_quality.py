@@ -150,6 +150,20 @@ def evaluate(scene: Scene, gaussians: Gaussians, samples: ObservedSamples, toler
                       tolerance_m=tolerance_m, floater_m=floater_m)
 
 
+def completeness_after_each_keyframe(samples: ObservedSamples, gaussians: Gaussians, sizes, tolerance_m: float = 0.05,
+                                     confidence_scale: float = 1.0) -> np.ndarray:
+    """For a map built by appending (the first sizes[i] Gaussians are the map right after keyframe
+    i): the completeness of keyframe i's own samples against the map right after keyframe i (NaN
+    where it saw nothing). "Usable within one keyframe" means these are all high."""
+    out = np.full(len(sizes), np.nan)
+    for i, n in enumerate(sizes):
+        own = samples.of_keyframes(i)
+        if len(own):
+            ell = ellipsoids_of(gaussians.subset(np.arange(n)), confidence_scale)
+            out[i] = float(np.mean(distance_to_union(own.points_ned, ell, cap_m=2 * tolerance_m) <= tolerance_m))
+    return out
+
+
 def _main(argv=None) -> None:
     from mapping.keyframes import KeyframeConfig
     from mapping.seeding import SeedingConfig
@@ -171,13 +185,15 @@ def _main(argv=None) -> None:
           f"flying pixels {'off' if args.no_mixed_pixels else 'on'}")
     for reject in (True, False):
         cfg = SeedingConfig(depth_noise_m=max(args.noise, 1e-3), reject_flying_pixels=reject)
-        gs, stats, _ = map_keyframes(kfs, cfg)
+        gs, stats, sizes = map_keyframes(kfs, cfg)
         ms = np.array([s.elapsed_s for s in stats]) * 1e3
         q = evaluate(scene, gs, samples)
         print(f"flying-pixel test {'on ' if reject else 'off'}: {q}; seeding median {np.median(ms):.1f} ms/keyframe")
-        first = gs.subset(np.arange(stats[0].n_new))
-        q1 = evaluate(scene, first, samples.of_keyframes(0))
+        q1 = evaluate(scene, gs.subset(np.arange(sizes[0])), samples.of_keyframes(0))
         print(f"  after the first keyframe alone: {q1}")
+        each = completeness_after_each_keyframe(samples, gs, sizes)
+        print(f"  each keyframe's view right after it is seeded: completeness min {np.nanmin(each):.4f}, "
+              f"median {np.nanmedian(each):.4f}")
 
 
 if __name__ == "__main__":
