@@ -75,8 +75,10 @@ class SeedingConfig:
             depth_noise_per_m * z. Sets the flying-pixel tolerances. Defaults 0.01 and 0.0.
         reject_flying_pixels: apply the flying-pixel test (step 2). Default True.
         smooth_depth: edge-preserving 3x3 smoothing of the depth, exact on planes (step 2). Default True.
-        edge_sigmas: tolerance of the flying-pixel test, in sigmas of the quantity tested. Default 3.
-        neighbour_radius_m: neighbourhood radius for normals and spacing (m). Default 0.12 (3 voxels).
+        edge_sigmas: tolerance of the flying-pixel test and of the smoothing's collinearity test, in
+            sigmas of the quantity tested. Default 3.
+        neighbour_radius_m: neighbourhood radius for normals and spacing (m), at least 2 voxels.
+            Default 0.12 (3 voxels).
         max_neighbours: neighbours used per point (k of the k-d tree query). Default 8.
         min_neighbours: fewer neighbours within the radius -> outlier, not seeded. Default 2.
         spacing_neighbour: the spacing is the distance to this neighbour (1 = nearest). Default 4:
@@ -152,6 +154,9 @@ class SeedingConfig:
                 raise ValueError(f"SeedingConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if self.min_range_m >= self.max_range_m:
             raise ValueError(f"SeedingConfig.min_range_m ({self.min_range_m!r}) must be < max_range_m ({self.max_range_m!r})")
+        if self.neighbour_radius_m < 2 * self.voxel_m:
+            raise ValueError(f"SeedingConfig.neighbour_radius_m ({self.neighbour_radius_m!r}) must be >= 2 * voxel_m "
+                             f"({2 * self.voxel_m!r}): with fewer than a voxel's neighbours in reach every point is an outlier")
         if self.min_tangential_m > self.max_tangential_m:
             raise ValueError(f"SeedingConfig.min_tangential_m ({self.min_tangential_m!r}) must be <= "
                              f"max_tangential_m ({self.max_tangential_m!r})")

@@ -363,6 +363,7 @@ def test_a_keyframe_without_rgb_gets_neutral_colours():
     ({"neutral_rgb": (0.5, 0.5)}, "neutral_rgb"),
     ({"reject_flying_pixels": "yes"}, "reject_flying_pixels"),
     ({"max_new_per_frame": 2.5}, "max_new_per_frame"),
+    ({"voxel_m": 0.1}, "neighbour_radius_m"),
 ])
 def test_bad_config_names_the_field(kw, key):
     with pytest.raises(ValueError, match=key):
