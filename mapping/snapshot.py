@@ -17,8 +17,9 @@ Protocol (one writer, any number of readers; a seqlock per slot):
 
 The writer never waits for a reader (no lock is shared: readers only load). A reader never waits
 for the writer: it retries only if the writer lapped it, i.e. published `n_slots - 1` further
-versions while it was consuming one (at the worker's <= 10 Hz and a consume of ~0.1 s at 300K
-Gaussians that takes three slots' worth of publishes; `reader.retries` counts it). Versions are
+versions while it was consuming one (the worker publishes at <= 2 Hz by default, so with 3 slots a
+consume would have to outlast 1 s; building the EllipsoidSet of 300K Gaussians takes ~55-80 ms on a
+2-core CPU; `reader.retries` counts laps). Versions are
 64-bit and encoded in seq, so there is no ABA. Killing the writer mid-publish leaves that slot with
 an odd seq and `latest` still pointing at the previous, complete slot: nothing is lost, and the next
 writer to attach continues at latest + 1.
@@ -354,8 +355,8 @@ class SnapshotWriter:
         if count > seg.capacity:
             self.n_refused += 1
             h[_H_REFUSED] = int(h[_H_REFUSED]) + 1
-            raise SnapshotCapacityError(f"snapshot of {count} Gaussians exceeds the segment capacity of {seg.capacity}; "
-                                        f"not published (refused {self.n_refused} times); raise the capacity "
+            raise SnapshotCapacityError(f"snapshot of {count} Gaussians exceeds the segment capacity of "
+                                        f"{seg.capacity}; not published (refused {self.n_refused} times); raise the capacity "
                                         f"or prune the map")
         version = int(h[_H_LATEST]) + 1
         slot = version % seg.n_slots

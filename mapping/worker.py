@@ -47,7 +47,7 @@ from typing import Any, Callable
 
 import structlog
 
-from .snapshot import (SnapshotCapacityError, SnapshotError, SnapshotReader, SnapshotWriter, to_gaussians)
+from .snapshot import SnapshotCapacityError, SnapshotError, SnapshotReader, SnapshotWriter, to_gaussians
 
 #: Child exit codes (anything else: a crash, or a signal as -signum).
 EXIT_OK = 0

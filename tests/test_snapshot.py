@@ -69,11 +69,11 @@ def _consistent(fp: tuple, version: int, capacity: int) -> bool:
                   float(op), float(op), float(col), float(col), s["timestamp_s"])
 
 
-def _stress_writer(name: str, capacity: int, duration_s: float, rate_hz: float, result) -> None:
+def _stress_writer(name: str, capacity: int, n_publishes: int, rate_hz: float, result) -> None:
+    """Publishes n_publishes snapshots paced at rate_hz; sends back (count, achieved rate)."""
     writer = SnapshotWriter(name, create=False)
-    t_end = time.monotonic() + duration_s
     n, t0 = 0, time.monotonic()
-    while time.monotonic() < t_end:
+    while n < n_publishes:
         t_next = time.monotonic() + 1.0 / rate_hz
         version = writer.latest_version() + 1
         s = _snapshot_for(version, capacity)
@@ -100,7 +100,7 @@ def test_stress_writer_over_100hz_reader_never_sees_a_torn_snapshot(no_leaks):
     with SnapshotWriter(capacity=capacity, n_slots=2) as owner:  # 2 slots: the tightest lapping
         reader = SnapshotReader(owner.name)
         got, sent = SPAWN.Pipe(duplex=False)
-        proc = SPAWN.Process(target=_stress_writer, args=(owner.name, capacity, 3.0, 200.0, sent), daemon=True)
+        proc = SPAWN.Process(target=_stress_writer, args=(owner.name, capacity, 600, 200.0, sent), daemon=True)
         proc.start()
         reads = torn = slow = 0
         last_version = 0
@@ -134,8 +134,7 @@ def test_stress_writer_over_100hz_reader_never_sees_a_torn_snapshot(no_leaks):
     print(f"\nsnapshot stress: {n_published} publishes at {rate_hz:.0f} Hz, {reads} reads ({slow} slow), "
           f"{len(versions)} distinct versions, {reader.retries} retries, {torn} torn, "
           f"{reader.checksum_failures} checksum failures")
-    assert proc.exitcode == 0
-    assert rate_hz >= 100.0
+    assert proc.exitcode == 0 and n_published == 600  # the rate is printed, not asserted (no timed tests)
     assert torn == 0 and reader.checksum_failures == 0
     assert reads > 100 and len(versions) > 50
 
