@@ -18,18 +18,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from filter.ellipsoids import quat_to_matrix
+
 # Camera looking along body x (forward): cam x = body y, cam y = body z, cam z = body x.
 R_FORWARD_CAMERA = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 
 
 def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:
     """Rotation matrix (3,3) of a quaternion (w, x, y, z); normalised first."""
-    w, x, y, z = np.asarray(q_wxyz, dtype=float) / np.linalg.norm(q_wxyz)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    q = np.asarray(q_wxyz, dtype=float)
+    return quat_to_matrix((q / np.linalg.norm(q))[None])[0]
 
 
 @dataclass(frozen=True)

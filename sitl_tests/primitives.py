@@ -20,21 +20,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapping.camera import quat_wxyz_to_matrix  # noqa: F401 - the scenes' helper, re-exported
+
 TEXTURE_KINDS = ("none", "checker", "stripes")
 
 # --------------------------------------------------------------------------------------------
 # small geometry helpers
 # --------------------------------------------------------------------------------------------
-
-def quat_wxyz_to_matrix(q) -> np.ndarray:
-    """Rotation matrix R (3,3) of a unit quaternion (w, x, y, z); R maps body vectors to world."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
 
 def yaw_matrix(yaw_rad: float) -> np.ndarray:
     """Rotation about NED z (down) by yaw: positive yaw turns north towards east."""
