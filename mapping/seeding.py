@@ -251,8 +251,11 @@ class Seeder:
         stats["n_voxels"] = len(vox)
         stats["n_explained"] = 0
         cand = np.arange(len(vox))
+        index = None
         if existing is not None and len(existing):
-            explained = explained_by(vox, existing, c)
+            # snapping below moves points by at most snap_max_m: one crop serves both tests
+            index = ExplainedIndex(existing, vox.min(axis=0), vox.max(axis=0), c, margin_m=c.snap_max_m)
+            explained = index.explains(vox)
             cand = np.flatnonzero(~explained)
             stats["n_explained"] = int(explained.sum())
         # neighbours among all of this frame's points, frames only for the candidates
@@ -264,8 +267,8 @@ class Seeder:
         # has would otherwise be unexplained and seed a second, noisier layer
         off = np.clip(((lf.centroid - vox[idx]) * lf.normal).sum(axis=1), -c.snap_max_m, c.snap_max_m)
         means = vox[idx] + off[:, None] * lf.normal
-        if existing is not None and len(existing) and len(idx):
-            again = explained_by(means, existing, c)
+        if index is not None and len(idx):
+            again = index.explains(means)
             idx, lf, means = idx[~again], lf.subset(~again), means[~again]
             stats["n_explained"] += int(again.sum())
         if len(idx) > c.max_new_per_frame:
@@ -560,42 +563,60 @@ def _any_perpendicular(n: np.ndarray) -> np.ndarray:
     return t / np.linalg.norm(t, axis=1, keepdims=True)
 
 
+class ExplainedIndex:
+    """The part of the map near one keyframe's points, ready for "is this point explained?" (see
+    the module docstring): the map cropped to the points' bounding box grown by `margin_m` plus
+    c.explained_search_m, with a k-d tree over the cropped means. Built once per keyframe."""
+
+    def __init__(self, existing: Gaussians, lo: np.ndarray, hi: np.ndarray, c: SeedingConfig, margin_m: float = 0.0):
+        self.config = c
+        lo, hi = lo - (c.explained_search_m + margin_m), hi + (c.explained_search_m + margin_m)
+        m = existing.means
+        near = ((m[:, 0] >= lo[0]) & (m[:, 0] <= hi[0]) & (m[:, 1] >= lo[1]) & (m[:, 1] <= hi[1])
+                & (m[:, 2] >= lo[2]) & (m[:, 2] <= hi[2]))
+        near &= existing.opacity_logits >= _logit(c.explained_min_opacity)
+        near = np.flatnonzero(near)  # NaN means and opacities fail the comparisons above
+        # a corrupt entry (what the filter would drop) must not hide a surface from seeding
+        qn = np.linalg.norm(existing.quats_wxyz[near], axis=1)
+        sound = np.isfinite(existing.log_scales[near]).all(axis=1) & np.isfinite(qn) & (qn > 1e-12)
+        near, qn = near[sound], qn[sound]
+        self.means = m[near]
+        self.quats = existing.quats_wxyz[near] / qn[:, None]
+        self.axes2 = (c.explained_sigmas * np.exp(existing.log_scales[near])) ** 2 + c.explained_tolerance_m ** 2
+        self.tree = cKDTree(self.means, balanced_tree=False, compact_nodes=False) if len(near) else None
+
+    def __len__(self) -> int:
+        return len(self.means)
+
+    def explains(self, points: np.ndarray) -> np.ndarray:
+        """Bool (N,): the point lies inside a cropped Gaussian's widened ellipsoid. The nearest mean
+        is tried first; only points it does not explain look at more candidates."""
+        out = np.zeros(len(points), dtype=bool)
+        n = len(self.means)
+        if n == 0 or len(points) == 0:
+            return out
+        todo = np.arange(len(points))
+        for k in (1, self.config.explained_candidates):
+            k = min(k, n)
+            _, idx = self.tree.query(points[todo], k=k, distance_upper_bound=self.config.explained_search_m)
+            idx = idx.reshape(len(todo), k)
+            rows, cols = np.nonzero(idx < n)
+            g = idx[rows, cols]
+            local = _rotate_inverse(self.quats[g], points[todo[rows]] - self.means[g])
+            inside = (local * local / self.axes2[g]).sum(axis=1) <= 1.0
+            out[todo[rows[inside]]] = True
+            todo = todo[~out[todo]]
+            if len(todo) == 0 or k == n:
+                break
+        return out
+
+
 def explained_by(points: np.ndarray, existing: Gaussians, c: SeedingConfig) -> np.ndarray:
     """Bool (N,): the point lies inside an existing Gaussian's ellipsoid, scaled by
-    c.explained_sigmas and widened by c.explained_tolerance_m (see the module docstring). The
-    nearest mean is tried first; only points it does not explain look at more candidates."""
-    lo = points.min(axis=0) - c.explained_search_m
-    hi = points.max(axis=0) + c.explained_search_m
-    m = existing.means
-    near = ((m[:, 0] >= lo[0]) & (m[:, 0] <= hi[0]) & (m[:, 1] >= lo[1]) & (m[:, 1] <= hi[1])
-            & (m[:, 2] >= lo[2]) & (m[:, 2] <= hi[2]))
-    near &= existing.opacity_logits >= _logit(c.explained_min_opacity)
-    near = np.flatnonzero(near)  # NaN means and opacities fail the comparisons above
-    # a corrupt entry (what the filter would drop) must not hide a surface from seeding
-    qn = np.linalg.norm(existing.quats_wxyz[near], axis=1)
-    sound = np.isfinite(existing.log_scales[near]).all(axis=1) & np.isfinite(qn) & (qn > 1e-12)
-    near, qn = near[sound], qn[sound]
-    out = np.zeros(len(points), dtype=bool)
-    if len(near) == 0:
-        return out
-    means = m[near]
-    quats = existing.quats_wxyz[near] / qn[:, None]
-    axes2 = (c.explained_sigmas * np.exp(existing.log_scales[near])) ** 2 + c.explained_tolerance_m ** 2
-    tree = cKDTree(means, balanced_tree=False, compact_nodes=False)
-    todo = np.arange(len(points))
-    for k in (1, c.explained_candidates):
-        k = min(k, len(near))
-        dist, idx = tree.query(points[todo], k=k, distance_upper_bound=c.explained_search_m)
-        idx = idx.reshape(len(todo), k)
-        rows, cols = np.nonzero(idx < len(near))
-        g = idx[rows, cols]
-        local = _rotate_inverse(quats[g], points[todo[rows]] - means[g])
-        inside = (local * local / axes2[g]).sum(axis=1) <= 1.0
-        out[todo[rows[inside]]] = True
-        todo = todo[~out[todo]]
-        if len(todo) == 0 or k == len(near):
-            break
-    return out
+    c.explained_sigmas and widened by c.explained_tolerance_m (see the module docstring)."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    return ExplainedIndex(existing, points.min(axis=0), points.max(axis=0), c).explains(points)
 
 
 def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
