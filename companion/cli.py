@@ -66,6 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view, deg (default 90)")
     rn = sub.add_parser("run", help="run the companion daemon")
     rn.add_argument("--config", required=True, help="the YAML config file (see config/default.yaml)")
+    ex = sub.add_parser("experiment", help="the paper's experiments, reproduced on synthetic scenes")
+    ex_sub = ex.add_subparsers(dest="experiment", required=True)
+    ep = ex_sub.add_parser("paper", help="the simulation study of Section VI (Fig. 3): table, figure, results")
+    ep.add_argument("--scenes", default=None, help="comma-separated scenes (default: stonehenge,statues,"
+                    "flightroom,adirondacks,flightroom_lowres)")
+    ep.add_argument("--trajectories", type=int, default=None, help="per scene (default 100; 3 with --quick)")
+    ep.add_argument("--steps", type=int, default=None, help="steps of 0.05 s per trajectory (default 300)")
+    ep.add_argument("--full-states", type=int, default=None,
+                    help="safer_splat states per scene replayed through `full` (default 200; 12 with --quick)")
+    ep.add_argument("--out", default="paper_out", help="folder for table.md, fig3.png, results.json")
+    ep.add_argument("--quick", action="store_true", help="the test suite's size: small scenes, few trajectories")
+    ep.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -205,6 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         return _print_status(args.file)
     if args.command in ("map", "render"):
         return _map_commands(args)
+    if args.command == "experiment" and args.experiment == "paper":
+        from sitl_tests.paper_experiment import main as run_paper_experiment
+
+        return run_paper_experiment(args.scenes, args.trajectories, args.steps, args.full_states, args.out,
+                                    args.quick, args.quiet)
     if args.command == "demo":
         from .demo import run_demo
 
