@@ -537,6 +537,169 @@ class LoggingConfig:
     level: str = _setting("info", choice(*LOG_LEVELS))
 
 
+# --- sensors: camera, ToF depth, replay, mounts, pairing and keyframe selection (companion.sensor_intake)
+
+#: R_body_to_cam of a sensor looking along body x: cam x = body y, cam y = body z, cam z = body x.
+FORWARD_CAMERA = ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+
+
+def _rotation(v, key):
+    allowed = ("a rotation matrix as 3 rows of 3 finite numbers (v_cam = R_body_to_cam @ v_body; "
+               "orthonormal to 1e-6, determinant +1, not a mirror)")
+    if not (isinstance(v, (list, tuple)) and len(v) == 3 and all(
+            isinstance(r, (list, tuple)) and len(r) == 3 and all(_is_number(x) and math.isfinite(x) for x in r)
+            for r in v)):
+        raise _invalid(key, v, allowed)
+    rows = tuple(tuple(float(x) for x in r) for r in v)
+    gram = [[sum(a * b for a, b in zip(ri, rj)) for rj in rows] for ri in rows]
+    if any(abs(gram[i][j] - (i == j)) > 1e-6 for i in range(3) for j in range(3)):
+        raise _invalid(key, v, allowed)
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0:
+        raise _invalid(key, v, allowed)
+    return rows
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """A sensor's pinhole intrinsics (pixels; image size) and its extrinsic on the body (FRD):
+    v_cam = R_body_to_cam @ v_body, optical centre at t_cam_in_body_m (mapping.camera.SensorMount)."""
+
+    width: int = _setting(320, integer(1, 8192))
+    height: int = _setting(240, integer(1, 8192))
+    fx: float = _setting(160.0, number(0.0, lo_open=True, unit="pixels"))
+    fy: float = _setting(160.0, number(0.0, lo_open=True, unit="pixels"))
+    cx: float = _setting(159.5, number(unit="pixels"))
+    cy: float = _setting(119.5, number(unit="pixels"))
+    R_body_to_cam: tuple = _setting(FORWARD_CAMERA, _rotation)
+    t_cam_in_body_m: tuple[float, float, float] = _setting((0.0, 0.0, 0.0), numbers(3))
+
+
+def _mount(v, key):
+    m = _build(MountConfig, v, key)
+    for name, size in (("cx", m.width), ("cy", m.height)):
+        if not -0.5 <= getattr(m, name) <= size - 0.5:
+            raise _invalid(f"{key}.{name}", getattr(m, name), f"inside the image: in [-0.5, {size - 0.5:g}] "
+                                                               f"for {'width' if name == 'cx' else 'height'} {size}")
+    return m
+
+
+def _camera_source(v, key):
+    allowed = ("null (no camera), a device index 0..63 (a number: 0 is /dev/video0), a video file, an "
+               "rtsp:// / http(s):// URL, or a GStreamer pipeline ending in appsink")
+    if v is None:
+        return None
+    if isinstance(v, int) and not isinstance(v, bool):
+        if not 0 <= v <= 63:
+            raise _invalid(key, v, allowed)
+        return v
+    if not isinstance(v, str) or not v.strip() or "\0" in v:
+        raise _invalid(key, v, allowed)
+    if v.strip().isdigit():
+        raise _invalid(key, v, allowed + "; write a device index without quotes")
+    return v
+
+
+def _depth_stream(v, key):
+    if v is None:
+        return None
+    return LinkUrl.parse(v, key, kinds=("tcp",))
+
+
+def _replay_dir(v, key):
+    if v is None:
+        return None
+    path = optional_path(v, key)
+    if not Path(path).is_dir():
+        raise _invalid(key, v, "null or an existing directory holding a TUM RGB-D recording (rgb.txt, depth.txt, "
+                               "groundtruth.txt)")
+    return path
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The RGB camera, read through OpenCV's cv2.VideoCapture (companion.sensor_sources)."""
+
+    source: int | str | None = _setting(None, _camera_source)
+    latency_s: float = _setting(0.0, number(0.0, 1.0, unit="s"))
+    reconnect_s: float = _setting(1.0, number(0.01, 60.0, unit="s"))
+    mount: MountConfig = _setting(None, _mount, MountConfig)
+
+
+def _tof_mount() -> MountConfig:
+    # 224 x 172, 100 deg horizontal field of view (the simulator's ToF, PMD Flexx2 class).
+    return MountConfig(224, 172, 93.97915869185536, 93.97915869185536, 111.5, 85.5)
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """The ToF depth camera, through the sensor frame stream (README, "Sensor frame stream")."""
+
+    stream: LinkUrl | None = _setting(None, _depth_stream)
+    reconnect_s: float = _setting(1.0, number(0.01, 60.0, unit="s"))
+    mount: MountConfig = _setting(None, _mount, _tof_mount)
+
+
+@dataclass(frozen=True)
+class KeyframesConfig:
+    """Keyframe selection (mapping.keyframes.KeyframeConfig)."""
+
+    translation_m: float = _setting(0.3, number(0.0, lo_open=True, unit="m"))
+    rotation_deg: float = _setting(15.0, number(0.0, 180.0, lo_open=True, unit="deg"))
+    interval_s: float = _setting(1.0, number(0.0, lo_open=True, unit="s"))
+    min_interval_s: float = _setting(0.1, number(0.0, unit="s"))
+
+
+def _keyframes(v, key):
+    k = _build(KeyframesConfig, v, key)
+    if k.min_interval_s > k.interval_s:
+        raise _invalid(f"{key}.min_interval_s", k.min_interval_s, f"<= {key}.interval_s ({k.interval_s:g})")
+    return k
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """Sensor intake: sources, mounts, time matching, staleness, keyframe selection."""
+
+    camera: CameraConfig = _setting(None, lambda v, k: _build(CameraConfig, v, k), CameraConfig)
+    depth: DepthConfig = _setting(None, lambda v, k: _build(DepthConfig, v, k), DepthConfig)
+    replay_dir: str | None = _setting(None, _replay_dir)
+    replay_rate: float = _setting(1.0, number(0.0, 100.0, unit="x real time; 0 = as fast as possible"))
+    pairing_tolerance_s: float = _setting(0.02, number(0.0, 0.5, lo_open=True, unit="s"))
+    frame_wait_s: float = _setting(0.2, number(0.0, 5.0, lo_open=True, unit="s"))
+    pose_max_gap_s: float = _setting(0.1, number(0.0, 1.0, lo_open=True, unit="s"))
+    pose_history_size: int = _setting(512, integer(2, 100000))
+    max_clock_error_s: float = _setting(0.01, number(0.0, 1.0, lo_open=True, unit="s"))
+    timesync_interval_s: float = _setting(1.0, number(0.05, 60.0, unit="s"))
+    timesync_max_rtt_s: float = _setting(0.05, number(0.0, 1.0, lo_open=True, unit="s"))
+    odometry_latency_s: float = _setting(0.02, number(0.0, 1.0, lo_open=True, unit="s"))
+    stale_timeout_s: float = _setting(1.0, number(0.0, 60.0, lo_open=True, unit="s"))
+    keyframes: KeyframesConfig = _setting(None, _keyframes, KeyframesConfig)
+
+    @property
+    def enabled(self) -> bool:
+        """Any source configured (else the map is only what it starts from)."""
+        return self.replay_dir is not None or self.camera.source is not None or self.depth.stream is not None
+
+    def describe(self) -> str:
+        if self.replay_dir is not None:
+            return f"replay {self.replay_dir} at {self.replay_rate:g}x"
+        if not self.enabled:
+            return "none (the map does not grow)"
+        cam = "off" if self.camera.source is None else repr(self.camera.source)
+        tof = "off" if self.depth.stream is None else str(self.depth.stream)
+        return f"camera {cam}, depth {tof}, pairing {self.pairing_tolerance_s:g} s, stale after {self.stale_timeout_s:g} s"
+
+
+def _sensors(v, key):
+    cfg = _build(SensorsConfig, v, key)
+    if cfg.replay_dir is not None and (cfg.camera.source is not None or cfg.depth.stream is not None):
+        live = f"{key}.camera.source" if cfg.camera.source is not None else f"{key}.depth.stream"
+        raise ConfigError(f"{key}.replay_dir", f"is set together with {live}: a replay replaces the live sensors "
+                                               "(set them to null, or replay_dir to null)")
+    return cfg
+
+
 # --- filter: every FilterConfig field, checked for type here and for range by FilterConfig itself
 
 
@@ -602,6 +765,7 @@ class DaemonConfig:
     map: MapConfig = _setting(None, lambda v, k: _build(MapConfig, v, k), MapConfig)
     telemetry: TelemetryConfig = _setting(None, lambda v, k: _build(TelemetryConfig, v, k), TelemetryConfig)
     logging: LoggingConfig = _setting(None, lambda v, k: _build(LoggingConfig, v, k), LoggingConfig)
+    sensors: SensorsConfig = _setting(None, _sensors, SensorsConfig)
 
     def __post_init__(self):
         _check_cross_fields(self)
@@ -638,6 +802,7 @@ class DaemonConfig:
         lines.append(f"map: {src[self.map.source]}, confidence scale {self.map.confidence_scale:g}")
         lines.append(f"telemetry: {self.telemetry.rate_hz:g} Hz, tlog {self.telemetry.tlog_path or 'off'}; "
                      f"log level {self.logging.level}")
+        lines.append(f"sensors: {self.sensors.describe()}")
         return lines
 
 

@@ -199,3 +199,104 @@ telemetry:
 logging:
   # JSON-lines log level on stdout (journald): debug, info, warning or error.
   level: info
+
+# Sensor intake: the camera and ToF images the map is built from, matched to the odometry by time.
+# Without any source the map is only what it starts from (map.source). If a configured source stops
+# delivering, the map stops growing, the filter keeps protecting against what is mapped, and the
+# daemon says so (STATUSTEXT).
+sensors:
+  # The RGB camera, read through OpenCV (cv2.VideoCapture) in a thread of its own.
+  camera:
+    # null (no camera); a device index 0..63 as a number (0 = /dev/video0); a video file (replayed at
+    # its frame rate, then from the start again); an rtsp:// or http(s):// URL; or a GStreamer pipeline
+    # ending in appsink (needs an OpenCV built with GStreamer). Images are stamped on arrival.
+    source: null
+    # Exposure-to-arrival latency subtracted from the arrival time, s, in [0, 1]. Measure it per camera.
+    latency_s: 0.0
+    # Wait before reopening the camera after a failure or the end of the stream, s, in [0.01, 60].
+    reconnect_s: 1.0
+    # Pinhole intrinsics and extrinsic of the camera. The default: 320 x 240, 90 deg horizontal field
+    # of view, looking straight ahead from the body origin (the simulator's camera).
+    mount:
+      # Image width in pixels, 1..8192 (images of another size are refused and counted).
+      width: 320
+      # Image height in pixels, 1..8192.
+      height: 240
+      # Focal length along x (columns), pixels, > 0.
+      fx: 160.0
+      # Focal length along y (rows), pixels, > 0.
+      fy: 160.0
+      # Principal point column, pixels (pixel centres at integers, OpenCV), in [-0.5, width - 0.5].
+      cx: 159.5
+      # Principal point row, pixels, in [-0.5, height - 0.5].
+      cy: 119.5
+      # Body (FRD) to camera (OpenCV: x right, y down, z forward) rotation, 3 rows:
+      # v_cam = R_body_to_cam @ v_body. Orthonormal with determinant +1.
+      R_body_to_cam: [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]
+      # Optical centre in the body frame (FRD), m.
+      t_cam_in_body_m: [0.0, 0.0, 0.0]
+  # The ToF depth camera, through the sensor frame stream (README, "Sensor frame stream"): the
+  # simulator's sensor server or a bridge for a real ToF camera. It may carry RGB frames too.
+  depth:
+    # tcp:HOST:PORT of the sender (the daemon connects and reconnects), or null (no depth).
+    stream: null
+    # Wait before reconnecting after the stream failed or ended, s, in [0.01, 60].
+    reconnect_s: 1.0
+    # Pinhole intrinsics and extrinsic of the ToF camera, as for the camera. The default: 224 x 172,
+    # 100 deg horizontal field of view, looking straight ahead from the body origin (the simulator's ToF).
+    mount:
+      # Image width in pixels, 1..8192.
+      width: 224
+      # Image height in pixels, 1..8192.
+      height: 172
+      # Focal length along x, pixels, > 0.
+      fx: 93.97915869185536
+      # Focal length along y, pixels, > 0.
+      fy: 93.97915869185536
+      # Principal point column, pixels, in [-0.5, width - 0.5].
+      cx: 111.5
+      # Principal point row, pixels, in [-0.5, height - 0.5].
+      cy: 85.5
+      # Body (FRD) to ToF (OpenCV axes) rotation, 3 rows, orthonormal with determinant +1.
+      R_body_to_cam: [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]
+      # Optical centre of the ToF in the body frame (FRD), m.
+      t_cam_in_body_m: [0.0, 0.0, 0.0]
+  # A recording in the TUM RGB-D layout to replay instead of live sensors (camera.source and
+  # depth.stream must then be null), or null. Its poses replace the odometry for mapping, and its
+  # intrinsics.yaml the mounts (without one, as in the TUM benchmark, camera.mount gives the intrinsics).
+  replay_dir: null
+  # Replay speed, a multiple of real time, in [0, 100]; 0 = as fast as the mapper takes them.
+  replay_rate: 1.0
+  # A depth frame is paired with the RGB frame nearest in time, at most this far apart, s, in (0, 0.5].
+  pairing_tolerance_s: 0.02
+  # Longest a depth frame waits for its RGB partner, its pose (odometry after it) or the clock offset
+  # before it is used as it is or dropped (counted), s, in (0, 5].
+  frame_wait_s: 0.2
+  # Poses are interpolated between odometry samples at most this far apart (a longer gap: no pose,
+  # the frame is dropped and counted), s, in (0, 1].
+  pose_max_gap_s: 0.1
+  # Odometry samples kept for the lookup, 2..100000 (512 = 10 s at 50 Hz).
+  pose_history_size: 512
+  # Frames stamped by the companion's clock are dropped while the companion-to-vehicle clock offset
+  # is less certain than this, s, in (0, 1].
+  max_clock_error_s: 0.01
+  # Period of the daemon's MAVLink TIMESYNC requests to the vehicle (clock offset), s, in [0.05, 60].
+  timesync_interval_s: 1.0
+  # TIMESYNC answers with a longer round trip are not used, s, in (0, 1].
+  timesync_max_rtt_s: 0.05
+  # Without TIMESYNC answers the offset comes from ODOMETRY stamps, assuming the quickest ODOMETRY
+  # takes at most this long from the estimator to the companion, s, in (0, 1].
+  odometry_latency_s: 0.02
+  # A source with no frame for this long is stale: the map stops growing and the daemon says so, s,
+  # in (0, 60].
+  stale_timeout_s: 1.0
+  # Keyframe selection (which paired frames the mapper gets).
+  keyframes:
+    # A frame this far (m, > 0) from the last keyframe's position is a keyframe.
+    translation_m: 0.3
+    # A frame turned this much (deg, in (0, 180]) from the last keyframe's attitude is a keyframe.
+    rotation_deg: 15.0
+    # A frame this long (s, > 0) after the last keyframe is one even without motion.
+    interval_s: 1.0
+    # Never two keyframes closer than this, s, >= 0 and <= interval_s.
+    min_interval_s: 0.1

@@ -1,0 +1,306 @@
+"""companion.sensor_intake: depth frames are paired with RGB, timed against the odometry (through the clock
+offset for companion-stamped frames), selected and turned into keyframes with the configured mounts;
+everything dropped is counted by reason; silent sources are reported stale. Also the `sensors:` config."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import numpy as np
+import pytest
+
+from companion.config import ConfigError, DaemonConfig, LinkUrl, config_from_dict
+from companion.pose_history import PoseHistory
+from companion.sensor_intake import (IntakeConfig, SensorIntake, build_pose_history, build_sensor_intake,
+                                     build_sources, build_timesync, intake_config)
+from companion.sensor_sources import DepthStreamSource, SensorFrame, TumReplaySource, VideoCaptureSource
+from mapping.camera import Intrinsics, SensorMount, quat_wxyz_to_matrix
+from mapping.keyframes import KeyframeConfig
+from mapping.tum import open_recording
+from sitl_tests.flights import tilted_mount_rotation
+from sitl_tests.scenes import load_scene
+from sitl_tests.sensors import SensorRig, default_tof, record_flight
+
+pytestmark = pytest.mark.timeout(120)
+
+RGB_MOUNT = SensorMount(Intrinsics(4.0, 4.0, 2.5, 1.5, 6, 4))
+DEPTH_MOUNT = SensorMount(Intrinsics(3.0, 3.0, 1.5, 1.0, 4, 3), tilted_mount_rotation(10.0, 3.0),
+                          np.array([0.07, 0.04, 0.02]))
+EVERY_FRAME = KeyframeConfig(translation_m=1e-6, rotation_deg=1e-6, interval_s=1e-6, min_interval_s=0.0)
+
+
+def rgb(t, clock="vehicle", source="cam", value=None):
+    img = np.full((4, 6, 3), int(t * 1000) % 256 if value is None else value, np.uint8)
+    return SensorFrame("rgb", t, clock, img, source)
+
+
+def depth(t, clock="vehicle", source="tof"):
+    return SensorFrame("depth", t, clock, np.full((3, 4), 1.0 + t, np.float32), source)
+
+
+def poses(t0=0.0, t1=2.0, dt=0.02):
+    hist = PoseHistory(capacity=1000)
+    for t in np.arange(t0, t1 + 1e-9, dt):
+        hist.add(t, [t, 0.0, -1.0], [math.cos(0.1 * t), 0.0, 0.0, math.sin(0.1 * t)])
+    return hist
+
+
+def intake(hist=None, timesync=None, **cfg):
+    cfg.setdefault("keyframes", EVERY_FRAME)
+    return SensorIntake(RGB_MOUNT, DEPTH_MOUNT, hist if hist is not None else poses(), timesync,
+                        IntakeConfig(**cfg), clock=lambda: 0.0)
+
+
+def test_depth_frame_takes_the_nearest_rgb_and_the_interpolated_pose():
+    si = intake()
+    assert si.add(rgb(0.49, value=1), now_s=0.0) == []
+    assert si.add(rgb(0.505, value=2), now_s=0.0) == []
+    assert si.add(depth(0.50), now_s=0.0) == []  # an RGB frame closer than 0.005 s may still come
+    kfs = si.add(rgb(0.55, value=3), now_s=0.01)  # now nothing closer can come
+    assert len(kfs) == 1
+    kf = kfs[0]
+    assert kf.t_s == 0.50 and kf.rgb[0, 0, 0] == 2 and kf.depth_m[0, 0] == pytest.approx(1.5)
+    np.testing.assert_allclose(kf.p_ned, [0.5, 0.0, -1.0], atol=1e-12)
+    np.testing.assert_allclose(kf.q_body_to_ned_wxyz, [math.cos(0.05), 0, 0, math.sin(0.05)], atol=1e-9)
+    assert kf.rgb_mount is RGB_MOUNT and kf.depth_mount is DEPTH_MOUNT
+    # The mount is applied: the ToF's optical centre sits at its offset, rotated with the body.
+    np.testing.assert_allclose(kf.depth_camera.centre_ned,
+                               kf.p_ned + quat_wxyz_to_matrix(kf.q_body_to_ned_wxyz) @ DEPTH_MOUNT.t_cam_in_body_m,
+                               atol=1e-12)
+    c = si.counters()
+    assert (c["frames"], c["frames_rgb"], c["frames_depth"], c["paired"], c["selected"]) == (4, 3, 1, 1, 1)
+
+
+def test_no_rgb_within_the_tolerance_drops_the_frame_as_unpaired():
+    si = intake(pairing_tolerance_s=0.02)
+    si.add(rgb(0.40))
+    si.add(depth(0.50))
+    assert si.add(rgb(0.60)) == []
+    assert si.counters()["dropped"]["unpaired"] == 1 and si.counters()["pending"] == 0
+
+
+def test_a_frame_newer_than_the_odometry_waits_for_the_next_pose():
+    hist = poses(0.0, 1.0)
+    si = intake(hist, frame_wait_s=0.2)
+    si.add(rgb(1.01), now_s=10.0)
+    si.add(rgb(1.05), now_s=10.0)
+    assert si.add(depth(1.01), now_s=10.0) == [] and si.counters()["pending"] == 1
+    assert si.poll(now_s=10.1) == []  # still no pose after 1.01
+    hist.add(1.02, [1.02, 0, -1], [1, 0, 0, 0])
+    kfs = si.poll(now_s=10.1)
+    assert len(kfs) == 1 and kfs[0].p_ned[0] == pytest.approx(1.01)
+
+
+def test_a_frame_whose_pose_never_comes_is_dropped_after_the_wait():
+    si = intake(poses(0.0, 1.0), frame_wait_s=0.2)
+    si.add(rgb(1.5), now_s=10.0)
+    si.add(rgb(1.6), now_s=10.0)
+    si.add(depth(1.5), now_s=10.0)
+    assert si.poll(now_s=10.19) == [] and si.poll(now_s=10.21) == []
+    c = si.counters()
+    assert c["no_pose"] == 1 and c["no_pose_reasons"] == {"after_end": 1} and c["pending"] == 0
+
+
+def test_a_gap_in_the_odometry_drops_the_frame_at_once():
+    hist = PoseHistory(max_gap_s=0.1)
+    hist.add(0.0, [0, 0, 0], [1, 0, 0, 0])
+    hist.add(1.0, [1, 0, 0], [1, 0, 0, 0])
+    si = intake(hist)
+    si.add(rgb(0.5))
+    si.add(rgb(0.6))
+    si.add(depth(0.5))
+    assert si.counters()["no_pose_reasons"] == {"gap": 1} and si.counters()["pending"] == 0
+
+
+class FakeTimesync:
+    def __init__(self, offset_s=None, bound_s=0.001):
+        self.offset_s, self.bound_s = offset_s, bound_s
+
+    def vehicle_time_s(self, c):
+        return None if self.offset_s is None else c + self.offset_s
+
+    def error_bound_s(self, c):
+        return self.bound_s
+
+
+def test_companion_stamped_frames_go_to_the_vehicle_clock_through_the_offset():
+    ts = FakeTimesync(offset_s=-100.0)
+    si = intake(timesync=ts)
+    si.add(rgb(100.5, "companion"))
+    si.add(rgb(100.6, "companion"))
+    kfs = si.add(depth(100.5, "companion"))
+    assert len(kfs) == 1 and kfs[0].t_s == pytest.approx(0.5) and kfs[0].p_ned[0] == pytest.approx(0.5)
+
+
+def test_companion_stamped_frames_wait_for_the_offset_and_refuse_an_uncertain_one():
+    ts = FakeTimesync(offset_s=None)
+    si = intake(timesync=ts, frame_wait_s=0.2, max_clock_error_s=0.01)
+    si.add(rgb(100.5, "companion"), now_s=0.0)
+    si.add(rgb(100.6, "companion"), now_s=0.0)
+    si.add(depth(100.5, "companion"), now_s=0.0)
+    assert si.poll(now_s=0.1) == [] and si.counters()["pending"] == 1
+    si.poll(now_s=0.3)
+    assert si.counters()["dropped"]["no_clock"] == 1
+    ts.offset_s, ts.bound_s = -100.0, 0.05  # known, but not to 10 ms
+    si.add(depth(100.55, "companion"), now_s=1.0)
+    assert si.counters()["dropped"]["clock_uncertain"] == 1
+    assert intake(timesync=None).add(depth(1.0, "companion"), now_s=0.0) == []
+
+
+def test_images_that_do_not_match_the_mounts_are_refused():
+    si = intake()
+    si.add(SensorFrame("rgb", 0.5, "vehicle", np.zeros((240, 320, 3), np.uint8), "cam"))
+    si.add(SensorFrame("depth", 0.5, "vehicle", np.zeros((4, 3), np.float32), "tof"))
+    si.add(SensorFrame("depth", 0.5, "vehicle", np.zeros((3, 4), np.float64), "tof"))
+    assert si.counters()["dropped"]["size_mismatch"] == 3
+
+
+def test_the_selector_decides_which_paired_frames_become_keyframes():
+    si = intake(keyframes=KeyframeConfig(translation_m=0.29, rotation_deg=90.0, interval_s=10.0, min_interval_s=0.0))
+    made = []
+    for k in range(50):  # 1 m/s for 1 s at 50 Hz: a keyframe once 0.29 m is covered, i.e. every 0.3 m
+        t = 0.5 + 0.02 * k
+        made += si.add(rgb(t))
+        made += si.add(depth(t))
+    made += si.poll(math.inf)
+    c = si.counters()
+    assert c["paired"] == 50 and c["offered"] == 50 and c["selected"] == len(made)
+    assert [round(kf.t_s, 2) for kf in made] == [0.5, 0.8, 1.1, 1.4]
+
+
+def test_pending_frames_are_bounded():
+    si = intake(poses(0.0, 0.1), max_pending=4, frame_wait_s=100.0)
+    for k in range(10):
+        si.add(depth(1.0 + 0.01 * k), now_s=0.0)
+    c = si.counters()
+    assert c["pending"] == 4 and c["dropped"]["pending_overflow"] == 6
+
+
+def test_sources_that_go_quiet_are_stale():
+    si = intake(stale_timeout_s=1.0)
+    si.register_source("cam", now_s=0.0)
+    si.register_source("tof", now_s=0.0)
+    assert si.stale_sources(0.5) == []
+    si.add(rgb(0.5, source="cam"), now_s=0.9)
+    assert si.stale_sources(1.5) == ["tof"]  # never delivered
+    assert si.stale_sources(2.5) == ["cam", "tof"]  # the camera stopped too
+    si.add(rgb(0.6, source="cam"), now_s=2.6)
+    assert si.stale_sources(2.7) == ["tof"] and si.last_frame_age_s("cam", 2.7) == pytest.approx(0.1)
+    assert si.counters()["per_source"] == {"cam": 2}
+
+
+def test_replay_through_the_intake_gives_the_recordings_keyframes(tmp_path):
+    rig = SensorRig(load_scene("wall"), tof=default_tof(noise_std_m=0.0))
+    times = [0.0, 0.1, 0.2, 0.3, 0.4]
+    ps = [np.array([0.1 * i, 0.0, -1.0]) for i in range(5)]
+    qs = [np.array([math.cos(0.1 * i), 0, 0, math.sin(0.1 * i)]) for i in range(5)]
+    root = record_flight(rig, tmp_path / "rec", times, ps, qs)
+
+    async def main():
+        src = TumReplaySource(root, rate=0.0)
+        si = SensorIntake(src.rgb_mount, src.depth_mount, src.pose_history(), None,
+                          IntakeConfig(keyframes=EVERY_FRAME))
+        kfs = [kf async for kf in si.keyframes([src])]
+        return kfs, si.counters()
+
+    kfs, c = asyncio.run(asyncio.wait_for(main(), 60))
+    expected = list(open_recording(root).keyframes())
+    assert len(kfs) == len(expected) == 5 and c["selected"] == 5
+    for a, b in zip(kfs, expected):
+        assert a.t_s == pytest.approx(b.t_s)
+        np.testing.assert_allclose(a.p_ned, b.p_ned, atol=1e-9)
+        np.testing.assert_allclose(a.q_body_to_ned_wxyz, b.q_body_to_ned_wxyz, atol=1e-9)
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.depth_m, b.depth_m)
+
+
+def test_a_failing_source_does_not_stop_the_others(tmp_path):
+    class Broken(DepthStreamSource):
+        async def frames(self):
+            raise RuntimeError("driver crashed")
+            yield  # noqa: unreachable - makes this an async generator
+
+    rig = SensorRig(load_scene("wall"), tof=default_tof(noise_std_m=0.0))
+    root = record_flight(rig, tmp_path / "rec", [0.0, 0.1], [np.zeros(3) - [0, 0, 1]] * 2, [np.array([1.0, 0, 0, 0])] * 2)
+
+    async def main():
+        src = TumReplaySource(root, rate=0.0)
+        si = SensorIntake(src.rgb_mount, src.depth_mount, src.pose_history(), None, IntakeConfig(keyframes=EVERY_FRAME))
+        kfs = [kf async for kf in si.keyframes([src, Broken("127.0.0.1", 9, name="broken")])]
+        return kfs, si
+
+    kfs, si = asyncio.run(asyncio.wait_for(main(), 60))
+    assert len(kfs) == 2 and "broken" in si.stale_sources(math.inf)
+
+
+# --- the sensors: config section ------------------------------------------------------------------------
+
+
+def _error(d) -> ConfigError:
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(d)
+    return info.value
+
+
+def test_sensors_default_to_none_and_the_simulators_mounts():
+    s = DaemonConfig.defaults().sensors
+    assert not s.enabled and s.camera.source is None and s.depth.stream is None and s.replay_dir is None
+    assert (s.camera.mount.width, s.camera.mount.height, s.depth.mount.width, s.depth.mount.height) == (320, 240, 224, 172)
+    tof = default_tof().intrinsics
+    assert s.depth.mount.fx == pytest.approx(tof.fx) and s.depth.mount.cx == tof.cx
+    ic = intake_config(s)
+    assert ic.keyframes == KeyframeConfig() and ic.pairing_tolerance_s == 0.02
+    assert build_sources(s) == []
+
+
+def test_sensors_sources_are_built_from_the_config():
+    cfg = config_from_dict({"sensors": {"camera": {"source": "rtsp://10.0.0.2/stream", "latency_s": 0.04},
+                                        "depth": {"stream": "tcp:127.0.0.1:5600"}}})
+    assert cfg.sensors.depth.stream == LinkUrl("tcp", "127.0.0.1", 5600)
+    cam, tof = build_sources(cfg.sensors)
+    assert isinstance(cam, VideoCaptureSource) and cam.source == "rtsp://10.0.0.2/stream" and cam.latency_s == 0.04
+    assert isinstance(tof, DepthStreamSource) and (tof.host, tof.port) == ("127.0.0.1", 5600)
+    si = build_sensor_intake(cfg.sensors, build_pose_history(cfg.sensors), build_timesync(cfg.sensors))
+    assert si.poses.capacity == 512 and si.poses.max_gap_s == 0.1 and si.timesync.config.max_rtt_s == 0.05
+    assert si.rgb_mount.intrinsics.width == 320 and si.depth_mount.intrinsics.width == 224
+    np.testing.assert_array_equal(si.depth_mount.R_body_to_cam, [[0, 1, 0], [0, 0, 1], [1, 0, 0]])
+    assert any(line.startswith("sensors: camera 'rtsp://10.0.0.2/stream', depth tcp:127.0.0.1:5600")
+               for line in cfg.summary())
+    assert config_from_dict({"sensors": {"camera": {"source": 0}}}).sensors.camera.source == 0
+
+
+@pytest.mark.parametrize("sensors,key,allowed", [
+    ({"camera": {"source": "0"}}, "sensors.camera.source", "without quotes"),
+    ({"camera": {"source": 64}}, "sensors.camera.source", "device index 0..63"),
+    ({"camera": {"source": 1.5}}, "sensors.camera.source", "device index"),
+    ({"depth": {"stream": "udpin:0.0.0.0:5600"}}, "sensors.depth.stream", "tcp:HOST:PORT"),
+    ({"depth": {"mount": {"R_body_to_cam": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}}}, "sensors.depth.mount.R_body_to_cam",
+     "not a mirror"),
+    ({"camera": {"mount": {"R_body_to_cam": [[1, 0, 0], [0, 1, 0]]}}}, "sensors.camera.mount.R_body_to_cam", "3 rows"),
+    ({"camera": {"mount": {"R_body_to_cam": [[1, 0.1, 0], [0, 1, 0], [0, 0, 1]]}}},
+     "sensors.camera.mount.R_body_to_cam", "orthonormal"),
+    ({"camera": {"mount": {"cx": 400.0}}}, "sensors.camera.mount.cx", "inside the image"),
+    ({"camera": {"mount": {"fx": 0}}}, "sensors.camera.mount.fx", "> 0"),
+    ({"keyframes": {"min_interval_s": 2.0}}, "sensors.keyframes.min_interval_s", "<= sensors.keyframes.interval_s"),
+    ({"keyframes": {"rotation_deg": 200}}, "sensors.keyframes.rotation_deg", "<= 180"),
+    ({"pairing_tolerance_s": 0}, "sensors.pairing_tolerance_s", "> 0"),
+    ({"stale_timeout_s": math.inf}, "sensors.stale_timeout_s", "finite"),
+    ({"replay_dir": "/nonexistent/recording"}, "sensors.replay_dir", "existing directory"),
+    ({"camera": {"sorce": 0}}, "sensors.camera.sorce", "did you mean 'source'"),
+])
+def test_bad_sensor_settings_name_their_key_and_what_is_allowed(sensors, key, allowed):
+    e = _error({"sensors": sensors})
+    assert e.key == key and allowed in str(e), str(e)
+
+
+def test_a_replay_replaces_the_live_sensors(tmp_path):
+    e = _error({"sensors": {"replay_dir": str(tmp_path), "camera": {"source": 0}}})
+    assert e.key == "sensors.replay_dir" and "sensors.camera.source" in str(e)
+    rig = SensorRig(load_scene("wall"), tof=default_tof(noise_std_m=0.0))
+    root = record_flight(rig, tmp_path / "rec", [0.0], [np.array([0.0, 0, -1])], [np.array([1.0, 0, 0, 0])])
+    cfg = config_from_dict({"sensors": {"replay_dir": str(root), "replay_rate": 0}})
+    (src,) = build_sources(cfg.sensors)
+    assert isinstance(src, TumReplaySource) and src.rate == 0.0
+    si = build_sensor_intake(cfg.sensors, src.pose_history(), sources=[src])
+    assert si.depth_mount is src.depth_mount and "replay" in cfg.sensors.describe()
