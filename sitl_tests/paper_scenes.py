@@ -13,21 +13,23 @@ paper's size. Frames and units: local NED (x north, y east, z down), metres; the
 | ``adirondacks`` | Adirondacks (500K) | outdoor: trees (trunks and canopies), bushes, boulders and slabs on the ground | ``scene_splats``, ~500K |
 | ``flightroom_lowres`` | low-res Flightgate (15K) | the flight room | ~15K large Gaussians merged from the flight room's map (below) |
 
-High-resolution maps are ``sitl_tests.splats.scene_splats``: flat Gaussians lying on every surface,
-covering it without gaps and standing at most a few millimetres proud of it. The low-resolution map
+High-resolution maps are ``sitl_tests.splats.scene_splats`` (flat Gaussians lying on every surface,
+covering it without gaps, 1 cm thick) without the surfaces no camera could see (``visible_splats``:
+faces resting on the ground or on another primitive, parts inside another primitive). The low-resolution map
 imitates the early stage of online mapping (large, sparse Gaussians): each of its Gaussians is the
 moment-matched merge (same mean, same covariance: sum of w_i (Sigma_i + mu_i mu_i^T) / sum w_i - mu mu^T,
 weights w_i the tangential areas) of the high-resolution Gaussians whose means fall into one cube of
 a voxel grid (``LOWRES_VOXEL_M``), semi-axes the square roots of the covariance's eigenvalues (1 sigma,
 as for every map here). Unlike the high-resolution maps, these 1-sigma ellipsoids do not cover the
-surfaces: between neighbours there are gaps of a few tenths of a metre, which is what makes the
+surfaces: between neighbours there are gaps of a decimetre or more, which is what makes the
 filter variants differ (points only for ``means``, bounding spheres for ``ball``).
 
 Every scene also states its trajectory circle (centre, radius, vertical undulation): starts and
 goals on it are at least ``MIN_START_CLEARANCE_M`` from every obstacle surface (checked by the tests).
 
-Sizes: ``size="paper"`` gives the map sizes above (within ~10%), ``size="quick"`` the same worlds with
-3x coarser high-resolution splats (about a ninth of the Gaussians) for the test suite.
+Sizes: ``size="paper"`` gives the map sizes above (within ~1%; the low-resolution map has 15.5K),
+``size="quick"`` the same worlds with 2x coarser, 3 cm thick high-resolution splats (40K, 62K, 83K, 132K
+and 15.5K Gaussians) for the test suite.
 """
 from __future__ import annotations
 
