@@ -313,6 +313,30 @@ def test_video_capture_source_stamps_on_arrival_converts_to_rgb_and_reopens():
     assert c["reconnects"] >= 1 and c["connect_failures"] >= 1 and c["frames"] >= 6
 
 
+def test_a_camera_backend_error_is_a_stream_failure_not_a_dead_thread():
+    class Exploding(FakeCapture):
+        def read(self):
+            raise cv2.error("backend fell over")
+
+    made = []
+
+    def factory(src, api):
+        made.append(src)
+        return Exploding() if len(made) == 1 else FakeCapture(n=2)
+
+    async def main():
+        src = VideoCaptureSource("rtsp://camera/stream", capture_factory=factory, reconnect_s=0.01)
+        it = src.frames().__aiter__()
+        frame = await it.__anext__()
+        c = src.counters()
+        await src.close()
+        return frame, c
+
+    frame, c = run(main())
+    assert frame.kind == "rgb" and c["errors"] == {"capture_error": 1} and c["reconnects"] >= 1
+    assert made[:2] == ["rtsp://camera/stream"] * 2
+
+
 def test_video_capture_source_never_blocks_the_event_loop():
     gate = threading.Event()
 
