@@ -233,7 +233,7 @@ class VideoCaptureSource(FrameSource):
             try:
                 self._read_until_failure(cap)
             except Exception as exc:  # noqa: BLE001 - a backend error (cv2.error) is a stream failure
-                c.count_error("capture_error")
+                self._count_error("capture_error")
                 log.warning("camera_read_failed", source=self.name, error=f"{type(exc).__name__}: {exc}")
             finally:
                 c.connected = False
@@ -246,7 +246,6 @@ class VideoCaptureSource(FrameSource):
                 log.warning("camera_stream_ended", source=self.name, reconnect_in_s=self.reconnect_s)
 
     def _read_until_failure(self, cap) -> None:
-        c = self._counters
         period_s = 0.0
         if self._is_file:
             fps = cap.get(cv2.CAP_PROP_FPS)
@@ -263,7 +262,7 @@ class VideoCaptureSource(FrameSource):
                 if isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 2 and image.size > 0:
                     image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
                 else:
-                    c.count_error("bad_image")
+                    self._count_error("bad_image")
                     continue
             code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
             frame = SensorFrame("rgb", arrival - self.latency_s, "companion", cv2.cvtColor(image, code), self.name,
@@ -277,6 +276,14 @@ class VideoCaptureSource(FrameSource):
                     next_s, delay = time.monotonic(), 0.0
                 if delay > 0 and self._stop.wait(delay):
                     return
+
+    def counters(self, now_s: float | None = None) -> dict:
+        with self._lock:  # the capture thread updates them
+            return super().counters(now_s)
+
+    def _count_error(self, reason: str) -> None:
+        with self._lock:
+            self._counters.count_error(reason)
 
     def _push(self, frame: SensorFrame) -> None:
         with self._lock:
