@@ -359,18 +359,23 @@ def test_video_capture_source_never_blocks_the_event_loop():
 
 def test_video_capture_source_drops_the_oldest_when_the_loop_falls_behind():
     async def main():
-        src = VideoCaptureSource(0, capture_factory=lambda s, a: FakeCapture(n=50), queue_size=2, reconnect_s=10)
+        gate = threading.Event()
+        src = VideoCaptureSource(0, capture_factory=lambda s, a: FakeCapture(n=50, gate=gate), queue_size=2,
+                                 reconnect_s=30)
         it = src.frames().__aiter__()
-        first = await it.__anext__()
-        while src.counters()["frames"] < 50:
-            await asyncio.sleep(0.01)
-        rest = [await it.__anext__() for _ in range(2)]
+        nxt = asyncio.ensure_future(it.__anext__())  # starts the capture thread, which waits at the gate
+        await asyncio.sleep(0)  # the consumer now waits for a frame
+        gate.set()
+        deadline = time.monotonic() + 30
+        while src.counters()["frames"] < 50 and time.monotonic() < deadline:
+            time.sleep(0.001)  # the event loop is stuck (on purpose) while the camera delivers 50 frames
+        got = [await nxt, await it.__anext__()]
         c = src.counters()
         await src.close()
-        return first, rest, c
+        return got, c
 
-    first, rest, c = run(main())
-    assert c["drops"] >= 40 and rest[-1].sequence == 49
+    got, c = run(main())
+    assert [f.sequence for f in got] == [48, 49] and c["drops"] == 48 and c["frames"] == 50
 
 
 def test_video_capture_source_reads_a_real_video_file(tmp_path):
