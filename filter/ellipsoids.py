@@ -55,10 +55,11 @@ class SanitiseReport:
     n_dropped_zero_quat: int
     n_raised_thin_axis: int
     n_clipped_opacity: int
+    n_dropped_bad_frame: int = 0
 
     @property
     def n_dropped(self) -> int:
-        return self.n_dropped_nonfinite + self.n_dropped_bad_scale + self.n_dropped_zero_quat
+        return self.n_dropped_nonfinite + self.n_dropped_bad_scale + self.n_dropped_zero_quat + self.n_dropped_bad_frame
 
 
 class EllipsoidSet:
@@ -69,6 +70,13 @@ class EllipsoidSet:
         quats: (K,4) rotations body->NED, w,x,y,z; normalised here.
         scales: (K,3) semi-axes in metres (already exp'd and multiplied by the confidence factor).
         opacities: optional (K,) in [0,1]; values outside are clipped, NaN drops the entry.
+        principal: optional (rot_sorted (K,3,3), axes_sorted (K,3)): the same ellipsoids as rotation
+            matrices whose columns are ordered by descending semi-axis, and those semi-axes, as the
+            filter works with them (`principal_frames`). A map producer that already has them (the
+            mapping worker publishes them with every snapshot) saves the filter computing them. The
+            producer guarantees orthonormal columns (the worker builds them from unit quaternions and a
+            checksum carries them across the process boundary); here a row whose frame is non-finite
+            or whose semi-axes are not positive and descending is dropped (`n_dropped_bad_frame`).
 
     Raises:
         ValueError: on wrong shapes or lengths (a programming error, not bad data).
@@ -77,7 +85,7 @@ class EllipsoidSet:
     norm < 1e-12 are dropped; semi-axes below `MIN_SEMI_AXIS_M` are raised to it. `report` says how many.
     """
 
-    def __init__(self, means, quats, scales, opacities=None):
+    def __init__(self, means, quats, scales, opacities=None, principal=None):
         means = _as_2d(means, 3, "means")
         quats = _as_2d(quats, 4, "quats")
         scales = _as_2d(scales, 3, "scales")
@@ -92,15 +100,23 @@ class EllipsoidSet:
         if opacities.shape[0] != k:
             raise ValueError(f"opacities must have length {k}, got {opacities.shape[0]}")
 
-        finite = (
-            np.isfinite(means).all(1) & np.isfinite(quats).all(1) & np.isfinite(scales).all(1) & np.isfinite(opacities)
-        )
-        good_scale = (scales > 0).all(1)
+        finite = _rows_finite(means) & _rows_finite(quats) & _rows_finite(scales) & np.isfinite(opacities)
+        good_scale = _row_min(scales) > 0
         safe_quats = quats if finite.all() else np.where(np.isfinite(quats), quats, 0.0)
         qnorm = np.sqrt(np.einsum("ij,ij->i", safe_quats, safe_quats))
         good_quat = qnorm >= 1e-12
         keep = finite & good_scale & good_quat
-        thin = keep & (scales < MIN_SEMI_AXIS_M).any(1)
+        bad_frame = np.zeros(k, dtype=bool)
+        if principal is not None:
+            rot_sorted = np.array(principal[0], dtype=np.float64).reshape(-1, 3, 3)
+            axes_sorted = _as_2d(principal[1], 3, "principal semi-axes")
+            if rot_sorted.shape[0] != k or axes_sorted.shape[0] != k:
+                raise ValueError(f"principal frames must have length {k}, got {rot_sorted.shape[0]}, {axes_sorted.shape[0]}")
+            bad_frame = keep & ~(_rows_finite(rot_sorted.reshape(k, 9)) & _rows_finite(axes_sorted)
+                                 & (axes_sorted[:, 0] >= axes_sorted[:, 1]) & (axes_sorted[:, 1] >= axes_sorted[:, 2])
+                                 & (axes_sorted[:, 2] > 0))
+            keep &= ~bad_frame
+        thin = keep & (_row_min(scales) < MIN_SEMI_AXIS_M)
         clipped = keep & ((opacities < 0) | (opacities > 1))
         self.report = SanitiseReport(
             n_input=k,
@@ -109,9 +125,16 @@ class EllipsoidSet:
             n_dropped_zero_quat=int((finite & good_scale & ~good_quat).sum()),
             n_raised_thin_axis=int(thin.sum()),
             n_clipped_opacity=int(clipped.sum()),
+            n_dropped_bad_frame=int(bad_frame.sum()),
         )
         if not keep.all():  # the common case keeps every row and skips the gathers
             means, quats, scales, opacities, qnorm = means[keep], quats[keep], scales[keep], opacities[keep], qnorm[keep]
+            if principal is not None:
+                rot_sorted, axes_sorted = rot_sorted[keep], axes_sorted[keep]
+        self._principal = None
+        if principal is not None:
+            # Thin axes raised as `scales` are; the order stays descending.
+            self._principal = (np.ascontiguousarray(rot_sorted), np.maximum(axes_sorted, MIN_SEMI_AXIS_M))
         self.means = np.ascontiguousarray(means)
         self.quats = np.ascontiguousarray(quats / qnorm[:, None])
         self.scales = np.ascontiguousarray(np.maximum(scales, MIN_SEMI_AXIS_M))
@@ -130,9 +153,33 @@ class EllipsoidSet:
         """(K,3,3) rotation matrices body->NED, columns are the axes matching `scales`."""
         return quat_to_matrix(self.quats)
 
+    def principal_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rotations (K,3,3) with columns ordered by descending semi-axis, those semi-axes (K,3)):
+        given at construction, or computed from the quaternions and scales."""
+        if self._principal is not None:
+            return self._principal
+        return sort_axes_descending(self.rotations(), self.scales)
+
     @classmethod
     def empty(cls) -> "EllipsoidSet":
         return cls(np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 3)))
+
+
+def _rows_finite(a: np.ndarray) -> np.ndarray:
+    """Per row: every entry finite. One pass over the whole array answers the common case; otherwise
+    the row sums decide (a NaN or inf anywhere makes the sum non-finite, and so does an overflow,
+    which only garbage values reach). numpy's reductions along a short axis cost several times more."""
+    if np.isfinite(a).all():
+        return np.ones(a.shape[0], dtype=bool)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.isfinite(np.einsum("ij->i", a))
+
+
+def _row_min(a: np.ndarray) -> np.ndarray:
+    out = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        np.minimum(out, a[:, j], out=out)
+    return out
 
 
 def _as_2d(arr, width: int, name: str) -> np.ndarray:

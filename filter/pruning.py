@@ -71,8 +71,8 @@ class SpatialIndex:
         if centres.shape[0] == 0:
             return
         cls = np.floor(np.log2(np.maximum(bounding_radii, 1e-9))).astype(np.int64)
-        order = np.argsort(cls, kind="stable")
-        groups = np.split(order, np.flatnonzero(np.diff(cls[order])) + 1)
+        # Few classes: one scan per class beats sorting every index by class.
+        groups = [np.flatnonzero(cls == c) for c in np.unique(cls)]
         # A small class is folded into the next larger one: its query radius grows by less than a
         # factor of 2 of its own tiny radius, which costs far less than one more tree query.
         merged: list[np.ndarray] = []
@@ -81,7 +81,7 @@ class SpatialIndex:
                 members = np.concatenate([merged.pop(), members])
             merged.append(members)
         for members in merged:
-            tree = cKDTree(centres[members], balanced_tree=False, compact_nodes=False)
+            tree = cKDTree(centres[members], leafsize=64, balanced_tree=False, compact_nodes=False)
             self._classes.append((tree, members, float(bounding_radii[members].max())))
 
     def query(self, centre: np.ndarray, radius: float) -> np.ndarray:

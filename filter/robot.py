@@ -48,7 +48,8 @@ class RobotShape:
         return a_filter if self.is_identity else a_filter @ self.psi
 
     def transform_ellipsoids(self, means, rotations, semi_axes):
-        """Map ellipsoids into the filter frame; returns means, rotations, semi-axes sorted descending."""
+        """Map ellipsoids (semi-axes sorted descending) into the filter frame; returns means, rotations,
+        semi-axes, still sorted descending."""
         if self.is_identity:
             return means, rotations, semi_axes
         lin = np.einsum("ij,kjl,kl->kil", self.psi, rotations, semi_axes)  # psi R_i S_i

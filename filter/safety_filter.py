@@ -35,7 +35,7 @@ import numpy as np
 from . import qp
 from .barrier import BarrierRows, cbf_rows
 from .distance import Curvature, point_ellipsoid_curvature, point_points_curvature
-from .ellipsoids import EllipsoidSet, sort_axes_descending
+from .ellipsoids import EllipsoidSet
 from .pruning import SpatialIndex, query_ball, static_ball
 from .robot import RobotShape
 
@@ -149,23 +149,22 @@ class _PreparedMap:
 
     def __init__(self, ellipsoids: EllipsoidSet, config: FilterConfig, robot: RobotShape):
         keep = ellipsoids.opacities >= config.min_opacity
-        means = ellipsoids.means[keep]
+        means = ellipsoids.means if keep.all() else ellipsoids.means[keep]
         self.n = int(means.shape[0])
         self.points_only = config.variant == "means"
-        if config.variant == "ball":
-            rmax = ellipsoids.scales[keep].max(axis=1) if self.n else np.zeros(0)
-            axes = np.repeat(rmax[:, None], 3, axis=1)
-            rots = np.broadcast_to(np.eye(3), (self.n, 3, 3)).copy()
-        else:
-            axes = ellipsoids.scales[keep]
-            rots = ellipsoids.rotations()[keep]
         if self.points_only:
             self.means = robot.to_filter_frame(means)
             self.rot = self.axes = None
             radii = np.zeros(self.n)
         else:
-            m, r, a = robot.transform_ellipsoids(means, rots, axes)
-            self.rot, self.axes = sort_axes_descending(r, a)
+            if config.variant == "ball":
+                rmax = ellipsoids.scales[keep].max(axis=1) if self.n else np.zeros(0)
+                axes = np.repeat(rmax[:, None], 3, axis=1)
+                rots = np.broadcast_to(np.eye(3), (self.n, 3, 3)).copy()
+            else:
+                rots, axes = ellipsoids.principal_frames()  # columns by descending semi-axis
+                rots, axes = (rots, axes) if keep.all() else (rots[keep], axes[keep])
+            m, self.rot, self.axes = robot.transform_ellipsoids(means, rots, axes)
             self.means = np.ascontiguousarray(m)
             radii = self.axes[:, 0] if self.n else np.zeros(0)
         self.radii = radii

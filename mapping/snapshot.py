@@ -4,8 +4,11 @@ One POSIX shared-memory segment of fixed capacity (max Gaussians) holds a global
 `n_slots` (default 3) slots. A slot is one complete snapshot of the map's geometry, float32:
 means (K,3) m NED, quats_wxyz (K,4), semi_axes (K,3) m (exp of the log-scales times the confidence
 factor, SPEC.md section 3), opacity (K,) in [0,1], and colours (K,3) in [0,1] (not used by the filter:
-they let a restarted worker and a PLY saved from a snapshot keep the map's appearance), plus the
-slot header: seq, version, count, checksum, map timestamp and publish times.
+they let a restarted worker and a PLY saved from a snapshot keep the map's appearance), and the filter's
+view of each Gaussian, computed by the writer so that the daemon does not spend its time on it:
+rot_sorted (K,9), the rotation matrix row-major with its columns ordered by descending semi-axis, and
+axes_sorted (K,3), those semi-axes; plus the slot header: seq, version, count, checksum, map timestamp
+and publish times.
 
 Protocol (one writer, any number of readers; a seqlock per slot):
 
@@ -79,10 +82,11 @@ except ImportError:  # pragma: no cover - Windows
 T = TypeVar("T")
 
 MAGIC = int.from_bytes(b"SSPLSNP1", "little")
-LAYOUT = 1
+LAYOUT = 2
 NAME_PREFIX = "ssplat_"
 #: The map's geometry (the filter's) and colour, as (name, columns); float32 each.
-FIELDS = (("means", 3), ("quats_wxyz", 4), ("semi_axes", 3), ("opacity", 1), ("colours", 3))
+FIELDS = (("means", 3), ("quats_wxyz", 4), ("semi_axes", 3), ("opacity", 1), ("colours", 3), ("rot_sorted", 9),
+          ("axes_sorted", 3))
 FLOATS_PER_GAUSSIAN = sum(w for _, w in FIELDS)
 _ALIGN = 64
 _HEADER_WORDS = 16  # global header, uint64
@@ -93,7 +97,8 @@ _H_MAGIC, _H_LAYOUT, _H_CAPACITY, _H_SLOTS, _H_SLOT_BYTES, _H_LATEST, _H_GENERAT
 # Slot header words (4..7 hold float64 bit patterns).
 _S_SEQ, _S_VERSION, _S_COUNT, _S_CHECKSUM, _S_TIMESTAMP, _S_PUB_UNIX, _S_PUB_MONO, _S_PUB_DURATION = range(8)
 _MASK64 = (1 << 64) - 1
-_MIX = (0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0x27D4EB2F165667C5, 0x85EBCA77C2B2AE63)
+_MIX = (0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0x27D4EB2F165667C5, 0x85EBCA77C2B2AE63,
+        0xD6E8FEB86659FD93, 0xA0761D6478BD642F)  # one odd multiplier per field
 
 
 class SnapshotError(RuntimeError):
@@ -183,6 +188,8 @@ class SnapshotView:
     semi_axes: np.ndarray
     opacity: np.ndarray
     colours: np.ndarray
+    rot_sorted: np.ndarray
+    axes_sorted: np.ndarray
 
     def copy(self) -> "SnapshotView":
         return SnapshotView(self.version, self.count, self.timestamp_s,
@@ -282,7 +289,7 @@ class SnapshotWriter:
 
     Args:
         name: segment name (no leading slash); None makes a fresh one (see `.name`).
-        capacity: max Gaussians per snapshot (create only). Memory: 56 bytes x capacity x n_slots,
+        capacity: max Gaussians per snapshot (create only). Memory: 104 bytes x capacity x n_slots,
             reserved up front (1M Gaussians, 3 slots: 168 MB of /dev/shm).
         n_slots: 2 or more (create only); see the module docstring for what more slots buy.
     """
@@ -351,6 +358,7 @@ class SnapshotWriter:
             raise SnapshotError(f"snapshot segment {seg.name!r} was taken over by writer pid {int(h[_H_WRITER_PID])}; "
                                 f"this writer (pid {os.getpid()}) must stop publishing")
         src = _check_arrays(means, quats_wxyz, semi_axes, opacity, colours)
+        src.update(_principal_frames(src["quats_wxyz"], src["semi_axes"]))
         count = src["means"].shape[0]
         if count > seg.capacity:
             self.n_refused += 1
@@ -409,12 +417,26 @@ class SnapshotWriter:
         self.close()
 
 
+def _principal_frames(quats_wxyz: np.ndarray, semi_axes: np.ndarray) -> dict:
+    """The filter's view of each Gaussian, computed here so the daemon does not have to: rotation
+    matrices (K,3,3) with their columns ordered by descending semi-axis, and those semi-axes (K,3).
+    From normalised quaternions, so the rotations are orthonormal (a zero or non-finite quaternion
+    gives non-finite rows, which the filter drops)."""
+    from filter.ellipsoids import quat_to_matrix, sort_axes_descending
+
+    q = np.asarray(quats_wxyz, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+    rot, axes = sort_axes_descending(quat_to_matrix(q), np.asarray(semi_axes, dtype=np.float64))
+    return {"rot_sorted": rot.reshape(-1, 9), "axes_sorted": axes}
+
+
 def _check_arrays(means, quats_wxyz, semi_axes, opacity, colours) -> dict:
     out = {"means": np.asarray(means), "quats_wxyz": np.asarray(quats_wxyz), "semi_axes": np.asarray(semi_axes),
            "opacity": np.asarray(opacity), "colours": None if colours is None else np.asarray(colours)}
     k = out["means"].shape[0] if out["means"].ndim == 2 else -1
     for field, width in FIELDS:
-        a = out[field]
+        a = out.get(field)
         if a is None:
             continue
         want = (k,) if width == 1 else (k, width)
@@ -604,7 +626,8 @@ def to_ellipsoid_set(view: SnapshotView):
     """A `filter.EllipsoidSet` (float64, validated and sanitised) of a snapshot; a `read` consumer."""
     from filter import EllipsoidSet  # mapping uses filter's types only where it hands a map to it
 
-    return EllipsoidSet(view.means, view.quats_wxyz, view.semi_axes, view.opacity)
+    return EllipsoidSet(view.means, view.quats_wxyz, view.semi_axes, view.opacity,
+                        principal=(view.rot_sorted.reshape(-1, 3, 3), view.axes_sorted))
 
 
 def to_gaussians(view: SnapshotView, confidence_scale: float = 1.0):

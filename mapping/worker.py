@@ -67,7 +67,7 @@ class WorkerConfig:
         refine(iterations) -> None and gaussians() -> Gaussians. Imported in the child only.
     mapper_config: passed to the factory as is (must pickle).
     capacity: max Gaussians in a snapshot; a bigger map is not published (counted, logged).
-        Shared memory: 56 bytes x capacity x n_slots, reserved at start (1M x 3 = 168 MB).
+        Shared memory: 104 bytes x capacity x n_slots, reserved at start (1M x 3 = 312 MB).
     n_slots: snapshot slots (>= 2); a reader is lapped only if it is slower than n_slots - 1 publishes.
     queue_size: keyframes waiting for the worker (plus one in flight); the oldest is dropped when full.
     publish_max_hz: snapshots per second at most, and only when the map changed. Each one costs the

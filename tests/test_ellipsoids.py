@@ -62,3 +62,38 @@ def test_wrong_shapes_raise_a_clear_error(means, quats, scales):
 
 def test_empty_map_is_valid():
     assert len(EllipsoidSet.empty()) == 0
+
+
+def test_given_principal_frames_give_the_filter_the_same_map_as_computed_ones():
+    from filter import FilterConfig, SafetyFilter
+    from filter.ellipsoids import quat_to_matrix, sort_axes_descending
+
+    rng = np.random.default_rng(7)
+    k = 300
+    means = rng.uniform(-2, 2, (k, 3))
+    quats = rng.normal(size=(k, 4))
+    quats /= np.linalg.norm(quats, axis=1, keepdims=True)
+    scales = rng.uniform(0.01, 0.3, (k, 3))
+    rot, axes = sort_axes_descending(quat_to_matrix(quats), scales)
+    plain = SafetyFilter(EllipsoidSet(means, quats, scales))
+    given = SafetyFilter(EllipsoidSet(means, quats, scales, principal=(rot, axes)))
+    for _ in range(20):
+        p, v, u = rng.uniform(-2, 2, 3), rng.normal(size=3), rng.normal(size=3) * 3
+        a, b = plain.filter(p, v, u), given.filter(p, v, u)
+        np.testing.assert_array_equal(a.u, b.u)
+        assert a.status == b.status
+
+
+def test_principal_frames_that_are_non_finite_or_not_descending_drop_their_rows():
+    from filter.ellipsoids import quat_to_matrix, sort_axes_descending
+
+    k = 4
+    quats = np.tile([1.0, 0, 0, 0], (k, 1))
+    scales = np.tile([0.3, 0.2, 0.1], (k, 1))
+    rot, axes = sort_axes_descending(quat_to_matrix(quats), scales)
+    rot[1, 0, 0] = np.nan
+    axes[2] = [0.1, 0.2, 0.3]
+    e = EllipsoidSet(np.zeros((k, 3)), quats, scales, principal=(rot, axes))
+    assert len(e) == 2 and e.report.n_dropped_bad_frame == 2 and e.n_dropped == 2
+    r, a = e.principal_frames()
+    assert r.shape == (2, 3, 3) and np.all(a[:, 0] >= a[:, 1])

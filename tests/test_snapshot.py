@@ -322,9 +322,9 @@ def test_close_and_unlink_leave_no_segment_and_are_idempotent():
         r.latest_version()
 
 
-def test_segment_size_is_the_documented_56_bytes_per_gaussian_per_slot():
-    assert sum(w for _, w in FIELDS) * 4 == 56
-    assert abs(segment_bytes(1_000_000, 3) - 168e6) < 1e4
+def test_segment_size_is_the_documented_104_bytes_per_gaussian_per_slot():
+    assert sum(w for _, w in FIELDS) * 4 == 104
+    assert abs(segment_bytes(1_000_000, 3) - 312e6) < 1e4
 
 
 def test_ellipsoid_set_from_a_snapshot_is_float64_and_sanitised(no_leaks):
