@@ -523,6 +523,19 @@ class MapConfig:
 
 
 @dataclass(frozen=True)
+class MappingConfig:
+    """The online mapping worker (mapping.worker), active when a sensor source is configured."""
+
+    enabled: bool = _setting(True, boolean)
+    capacity: int = _setting(1_000_000, integer(1000, 20_000_000))
+    publish_max_hz: float = _setting(2.0, number(0.0, 50.0, lo_open=True, unit="Hz"))
+    refine_iterations: int = _setting(10, integer(0, 10_000))
+    torch_threads: int = _setting(1, integer(1, 64))
+    nice: int = _setting(10, integer(0, 19))
+    save_path: str | None = _setting(None, optional_path)
+
+
+@dataclass(frozen=True)
 class TelemetryConfig:
     rate_hz: float = _setting(4.0, number(0.0, 50.0, lo_open=True, unit="Hz"))
     tlog_path: str | None = _setting(None, optional_path)
@@ -766,6 +779,7 @@ class DaemonConfig:
     telemetry: TelemetryConfig = _setting(None, lambda v, k: _build(TelemetryConfig, v, k), TelemetryConfig)
     logging: LoggingConfig = _setting(None, lambda v, k: _build(LoggingConfig, v, k), LoggingConfig)
     sensors: SensorsConfig = _setting(None, _sensors, SensorsConfig)
+    mapping: MappingConfig = _setting(None, lambda v, k: _build(MappingConfig, v, k), MappingConfig)
 
     def __post_init__(self):
         _check_cross_fields(self)
@@ -800,6 +814,11 @@ class DaemonConfig:
         lines.append("policy: passed unfiltered: " + (", ".join(passing) if passing else "nothing"))
         src = {"scene": f"scene {self.map.scene}", "ply": f"ply {self.map.ply_path}", "none": "empty, built online"}
         lines.append(f"map: {src[self.map.source]}, confidence scale {self.map.confidence_scale:g}")
+        m = self.mapping
+        lines.append("online mapping: " + (
+            f"worker up to {m.capacity} Gaussians, snapshots <= {m.publish_max_hz:g} Hz, {m.torch_threads} torch "
+            f"thread(s), nice {m.nice}, saved to {m.save_path or 'nowhere'} on shutdown"
+            if m.enabled and self.sensors.enabled else "off (" + ("no sensor source" if m.enabled else "disabled") + ")"))
         lines.append(f"telemetry: {self.telemetry.rate_hz:g} Hz, tlog {self.telemetry.tlog_path or 'off'}; "
                      f"log level {self.logging.level}")
         lines.append(f"sensors: {self.sensors.describe()}")

@@ -39,6 +39,7 @@ from .control import Command, ControlCore, ControlGains
 from .global_frame import GlobalReference, local_from_global
 from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
 from .mavlink_frames import _default_dialect as frame_dialect
+from .perception import Perception
 from .router import Relay
 from .safety_state import SafetyStateMachine
 from .setpoints import Action, acceleration_setpoint, classify
@@ -133,6 +134,7 @@ class Daemon:
         self._last_refusal_text: dict[str, float] = {}
         self.links_up = False  # set once every endpoint is bound / connecting
         self.tlog = TlogWriter(cfg.telemetry.tlog_path) if cfg.telemetry.tlog_path else None
+        self.perception = Perception(cfg, self.update_map, clock)
 
     def _make_signing(self, cfg: DaemonConfig) -> dict[str, LinkSigning]:
         """The LinkSigning of every endpoint with a key, sharing one clock and one stream table."""
@@ -153,7 +155,8 @@ class Daemon:
     # -- map -------------------------------------------------------------------------------------
 
     def update_map(self, ellipsoids: EllipsoidSet) -> None:
-        """Swap in a new map (the filter builds its index first; the control loop never waits)."""
+        """Swap in a new map (the filter builds its index first; the control loop never waits).
+        Called from the mapping follower's thread: only single reference assignments here."""
         self.safety_filter.update_map(ellipsoids)
         self._map_time = self.clock()
         self.core.map_ready = True
@@ -188,6 +191,10 @@ class Daemon:
                     self.global_ref.update(msg)
                 elif kind == "HEARTBEAT" and frame.src_component == self.cfg.vehicle.autopilot_component_id:
                     self.vehicle_seen.set()
+                if kind in ("ODOMETRY", "TIMESYNC"):
+                    reply = self.perception.on_vehicle_message(msg, now)
+                    if reply is not None:
+                        self._send_own(reply, VEHICLE)
             return False
         if not self.cfg.control.enabled:
             return False
@@ -292,6 +299,13 @@ class Daemon:
                 delay = 0.0
             await asyncio.sleep(max(delay, 0.0))
 
+    def say(self, text: str, severity: str = "info") -> None:
+        """A STATUSTEXT to every ground station (severity "info", "warning" or "critical")."""
+        level = {"info": mavlink.MAV_SEVERITY_INFO, "warning": mavlink.MAV_SEVERITY_WARNING,
+                 "critical": mavlink.MAV_SEVERITY_CRITICAL}[severity]
+        for name in self.gcs_names:
+            self._send_own(telemetry.statustext(text, level), name)
+
     async def _heartbeat(self) -> None:
         while True:
             hb = telemetry.heartbeat(self.core.machine.state)
@@ -338,6 +352,7 @@ class Daemon:
                                  "origin_changes": self.global_ref.origin_changes,
                                  "rejected": self.global_ref.rejected},
             "signing": {name: sg.counters.as_dict() for name, sg in self.signing.items()},
+            "perception": self.perception.counters(),
         }
 
     async def _log_counters(self) -> None:
@@ -356,6 +371,8 @@ class Daemon:
         coros = [self._safety_tick(), self._heartbeat(), self._telemetry(), self._log_counters()]
         if self.cfg.control.enabled and self.cfg.policy.global_setpoints == "convert":
             coros.append(self._request_global_reference())
+        if self.perception.enabled:
+            coros.append(self.perception.run(self.say, lambda m: self._send_own(m, VEHICLE)))
         tasks = [asyncio.create_task(coro) for coro in coros]
         log.info("daemon_started", endpoints=list(self.relay.endpoints), map_size=self.safety_filter.map_size,
                  filter_enabled=self.cfg.control.enabled)
@@ -379,6 +396,7 @@ class Daemon:
             for t in tasks + [waiter]:
                 t.cancel()
             await asyncio.gather(*tasks, waiter, return_exceptions=True)
+            await asyncio.get_running_loop().run_in_executor(None, self.perception.stop)
             await self.relay.close()
             if self.tlog is not None:
                 self.tlog.close()

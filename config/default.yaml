@@ -185,6 +185,26 @@ map:
   # Factor on every Gaussian's semi-axes (1.0 = 1 sigma, as in the paper), in (0, 10].
   confidence_scale: 1.0
 
+# The online map: a worker process (torch, the optimiser) seeds and refines a Gaussian Splatting
+# map from the sensors (section sensors) and publishes snapshots the filter swaps in without waiting.
+# Runs only when a sensor source is configured. With map.source ply, that map is the worker's prior.
+mapping:
+  # Run the worker when a sensor source is configured (false: the map never grows).
+  enabled: true
+  # Most Gaussians a snapshot holds, 1000..20000000; the shared memory for it (104 bytes x capacity
+  # x 3 slots) is reserved at start: 1000000 -> 312 MB of /dev/shm.
+  capacity: 1000000
+  # Snapshots per second at most, in (0, 50]; each costs the daemon an index build (~0.1 s at 300K).
+  publish_max_hz: 2.0
+  # Optimiser iterations per refinement call of the worker, 0..10000.
+  refine_iterations: 10
+  # Torch threads of the worker, 1..64: on a 2-core computer keep 1, the other core is the daemon's.
+  torch_threads: 1
+  # Niceness added to the worker process, 0..19, so the control loop wins the CPU.
+  nice: 10
+  # 3DGS PLY the map is saved to on shutdown, or null. On the drone: /var/lib/safer-splat/map.ply.
+  save_path: null
+
 # Telemetry to the ground stations.
 telemetry:
   # Rate of NAMED_VALUE_FLOAT (h_min, intervention size, map size, map age), Hz, in (0, 50].

@@ -1,0 +1,115 @@
+"""Sensors -> keyframes -> the mapping worker -> the filter's map, as one part of the daemon.
+
+    perception = Perception(cfg, on_map=daemon.update_map)      # None parts when nothing is configured
+    reply = perception.on_vehicle_message(msg)                   # ODOMETRY, TIMESYNC from the vehicle
+    await perception.run(say, send_to_vehicle)                   # the tasks below, until cancelled
+    perception.stop()                                            # stops the worker, saves the map
+
+Tasks: the keyframe loop (every source's frames, paired and posed by `SensorIntake`, offered to the
+keyframe selector, submitted to the worker without waiting); a watch at 2 Hz (worker deaths and
+restarts, sources that went stale or came back: each a STATUSTEXT once); TIMESYNC requests to the
+vehicle for the clock offset. The map reaches the filter through `OnlineMap`'s follower thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from typing import Callable
+
+import structlog
+
+from .online_map import OnlineMap
+from .sensor_intake import build_pose_history, build_sensor_intake, build_sources, build_timesync
+
+log = structlog.get_logger("safer_splat")
+WATCH_PERIOD_S = 0.5
+
+
+class Perception:
+    def __init__(self, cfg, on_map: Callable, clock: Callable[[], float] = time.monotonic):
+        s, m = cfg.sensors, cfg.mapping
+        self.enabled = s.enabled and m.enabled
+        self.clock = clock
+        self.sources = build_sources(s) if self.enabled else []
+        replay = next((src for src in self.sources if hasattr(src, "pose_history")), None)
+        self.poses = replay.pose_history() if replay is not None else build_pose_history(s)
+        self.timesync = build_timesync(s)
+        self.intake = build_sensor_intake(s, self.poses, self.timesync, self.sources, clock) if self.enabled else None
+        self.online = None
+        if self.enabled:
+            prior = cfg.map.ply_path if cfg.map.source == "ply" else None
+            self.online = OnlineMap.from_settings(
+                on_map, capacity=m.capacity, publish_max_hz=m.publish_max_hz, refine_iterations=m.refine_iterations,
+                torch_threads=m.torch_threads, nice=m.nice, confidence_scale=cfg.map.confidence_scale,
+                prior_ply_path=prior)
+        self.replaying = replay is not None
+        self.save_path = m.save_path
+        self._timesync_interval_s = s.timesync_interval_s
+        self._stale: set[str] = set()
+        self.keyframes_submitted = 0
+
+    def on_vehicle_message(self, msg, now_s: float):
+        """Feed vehicle telemetry; returns a TIMESYNC answer to send to the vehicle, or None."""
+        kind = msg.get_type()
+        if kind == "ODOMETRY":
+            if not self.replaying:
+                self.poses.add_odometry(msg)
+            self.timesync.on_odometry(msg.time_usec, now_s)
+        elif kind == "TIMESYNC":
+            return self.timesync.on_timesync(msg)
+        return None
+
+    async def run(self, say: Callable[[str, str], None], send_to_vehicle: Callable[[object], None]) -> None:
+        if not self.enabled:
+            return
+        self.online.start()
+        log.info("online_mapping_started", sources=[s.name for s in self.sources],
+                 snapshot=self.online.worker.snapshot_name)
+        say("online mapping started", "info")
+        tasks = [asyncio.create_task(self._keyframes()), asyncio.create_task(self._watch(say)),
+                 asyncio.create_task(self._timesync(send_to_vehicle))]
+        try:
+            await asyncio.gather(*tasks)
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    async def _keyframes(self) -> None:
+        async for kf in self.intake.keyframes(self.sources):
+            self.online.submit(kf)
+            self.keyframes_submitted += 1
+        log.info("sensor_sources_ended", keyframes=self.keyframes_submitted)
+
+    async def _watch(self, say) -> None:
+        while True:
+            for ev in self.online.poll():
+                log.warning("mapping_event", text=ev.text, severity=ev.severity)
+                say(ev.text, ev.severity)
+            stale = set(self.intake.stale_sources())
+            for name in sorted(stale - self._stale):
+                log.warning("sensor_stale", source=name)
+                say(f"{name} stream stopped: map not growing", "warning")
+            for name in sorted(self._stale - stale):
+                log.info("sensor_back", source=name)
+                say(f"{name} stream back: mapping", "info")
+            self._stale = stale
+            await asyncio.sleep(WATCH_PERIOD_S)
+
+    async def _timesync(self, send_to_vehicle) -> None:
+        while True:
+            send_to_vehicle(self.timesync.request())
+            await asyncio.sleep(self._timesync_interval_s)
+
+    def counters(self) -> dict:
+        if not self.enabled:
+            return {"enabled": False}
+        return {"enabled": True, "keyframes_submitted": self.keyframes_submitted, "intake": self.intake.counters(),
+                "sources": {s.name: s.counters() for s in self.sources}, "mapping": self.online.counters(),
+                "stale": sorted(self._stale), "clock": self.timesync.status()}
+
+    def stop(self) -> None:
+        if self.online is not None:
+            self.online.stop(save_path=self.save_path)
+

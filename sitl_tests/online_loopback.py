@@ -1,0 +1,115 @@
+"""The whole online loopback for tests and the demo: a simulated vehicle with its true pose, the
+simulator's sensor server rendering RGB + ToF at that pose over TCP, and a daemon with online mapping
+that starts from an empty map.
+
+    with online_loopback(tmp_path, "wall") as (vehicle, daemon, gcs_port):
+        ...   # fly through gcs_port (RawClient or MAVSDK); judge on tmp_path / "truth.csv"
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+import time
+from contextlib import contextmanager
+
+from companion.config import config_from_dict
+from companion.daemon import Daemon
+
+from .dynamics import DynamicsConfig
+from .scenes import load_scene
+from .sensor_server import SensorServer, SensorServerConfig
+from .sensors import SensorRig, default_tof
+from .vehicle import VehicleConfig
+from .vehicle_pose import PosedSimVehicle
+from .vehicle_testing import wait_until
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def mount_config(sensor) -> dict:
+    """A sensor of the rig as the daemon's `sensors.*.mount` config section."""
+    k = sensor.intrinsics
+    return {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
+            "R_body_to_cam": [list(map(float, r)) for r in sensor.R_body_to_cam],
+            "t_cam_in_body_m": [float(x) for x in sensor.t_cam_in_body_m]}
+
+
+class _Thread:
+    """An asyncio loop on its own thread, for a coroutine that runs until stopped."""
+
+    def __init__(self, name: str):
+        self.loop = asyncio.new_event_loop()
+        self.errors: list[BaseException] = []
+        self.thread = threading.Thread(target=self.loop.run_forever, name=name, daemon=True)
+        self.thread.start()
+
+    def run(self, coro, timeout_s: float = 30.0):
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
+
+    def stop(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+
+
+@contextmanager
+def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: float = 0.01, sensor_hz: float = 5.0,
+                    spawn=None, pos_noise_m: float = 0.005, **daemon_overrides):
+    """Vehicle (logs ground truth to out_dir/truth.csv) + sensor server + daemon (empty map, online
+    mapping). Yields (vehicle, daemon, gcs_port, server)."""
+    scene_obj = load_scene(scene)
+    spawn = tuple(float(x) for x in (spawn if spawn is not None else scene_obj.spawn_ned))
+    vehicle = PosedSimVehicle(VehicleConfig(
+        mavlink_url="udpin:127.0.0.1:0", log_path=str(out_dir / "truth.csv"), scene_name=scene,
+        initial_position_ned_m=spawn, start_armed=True, disarm_preflight_s=0.0,
+        dynamics=DynamicsConfig(process_noise_mps_sqrt_s=0.05, seed=seed), sensor_seed=seed,
+        pos_noise_m=pos_noise_m, vel_noise_mps=0.01,
+    )).start()
+    rig = SensorRig(scene_obj, tof=default_tof(noise_std_m=tof_noise_m), seed=seed)
+    sensors = _Thread("sensor-server")
+    server = SensorServer(rig, vehicle.true_pose, SensorServerConfig(rate_hz=sensor_hz))
+    daemon_thread = None
+    try:
+        port = sensors.run(server.start())
+        gcs_port = free_udp_port()
+        cfg = config_from_dict({
+            "vehicle": {"url": f"udpout:127.0.0.1:{vehicle.port}"},
+            "ground_stations": [{"name": "pilot", "url": f"udpin:127.0.0.1:{gcs_port}"}],
+            "map": {"source": "none"},
+            "sensors": {"depth": {"stream": f"tcp:127.0.0.1:{port}", "mount": mount_config(rig.tof)},
+                        "camera": {"mount": mount_config(rig.rgb)}},
+            "mapping": {"capacity": 400_000, "publish_max_hz": 2.0, "nice": 5,
+                        "save_path": str(out_dir / "map.ply")},
+            "logging": {"level": "warning"},
+            **daemon_overrides,
+        })
+        daemon = Daemon(cfg, None)
+        daemon_thread = _Thread("daemon")
+        stop = asyncio.Event()
+        runner = asyncio.run_coroutine_threadsafe(daemon.run(stop), daemon_thread.loop)
+        wait_until(lambda: daemon.links_up, timeout_s=30)
+        try:
+            yield vehicle, daemon, gcs_port, server
+        finally:
+            daemon_thread.loop.call_soon_threadsafe(stop.set)
+            runner.result(60)
+    finally:
+        try:
+            sensors.run(server.close())
+        finally:
+            sensors.stop()
+            if daemon_thread is not None:
+                daemon_thread.stop()
+            vehicle.stop()
+
+
+def wait_for_map(daemon, min_size: int, timeout_s: float = 120.0) -> float:
+    """Wait until the filter holds a map of at least min_size Gaussians; returns the seconds waited."""
+    t0 = time.monotonic()
+    wait_until(lambda: daemon.safety_filter.map_size >= min_size, timeout_s=timeout_s)
+    return time.monotonic() - t0
