@@ -254,7 +254,9 @@ def _disk(col: _Collector, centre, normal_sign: float, radius: float, a_max: flo
         while True:  # thin the tangential axis until the ellipse stays inside the rim
             at = INTERIOR_SEMI_AXIS * 2 * math.pi * outer / count
             reach = np.hypot(rho + ar * np.cos(t), at * np.sin(t)).max()
-            if reach <= radius + EDGE_OVERHANG_M or count > 10000:
+            # The rim ring sits at the bound exactly: compare with a rounding tolerance, or whether it
+            # passes is decided by the last bit and a failing ring runs to 10000 splats.
+            if reach <= radius + EDGE_OVERHANG_M + 1e-12 or count > 10000:
                 break
             count = math.ceil(count * 1.2)
         phi = (np.arange(count) + 0.5 + INTERIOR_SEMI_AXIS * col.jitter(count)[:, 0]) * 2 * math.pi / count
