@@ -203,10 +203,11 @@ def demand_from_local_setpoint(msg, state: VehicleState | None, k_vel_per_s: flo
         if pos_err is not None:
             v_cmd = k_pos_per_s * pos_err + v_cmd
         u = k_vel_per_s * (v_cmd - state.velocity_ned) + a_ff
-    yaw = None if mask & YAW_BIT else float(msg.yaw)
-    yaw_rate = None if mask & YAW_RATE_BIT else float(msg.yaw_rate)
-    if (yaw is not None and not math.isfinite(yaw)) or (yaw_rate is not None and not math.isfinite(yaw_rate)):
-        return None, "non-finite yaw"
+    # A NaN (or inf) yaw / yaw rate in a used field means "no yaw setpoint" to PX4 (its flight tasks
+    # leave a non-finite yaw uncontrolled), and MAVSDK's velocity-with-yaw setpoints send one: it is
+    # forwarded as ignored. Yaw turns the vehicle on the spot; it never moves it.
+    yaw = None if mask & YAW_BIT or not math.isfinite(msg.yaw) else float(msg.yaw)
+    yaw_rate = None if mask & YAW_RATE_BIT or not math.isfinite(msg.yaw_rate) else float(msg.yaw_rate)
     return Demand(u, yaw, yaw_rate), ""
 
 

@@ -244,13 +244,11 @@ def test_nan_setpoints_are_refused_and_never_reach_the_vehicle(tmp_path):
         for _ in range(4):
             for acc in bad:
                 client.setpoint(ACCEL_ONLY_MASK, acc=acc)
-            client.setpoint(ACCEL_ONLY_MASK & ~(1 << 10), acc=(0.0, 0.1, 0.0), yaw=nan)  # yaw used and NaN
-        n_bad = 4 * (len(bad) + 1)
+        n_bad = 4 * len(bad)
         wait_until(lambda: daemon.counters.refused.get("acceleration_setpoint", 0) >= n_bad, timeout_s=20,
                    what="refusals")
         assert daemon.counters.refused["acceleration_setpoint"] == n_bad
         assert daemon.core.refusals.get("non-finite value in a used field", 0) == 4 * len(bad)
-        assert daemon.core.refusals.get("non-finite yaw", 0) == 4
         client.wait_msg("STATUSTEXT", lambda m: m.text.startswith("SafeSplat refused acceleration_setpoint"),
                         since, timeout_s=20)
         sent = daemon.counters.commands_sent

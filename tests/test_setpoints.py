@@ -117,3 +117,11 @@ def test_the_outgoing_setpoint_is_acceleration_only_and_keeps_the_pilots_yaw():
     assert (out.afx, out.afy, out.afz, out.yaw) == (0.5, -0.25, 0.0, pytest.approx(0.7))
     plain = acceleration_setpoint(np.zeros(3), None, 1, 1, 1)
     assert plain.type_mask == ACCEL_ONLY_MASK == 3135
+
+
+def test_a_nan_yaw_in_a_used_field_is_forwarded_as_no_yaw_setpoint_as_px4_reads_it():
+    d, why = demand_from_local_setpoint(local(ACCEL_ONLY_MASK & ~0b0100_0000_0000, acc=(1, 0, 0), yaw=math.nan),
+                                        None, 2, 1)
+    assert why == "" and d.yaw_rad is None and d.yaw_rate_rps is None
+    out = acceleration_setpoint(np.array([0.5, 0.0, 0.0]), d, 0, 1, 1)
+    assert out.type_mask & 0b0100_0000_0000  # yaw marked ignored on the way to the vehicle
