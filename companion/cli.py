@@ -42,10 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
     dm = sub.add_parser("demo", help="the whole loopback on a built-in scene with an adversarial MAVSDK pilot")
     dm.add_argument("--scene", default="room", help="built-in scene (room, wall, pillars, gate, poles)")
-    dm.add_argument("--duration", type=float, default=90.0, help="longest flight, s (default 90)")
+    dm.add_argument("--duration", type=float, default=120.0, help="longest flight, s (default 120)")
     dm.add_argument("--seed", type=int, default=0, help="seed of the simulator's noise")
     dm.add_argument("--out", default="demo_out", help="folder for demo.png, report.json, truth.csv")
     dm.add_argument("--quiet", action="store_true", help="print only the report")
+    dm.add_argument("--prior-map", action="store_true",
+                    help="load the scene's synthetic splat map at start instead of mapping online from the sensors")
     st = sub.add_parser("status", help="print the counters a running daemon wrote to telemetry.status_path")
     st.add_argument("file", help="the status JSON file (config telemetry.status_path)")
     mp = sub.add_parser("map", help="offline map from a recording in TUM RGB-D layout, written as a 3DGS PLY")
@@ -225,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "demo":
         from .demo import run_demo
 
-        report = run_demo(args.scene, args.duration, args.seed, args.out, args.quiet)
+        report = run_demo(args.scene, args.duration, args.seed, args.out, args.quiet, args.prior_map)
         return 0 if report["collision_ticks"] == 0 else 1
     return 2
 

@@ -14,6 +14,7 @@ belongs to this process), the filter keeps it, and the worker is restarted from 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -37,7 +38,14 @@ class MapEvent:
 class OnlineMap:
     def __init__(self, worker_config: WorkerConfig, on_map: Callable):
         self.worker = MappingWorker(worker_config)
-        self.follower = MapFollower(self.worker.reader, lambda emap, meta: on_map(emap))
+        self.applied: list[tuple[float, float, int]] = []  # (monotonic s applied, map time s, Gaussians)
+
+        def apply(emap, meta):
+            on_map(emap)
+            self.applied.append((time.monotonic(), meta.timestamp_s, len(emap)))
+            del self.applied[:-1000]
+
+        self.follower = MapFollower(self.worker.reader, apply)
         self._was_alive = False
         self._restarts_seen = 0
         self._errors_seen = 0

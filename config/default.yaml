@@ -196,8 +196,9 @@ mapping:
   capacity: 1000000
   # Snapshots per second at most, in (0, 50]; each costs the daemon an index build (~0.1 s at 300K).
   publish_max_hz: 2.0
-  # Optimiser iterations per refinement call of the worker, 0..10000.
-  refine_iterations: 10
+  # Optimiser iterations per refinement call of the worker, 0..10000. Refinement runs only while no
+  # keyframe waits and a new keyframe is taken between calls, so small calls keep seeding prompt.
+  refine_iterations: 3
   # Torch threads of the worker, 1..64: on a 2-core computer keep 1, the other core is the daemon's.
   torch_threads: 1
   # Niceness added to the worker process, 0..19, so the control loop wins the CPU.

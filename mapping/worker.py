@@ -70,10 +70,11 @@ class WorkerConfig:
         Shared memory: 104 bytes x capacity x n_slots, reserved at start (1M x 3 = 312 MB).
     n_slots: snapshot slots (>= 2); a reader is lapped only if it is slower than n_slots - 1 publishes.
     queue_size: keyframes waiting for the worker (plus one in flight); the oldest is dropped when full.
-    publish_max_hz: snapshots per second at most, and only when the map changed. Each one costs the
+    publish_max_hz: snapshots per second at most, and only when the map changed (a seeded keyframe is
+        published at once, whatever the rate: new surfaces first). Each one costs the
         daemon an EllipsoidSet and a filter index build (hundreds of ms at 300K Gaussians on 2 cores:
         `mapping.snapshot.bench`), so keep it low.
-    refine_iterations: optimiser iterations per refine call (one after each keyframe, then idle ones).
+    refine_iterations: optimiser iterations per refine call (refinement runs while no keyframe waits).
     idle_refine_calls: refine calls after the newest keyframe before the worker idles (0: never
         refine without new keyframes).
     confidence_scale: semi-axes = exp(log_scales) x this (SPEC.md section 3); divided out again when a
@@ -480,13 +481,14 @@ class _Child:
             raise SystemExit(EXIT_MAPPER_FAILING)
 
     def add(self, kf) -> None:
+        """Seed a keyframe and publish at once: the surfaces it saw reach the filter without waiting
+        for refinement, which runs only while no keyframe is waiting (run loop)."""
         self.keyframes += 1
         if self.call("add_keyframe", self.mapper.add_keyframe, kf):
             self.map_time_s = max(self.map_time_s, float(kf.t_s))
             self.changed = True
             self.refine_calls_left = self.c.idle_refine_calls
-            if self.c.refine_iterations:
-                self.call("refine", self.mapper.refine, self.c.refine_iterations)
+            self.publish(force=True)
 
     def refine_idle(self) -> None:
         self.refine_calls_left -= 1

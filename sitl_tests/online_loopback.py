@@ -12,6 +12,7 @@ import asyncio
 import socket
 import threading
 import time
+import weakref
 from contextlib import contextmanager
 
 from companion.config import config_from_dict
@@ -59,9 +60,9 @@ class _Thread:
 
 @contextmanager
 def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: float = 0.01, sensor_hz: float = 5.0,
-                    spawn=None, pos_noise_m: float = 0.005, **daemon_overrides):
+                    spawn=None, pos_noise_m: float = 0.005, recorder=None, **daemon_overrides):
     """Vehicle (logs ground truth to out_dir/truth.csv) + sensor server + daemon (empty map, online
-    mapping). Yields (vehicle, daemon, gcs_port, server)."""
+    mapping; `recorder` sees every command, see Daemon). Yields (vehicle, daemon, gcs_port, server)."""
     scene_obj = load_scene(scene)
     spawn = tuple(float(x) for x in (spawn if spawn is not None else scene_obj.spawn_ned))
     vehicle = PosedSimVehicle(VehicleConfig(
@@ -73,6 +74,7 @@ def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: fl
     rig = SensorRig(scene_obj, tof=default_tof(noise_std_m=tof_noise_m), seed=seed)
     sensors = _Thread("sensor-server")
     server = SensorServer(rig, vehicle.true_pose, SensorServerConfig(rate_hz=sensor_hz))
+    _server_loops[server] = sensors.loop
     daemon_thread = None
     try:
         port = sensors.run(server.start())
@@ -88,7 +90,7 @@ def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: fl
             "logging": {"level": "warning"},
             **daemon_overrides,
         })
-        daemon = Daemon(cfg, None)
+        daemon = Daemon(cfg, None, recorder=recorder)
         daemon_thread = _Thread("daemon")
         stop = asyncio.Event()
         runner = asyncio.run_coroutine_threadsafe(daemon.run(stop), daemon_thread.loop)
@@ -106,6 +108,17 @@ def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: fl
             if daemon_thread is not None:
                 daemon_thread.stop()
             vehicle.stop()
+
+
+#: The loop each loopback's sensor server runs on (its coroutines must run there).
+_server_loops: "weakref.WeakKeyDictionary[SensorServer, asyncio.AbstractEventLoop]" = weakref.WeakKeyDictionary()
+
+
+def stop_sensor_server(server: SensorServer, timeout_s: float = 30.0) -> None:
+    """Stop an online_loopback's sensor server mid-flight, from any thread: it stops rendering, drops
+    its clients and stops listening, so the daemon's camera and ToF streams stop and do not come
+    back. (Leaving the loopback closes it again, which is harmless.)"""
+    asyncio.run_coroutine_threadsafe(server.close(), _server_loops[server]).result(timeout_s)
 
 
 def wait_for_map(daemon, min_size: int, timeout_s: float = 120.0) -> float:

@@ -74,7 +74,8 @@ def worker():
     yield make
     for w in handles:
         w.stop(timeout_s=5.0)
-    assert _shm_names() - before == set(), "snapshot segments left in /dev/shm"
+    # Only this test's segments: other processes on the machine may be creating their own.
+    assert {w.snapshot_name for w in handles} & (_shm_names() - before) == set(), "snapshot segments left in /dev/shm"
 
 
 def _until(w: MappingWorker, predicate, timeout_s: float = 60.0, what: str = "") -> None:
