@@ -174,8 +174,48 @@ static PyObject *curvature(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* curvature_at(point, velocity, means[N*3], rot[N*9], axes[N*3], idx[K] int64, out_sq[K], out_phi[K],
+ * out_grad[K*3], out_vhv[K]): the same for the ellipsoids idx of the whole map, read in place (no gathered
+ * copies). Every index is checked against N before any is used. */
+static PyObject *curvature_at(PyObject *self, PyObject *args) {
+    Py_buffer p, v, mu, rot, ax, ix, sq, phi, grad, vhv;
+    if (!PyArg_ParseTuple(args, "y*y*y*y*y*y*w*w*w*w*", &p, &v, &mu, &rot, &ax, &ix, &sq, &phi, &grad, &vhv))
+        return NULL;
+    Py_buffer *all[] = {&p, &v, &mu, &rot, &ax, &ix, &sq, &phi, &grad, &vhv};
+    Py_ssize_t n = mu.len / (3 * (Py_ssize_t)sizeof(double));
+    Py_ssize_t k = ix.len / (Py_ssize_t)sizeof(long long);
+    int ok = need(&p, 3, "point") && need(&v, 3, "velocity") && need(&mu, 3 * n, "means") &&
+             need(&rot, 9 * n, "rotations") && need(&ax, 3 * n, "semi_axes") && need(&sq, k, "out_sq") &&
+             need(&phi, k, "out_phi") && need(&grad, 3 * k, "out_grad") && need(&vhv, k, "out_vhv");
+    if (ok && ix.len != k * (Py_ssize_t)sizeof(long long)) {
+        PyErr_SetString(PyExc_ValueError, "idx: expected int64 values");
+        ok = 0;
+    }
+    const long long *idx = ix.buf;
+    for (Py_ssize_t j = 0; ok && j < k; j++) {
+        if (idx[j] < 0 || idx[j] >= n) {
+            PyErr_Format(PyExc_IndexError, "idx[%zd] = %lld is out of range for %zd ellipsoids", j, idx[j], n);
+            ok = 0;
+        }
+    }
+    if (ok) {
+        const double *pp = p.buf, *vv = v.buf, *m = mu.buf, *r = rot.buf, *a = ax.buf;
+        double *o_sq = sq.buf, *o_phi = phi.buf, *o_grad = grad.buf, *o_vhv = vhv.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t j = 0; j < k; j++) {
+            Py_ssize_t i = (Py_ssize_t)idx[j];
+            one_ellipsoid(pp, vv, m + 3 * i, r + 9 * i, a + 3 * i, o_sq + j, o_phi + j, o_grad + 3 * j, o_vhv + j);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < 10; i++) PyBuffer_Release(all[i]);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"curvature", curvature, METH_VARARGS, "Compiled point_ellipsoid_curvature; see filter/distance.py."},
+    {"curvature_at", curvature_at, METH_VARARGS, "curvature of the ellipsoids idx of a map, read in place."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -105,18 +105,24 @@ class Curvature(NamedTuple):
     v_hess_v: np.ndarray
 
 
-def point_ellipsoid_curvature(point, velocity, means, rot_sorted, axes_sorted) -> Curvature:
+def point_ellipsoid_curvature(point, velocity, means, rot_sorted, axes_sorted, idx=None) -> Curvature:
     """`point_ellipsoid_sorted` reduced to the CBF's needs, for one point and one velocity.
 
+    With `idx` (int64 indices), the ellipsoids idx of the arrays given (the whole map), read in place.
     Runs the compiled twin (filter/_curvature.c) when it was built, else the numpy reference."""
     if _compiled is None:
+        if idx is not None:
+            means, rot_sorted, axes_sorted = means[idx], rot_sorted[idx], axes_sorted[idx]
         return point_ellipsoid_curvature_numpy(point, velocity, means, rot_sorted, axes_sorted)
-    k = means.shape[0]
+    k = means.shape[0] if idx is None else idx.shape[0]
     out = Curvature(np.empty(k), np.empty(k), np.empty((k, 3)), np.empty(k))
-    _compiled.curvature(
-        np.ascontiguousarray(point, dtype=np.float64), np.ascontiguousarray(velocity, dtype=np.float64),
-        np.ascontiguousarray(means, dtype=np.float64), np.ascontiguousarray(rot_sorted, dtype=np.float64),
-        np.ascontiguousarray(axes_sorted, dtype=np.float64), *out)
+    arrays = (np.ascontiguousarray(point, dtype=np.float64), np.ascontiguousarray(velocity, dtype=np.float64),
+              np.ascontiguousarray(means, dtype=np.float64), np.ascontiguousarray(rot_sorted, dtype=np.float64),
+              np.ascontiguousarray(axes_sorted, dtype=np.float64))
+    if idx is None:
+        _compiled.curvature(*arrays, *out)
+    else:
+        _compiled.curvature_at(*arrays, np.ascontiguousarray(idx, dtype=np.int64), *out)
     return out
 
 

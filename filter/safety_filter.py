@@ -164,8 +164,9 @@ class _PreparedMap:
             else:
                 rots, axes = ellipsoids.principal_frames()  # columns by descending semi-axis
                 rots, axes = (rots, axes) if keep.all() else (rots[keep], axes[keep])
-            m, self.rot, self.axes = robot.transform_ellipsoids(means, rots, axes)
-            self.means = np.ascontiguousarray(m)
+            m, r, a = robot.transform_ellipsoids(means, rots, axes)
+            # Contiguous float64, so the compiled kernel reads them in place.
+            self.means, self.rot, self.axes = (np.ascontiguousarray(x, dtype=np.float64) for x in (m, r, a))
             radii = self.axes[:, 0] if self.n else np.zeros(0)
         self.radii = radii
         self.index = SpatialIndex(self.means, radii) if config.variant != "full" else None
@@ -185,7 +186,7 @@ class _PreparedMap:
         """Distance data of ellipsoids `idx` for the robot at p_f moving at v_f (filter frame)."""
         if self.points_only:
             return point_points_curvature(p_f, v_f, self.means[idx])
-        return point_ellipsoid_curvature(p_f, v_f, self.means[idx], self.rot[idx], self.axes[idx])
+        return point_ellipsoid_curvature(p_f, v_f, self.means, self.rot, self.axes, idx)
 
 
 class _RowCache:

@@ -227,3 +227,23 @@ def test_compiled_kernel_matches_the_numpy_reference_everywhere():
     assert fast.sq_distance.shape == (k,)
     for x, y in zip(fast, ref):
         np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12 * max(1.0, np.abs(y).max()))
+
+
+@pytest.mark.skipif(not distance.COMPILED, reason="the compiled kernel was not built (no C compiler at install)")
+def test_compiled_kernel_reads_indexed_ellipsoids_in_place_and_checks_the_indices():
+    from filter.ellipsoids import quat_to_matrix, sort_axes_descending
+
+    rng = np.random.default_rng(4)
+    n = 50
+    means = rng.normal(size=(n, 3)) * 2
+    q = rng.normal(size=(n, 4))
+    r_s, a_s = sort_axes_descending(quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True)),
+                                    rng.uniform(0.01, 0.5, (n, 3)))
+    idx = np.array([7, 3, 3, 49, 0], dtype=np.int64)
+    p, v = rng.normal(size=3), rng.normal(size=3)
+    got = distance.point_ellipsoid_curvature(p, v, means, r_s, a_s, idx)
+    ref = distance.point_ellipsoid_curvature_numpy(p, v, means[idx], r_s[idx], a_s[idx])
+    for x, y in zip(got, ref):
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12)
+    with pytest.raises(IndexError, match="out of range"):
+        distance.point_ellipsoid_curvature(p, v, means, r_s, a_s, np.array([0, n], dtype=np.int64))
