@@ -46,6 +46,8 @@ import cv2
 import numpy as np
 import yaml
 
+from mapping.camera import Intrinsics
+
 from .scenes import Scene, load_scene, quat_wxyz_to_matrix
 
 DEPTH_FACTOR = 5000.0  # TUM: png value / 5000 = metres
@@ -77,10 +79,8 @@ class PinholeIntrinsics:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
     def pixel_rays_cam(self) -> np.ndarray:
-        """Rays (H*W, 3) in the camera frame with z = 1, row-major (v, u) order."""
-        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
-        return np.stack([(u.ravel() - self.cx) / self.fx, (v.ravel() - self.cy) / self.fy,
-                         np.ones(u.size)], axis=1)
+        """Rays (H*W, 3) in the camera frame with z = 1, row-major (v, u) order (mapping.camera's)."""
+        return Intrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height).pixel_rays()
 
 
 @dataclass(frozen=True)
