@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     bm = bench_sub.add_parser("mapping", help="seeding time, refinement it/s, snapshot latency")
     bm.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    bp = bench_sub.add_parser("pipeline", help="filter step and safety-tick jitter with online mapping vs mapping off")
+    bp.add_argument("--seconds", type=float, default=20.0,
+                    help="measured seconds of flight per configuration (default 20)")
+    bp.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
     dm = sub.add_parser("demo", help="the whole loopback on a built-in scene with an adversarial MAVSDK pilot")
@@ -200,6 +204,14 @@ def main(argv: list[str] | None = None) -> int:
         from .bench_mapping import run as run_bench_mapping
 
         run_bench_mapping(args.json)
+        return 0
+    if args.command == "bench" and args.bench == "pipeline":
+        if not args.seconds > 0:
+            print("safer-splat: --seconds must be > 0", file=sys.stderr)
+            return 2
+        from .bench_pipeline import run as run_bench_pipeline
+
+        run_bench_pipeline(args.seconds, args.json)
         return 0
     if args.command == "check-config":
         from .config import ConfigError, load_config
