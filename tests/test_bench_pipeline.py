@@ -1,0 +1,76 @@
+"""`safer-splat bench pipeline`'s measurement points and table (the run itself: sitl_tests).
+
+Functional only: no assertion on any time figure (benchmarks print those; tests never judge speed).
+"""
+
+from __future__ import annotations
+
+import time
+from types import SimpleNamespace
+
+from companion.bench_pipeline import _Probe, _stats, format_table
+
+
+class _Core:
+    def __init__(self, sf):
+        self.sf = sf
+        self.ticks = 0
+
+    def tick(self, now_s):
+        self.ticks += 1
+        return self.sf.filter(None, None, None)
+
+    def on_setpoint(self, msg, now_s):
+        return self.tick(now_s), ""  # as ControlCore: the setpoint path evaluates through tick
+
+
+class _Filter:
+    def filter(self, p, v, u):
+        return SimpleNamespace(n_candidates=7)
+
+
+def _daemon():
+    sf = _Filter()
+    return SimpleNamespace(safety_filter=sf, core=_Core(sf), clock=time.monotonic, _map_time=time.monotonic(),
+                           perception=SimpleNamespace(online=None, timesync=None))
+
+
+def test_probe_times_every_filter_step_but_counts_only_safety_ticks_as_ticks():
+    d = _daemon()
+    probe = _Probe(d)
+    d.core.tick(0.0)  # not recording yet
+    probe.recording = True
+    for _ in range(3):
+        d.core.tick(0.0)
+        d.core.on_setpoint(object(), 0.0)
+    probe.recording = False
+    d.core.tick(0.0)
+    assert d.core.ticks == 8  # the wrapped methods still run
+    assert len(probe.steps_ms) == 6 and all(t >= 0 for t in probe.steps_ms)
+    assert len(probe.tick_times) == 3  # the setpoint path's tick is not a safety tick
+    assert probe.candidates == [7] * 6 and len(probe.map_age_s) == 6 and probe.keyframe_age_s == []
+
+
+def test_stats_and_table_cover_every_mode_and_missing_figures():
+    assert _stats([]) == {"n": 0}
+    s = _stats([1.0, 2.0, 3.0], 1e3)
+    assert s["n"] == 3 and s["p50"] == 2000.0 and s["max"] == 3000.0
+
+    def mode(name, online):
+        some = _stats([1.0, 2.0])
+        return {"mode": name, "seconds": 1.0, "filter_step_ms": some, "candidates_mean": 3.0, "tick_period_ms": 20.0,
+                "tick_interval_ms": some, "tick_jitter_abs_ms": some, "ticks_late_over_period": 0,
+                "map_age_s": some, "keyframe_age_s": some if online else _stats([]),
+                "keyframe_to_filter_s": some if online else _stats([]),
+                "snapshot_publish_to_filter_ms": some if online else _stats([]), "snapshots_applied_during": 2,
+                "map_size_end": 10, "keyframes_mapped_during": 1, "keyframes_mapped": 1, "keyframes_dropped": 0,
+                "setpoints_filtered": 5, "setpoints_modified": 1, "min_clearance_m": 0.1, "first_map_wait_s": 0.5,
+                "filter": {"alpha": 3.0, "beta": 3.0, "robot_radius_m": 0.25, "epsilon_m": 0.05,
+                           "accel_limit_mps2": 5.0, "variant": "safer_splat"}}
+
+    report = {"scene": "room", "cpus": 2, "pilot": {"setpoint_hz": 20.0, "push_mps2": 2.0, "lateral_mps2": 1.5,
+                                                    "lateral_hz": 0.25},
+              "modes": [mode("online", True), mode("prior_ply", False), mode("prior_scene", False)]}
+    text = format_table(report)
+    assert "online" in text and "prior_ply" in text and "prior_scene" in text
+    assert "filter step p99 ms" in text and "tick |jitter| p99 ms" in text and "n/a" in text
