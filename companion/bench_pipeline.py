@@ -27,7 +27,10 @@ daemon process, with no change to the daemon: its `SafetyFilter.filter`, `Contro
   swapped in (`Daemon._map_time`), and for the online map the age of its newest keyframe (vehicle
   clock through the TIMESYNC offset) at that moment;
 * per applied snapshot: publish -> held by the filter (the follower's latency), and its newest
-  keyframe -> held by the filter.
+  keyframe -> held by the filter;
+* Python's garbage collections in the daemon's process (`gc.callbacks`): how many, how many of the
+  full (generation 2) kind, and the longest pause. A collection stops every thread of the process,
+  the safety tick included; the long tick intervals line up with the full collections.
 
 Caveat: in this loopback the vehicle simulator, the sensor server and the pilot share the daemon's
 interpreter (threads, one GIL); on a drone they do not. Both configurations carry the vehicle and the
@@ -38,6 +41,7 @@ loopback and a deployment.
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import multiprocessing as mp
@@ -80,6 +84,17 @@ class _Probe:
         self._follower = online.follower if online is not None else None
         self._seen_version = self._follower.applied_version if online is not None else 0
         self.publish_to_filter_s: list[float] = []
+        self.gc_pauses: list[tuple[int, float]] = []  # (generation, ms) of the collections while recording
+        self._gc_start = 0.0
+
+        def on_gc(phase, info):
+            if phase == "start":
+                self._gc_start = time.perf_counter()
+            elif self.recording:
+                self.gc_pauses.append((info["generation"], (time.perf_counter() - self._gc_start) * 1e3))
+
+        self._on_gc = on_gc
+        gc.callbacks.append(on_gc)
         sf, core = daemon.safety_filter, daemon.core
         filter_fn, tick_fn, setpoint_fn = sf.filter, core.tick, core.on_setpoint
 
@@ -115,6 +130,12 @@ class _Probe:
                 self._in_setpoint = False
 
         sf.filter, core.tick, core.on_setpoint = filter_timed, tick_timed, setpoint_timed
+
+    def close(self) -> None:
+        """Stop watching the garbage collector (the wrappers stay, recording nothing)."""
+        self.recording = False
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
 
 
 def _pilot_accel(t_s: float) -> tuple[float, float, float]:
@@ -171,7 +192,7 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
             mapping_before = daemon.perception.counters().get("mapping", {})
             probe.recording = True
             time.sleep(seconds)
-            probe.recording = False
+            probe.close()
             mapping_after = daemon.perception.counters().get("mapping", {})
             map_size = daemon.safety_filter.map_size
             client.stream(lambda: client.setpoint(ACCEL_ONLY_MASK, acc=(BACK_OFF_MPS2, 0.0, 0.0)),
@@ -205,6 +226,10 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
         "tick_interval_ms": _stats(intervals, 1e3),
         "tick_jitter_abs_ms": _stats(np.abs(intervals - period_s), 1e3),
         "ticks_late_over_period": int(np.sum(intervals > 2.0 * period_s)),
+        "gc_collections": len(probe.gc_pauses),
+        "gc_full_collections": sum(1 for g, _ in probe.gc_pauses if g == 2),
+        "gc_max_pause_ms": max((ms for _, ms in probe.gc_pauses), default=0.0),
+        "gc_full_max_pause_ms": max((ms for g, ms in probe.gc_pauses if g == 2), default=0.0),
         "map_age_s": _stats(probe.map_age_s),
         "keyframe_age_s": _stats(probe.keyframe_age_s),
         "keyframe_to_filter_s": _stats(kf_lat),
@@ -294,6 +319,9 @@ def format_table(report: dict) -> str:
     for k in ("p50", "p99", "max"):
         row(f"tick |jitter| {k} ms", lambda r, k=k: _f(r["tick_jitter_abs_ms"], k, "{:.2f}"))
     row("ticks > 2 periods apart", lambda r: str(r["ticks_late_over_period"]))
+    row("GC runs / full (gen 2)", lambda r: f"{r['gc_collections']} / {r['gc_full_collections']}")
+    row("GC longest pause ms", lambda r: f"{r['gc_max_pause_ms']:.1f}")
+    row("GC longest full pause ms", lambda r: f"{r['gc_full_max_pause_ms']:.1f}" if r["gc_full_collections"] else "n/a")
     row("map age at filter p50 s", lambda r: _f(r["map_age_s"], "p50", "{:.2f}"))
     row("map age at filter max s", lambda r: _f(r["map_age_s"], "max", "{:.2f}"))
     row("newest keyframe age p50 s", lambda r: _f(r["keyframe_age_s"], "p50", "{:.2f}"))

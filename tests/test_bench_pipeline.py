@@ -43,12 +43,25 @@ def test_probe_times_every_filter_step_but_counts_only_safety_ticks_as_ticks():
     for _ in range(3):
         d.core.tick(0.0)
         d.core.on_setpoint(object(), 0.0)
-    probe.recording = False
+    probe.close()
     d.core.tick(0.0)
     assert d.core.ticks == 8  # the wrapped methods still run
     assert len(probe.steps_ms) == 6 and all(t >= 0 for t in probe.steps_ms)
     assert len(probe.tick_times) == 3  # the setpoint path's tick is not a safety tick
     assert probe.candidates == [7] * 6 and len(probe.map_age_s) == 6 and probe.keyframe_age_s == []
+
+
+def test_probe_records_garbage_collections_only_while_recording():
+    import gc
+
+    probe = _Probe(_daemon())
+    gc.collect()
+    assert probe.gc_pauses == []
+    probe.recording = True
+    gc.collect()
+    probe.close()
+    gc.collect()
+    assert [g for g, _ in probe.gc_pauses] == [2] and probe.gc_pauses[0][1] >= 0
 
 
 def test_stats_and_table_cover_every_mode_and_missing_figures():
@@ -60,6 +73,8 @@ def test_stats_and_table_cover_every_mode_and_missing_figures():
         some = _stats([1.0, 2.0])
         return {"mode": name, "seconds": 1.0, "filter_step_ms": some, "candidates_mean": 3.0, "tick_period_ms": 20.0,
                 "tick_interval_ms": some, "tick_jitter_abs_ms": some, "ticks_late_over_period": 0,
+                "gc_collections": 3, "gc_full_collections": 1 if online else 0, "gc_max_pause_ms": 2.0,
+                "gc_full_max_pause_ms": 2.0 if online else 0.0,
                 "map_age_s": some, "keyframe_age_s": some if online else _stats([]),
                 "keyframe_to_filter_s": some if online else _stats([]),
                 "snapshot_publish_to_filter_ms": some if online else _stats([]), "snapshots_applied_during": 2,
@@ -74,3 +89,4 @@ def test_stats_and_table_cover_every_mode_and_missing_figures():
     text = format_table(report)
     assert "online" in text and "prior_ply" in text and "prior_scene" in text
     assert "filter step p99 ms" in text and "tick |jitter| p99 ms" in text and "n/a" in text
+    assert "GC longest pause ms" in text
