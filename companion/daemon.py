@@ -19,6 +19,7 @@ STATUSTEXT that goes with the refusal comes from 191 and says who refused.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import math
 import os
@@ -368,6 +369,11 @@ class Daemon:
     async def run(self, stop: asyncio.Event) -> None:
         await self.relay.start()
         self.links_up = True
+        # Everything allocated so far (modules: torch, numba, the map) lives as long as the process. A
+        # full garbage collection that walks it stalled the safety tick for ~100 ms (bench pipeline);
+        # frozen objects are never walked again.
+        gc.collect()
+        gc.freeze()
         coros = [self._safety_tick(), self._heartbeat(), self._telemetry(), self._log_counters()]
         if self.cfg.control.enabled and self.cfg.policy.global_setpoints == "convert":
             coros.append(self._request_global_reference())
