@@ -402,7 +402,10 @@ class Daemon:
             for t in tasks + [waiter]:
                 t.cancel()
             await asyncio.gather(*tasks, waiter, return_exceptions=True)
+            t_stop = time.monotonic()
             await asyncio.get_running_loop().run_in_executor(None, self.perception.stop)
+            if self.perception.enabled:
+                log.info("online_mapping_stopped", seconds=round(time.monotonic() - t_stop, 3))
             await self.relay.close()
             if self.tlog is not None:
                 self.tlog.close()

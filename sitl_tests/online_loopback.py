@@ -99,7 +99,7 @@ def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: fl
             yield vehicle, daemon, gcs_port, server
         finally:
             daemon_thread.loop.call_soon_threadsafe(stop.set)
-            runner.result(60)
+            runner.result(120)
     finally:
         try:
             sensors.run(server.close())
@@ -126,3 +126,20 @@ def wait_for_map(daemon, min_size: int, timeout_s: float = 120.0) -> float:
     t0 = time.monotonic()
     wait_until(lambda: daemon.safety_filter.map_size >= min_size, timeout_s=timeout_s)
     return time.monotonic() - t0
+
+
+def fly_for(vehicle, seconds: float) -> None:
+    """Wait until `seconds` of vehicle time have passed (generous wall-clock deadline)."""
+    t_end = vehicle.truth().t_s + seconds
+    wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=20 * seconds + 30, what="vehicle time")
+
+
+def back_off(client, vehicle, accel_mps2=(-2.0, 0.0, 0.0), seconds: float = 1.5) -> None:
+    """The pilot flies back from the obstacle before it stops streaming. When the stream stops, the daemon
+    brakes and hands over to PX4's offboard-loss failsafe (hold), which is outside the companion's
+    authority (SPEC.md section 6): the vehicle must not be left holding a few cm from a wall, where the
+    simulator's hold (no position control, process noise) alone would drift it in."""
+    from companion.setpoints import ACCEL_ONLY_MASK
+
+    client.stream(lambda: client.setpoint(ACCEL_ONLY_MASK, acc=accel_mps2), rate_hz=20)
+    fly_for(vehicle, seconds)

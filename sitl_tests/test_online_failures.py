@@ -20,13 +20,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.setpoints import ACCEL_ONLY_MASK
 from sitl_tests.ground_truth import read_log
-from sitl_tests.online_loopback import online_loopback, stop_sensor_server, wait_for_map
+from sitl_tests.online_loopback import back_off, fly_for, online_loopback, stop_sensor_server, wait_for_map
 from sitl_tests.vehicle_testing import RawClient, wait_until
 
 pytestmark = pytest.mark.timeout(300)
 
 PUSH_MPS2 = (3.0, 0.0, 0.0)  # straight at the wall face (x = 3 m, the vehicle starts at x = 0)
-BACK_OFF_MPS2 = (-1.0, 0.0, 0.0)
+BACK_OFF_MPS2 = (-1.0, 0.0, 0.0)  # away from the wall before the stream stops (see back_off)
 
 
 class MapSizeSampler:
@@ -63,21 +63,6 @@ def start_push(client: RawClient, daemon) -> None:
     assert client.set_offboard().result == mavlink.MAV_RESULT_ACCEPTED
 
 
-def back_off(client: RawClient, vehicle) -> None:
-    """The pilot flies back from the wall before it stops streaming. When the stream stops, the daemon
-    brakes and hands over to PX4's offboard-loss failsafe (hold), which is outside the companion's
-    authority (SPEC.md section 6): the vehicle must not be left holding a few cm from the wall, where
-    the simulator's process noise alone would push it in."""
-    client.stream(lambda: client.setpoint(ACCEL_ONLY_MASK, acc=BACK_OFF_MPS2), rate_hz=20)
-    fly_for(vehicle, 1.5)
-
-
-def fly_for(vehicle, seconds: float) -> None:
-    """Wait until `seconds` of vehicle time have passed (generous wall-clock deadline)."""
-    t_end = vehicle.truth().t_s + seconds
-    wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=20 * seconds + 30, what="vehicle time")
-
-
 def test_mapping_worker_killed_mid_flight_filter_keeps_last_map_worker_restarts_no_collision(tmp_path):
     with online_loopback(tmp_path, "wall", tof_noise_m=0.01) as (vehicle, daemon, gcs_port, _server):
         client = RawClient(gcs_port)  # its heartbeat makes the daemon learn this GCS: STATUSTEXT reach it
@@ -100,7 +85,7 @@ def test_mapping_worker_killed_mid_flight_filter_keeps_last_map_worker_restarts_
                 wait_until(lambda: any("restarted" in t for t in statustexts(client)), timeout_s=20,
                            what="STATUSTEXT about the restart")
                 fly_for(vehicle, 3.0)  # still pushing against the wall
-            back_off(client, vehicle)
+            back_off(client, vehicle, BACK_OFF_MPS2)
             counters = daemon.perception.counters()["mapping"]
             modified = daemon.counters.setpoints_modified
         finally:
@@ -147,7 +132,7 @@ def test_sensor_stream_stops_mid_flight_map_stops_growing_filter_still_protects(
             with MapSizeSampler(daemon) as sampler:
                 fly_for(vehicle, 5.0)  # still pushing at the wall, against what is mapped
             size_end = daemon.safety_filter.map_size
-            back_off(client, vehicle)
+            back_off(client, vehicle, BACK_OFF_MPS2)
             keyframes_end = perception.keyframes_submitted
             stale = perception.counters()["stale"]
             modified = daemon.counters.setpoints_modified

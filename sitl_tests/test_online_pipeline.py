@@ -7,7 +7,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.setpoints import ACCEL_ONLY_MASK
 from sitl_tests.ground_truth import read_log
-from sitl_tests.online_loopback import online_loopback, wait_for_map
+from sitl_tests.online_loopback import back_off, online_loopback, wait_for_map
 from sitl_tests.vehicle_testing import RawClient, wait_until
 
 pytestmark = pytest.mark.timeout(300)
@@ -29,6 +29,7 @@ def test_with_an_online_map_from_empty_a_pilot_pushing_at_obstacles_never_collid
             t_end = vehicle.truth().t_s + 8.0
             wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=90)
             assert daemon.counters.setpoints_modified > 20
+            back_off(client, vehicle)  # then the stream stops: PX4's hold is not the companion's to judge
             counters = daemon.perception.counters()
         finally:
             client.stop_stream()
