@@ -227,8 +227,14 @@ async def _pilot(port: int, targets, spawn, duration_s: float, say, sample_map, 
                 await asyncio.sleep(0.05)
 
         async def heading_deg() -> float:
-            att = await tele.attitude_euler()
-            return float(att.yaw_deg)
+            """The vehicle's yaw; MAVSDK's first attitude can be NaN (no ATTITUDE decoded yet), and a NaN
+            yaw target is "no yaw setpoint" to PX4: wait for a real one."""
+            for _ in range(100):
+                yaw = float((await tele.attitude_euler()).yaw_deg)
+                if math.isfinite(yaw):
+                    return yaw
+                await asyncio.sleep(0.05)
+            return 0.0
 
         if look_around:
             say(f"looking around: one turn on the spot in {LOOK_AROUND_S:.0f} s (map: {sample_map()} Gaussians)")
