@@ -63,6 +63,8 @@ _GLOBAL_REFERENCE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION")
 GLOBAL_REFERENCE_REQUEST_S = (2.0, 10.0)
 _REFUSAL_TEXT_PERIOD_S = 1.0
 COUNTERS_LOG_PERIOD_S = 10.0
+SHUTDOWN_TASKS_S = 10.0  # the daemon's tasks must end this soon after stop
+SHUTDOWN_MAPPING_S = 30.0  # stopping the mapping worker (it saves the map first) must end this soon
 
 
 def write_status(path: str, snapshot: dict) -> None:
@@ -379,7 +381,7 @@ class Daemon:
             coros.append(self._request_global_reference())
         if self.perception.enabled:
             coros.append(self.perception.run(self.say, lambda m: self._send_own(m, VEHICLE)))
-        tasks = [asyncio.create_task(coro) for coro in coros]
+        tasks = [asyncio.create_task(coro, name=getattr(coro, "__name__", "task")) for coro in coros]
         log.info("daemon_started", endpoints=list(self.relay.endpoints), map_size=self.safety_filter.map_size,
                  filter_enabled=self.cfg.control.enabled)
         for name, sg in self.signing.items():
@@ -401,11 +403,19 @@ class Daemon:
             sdnotify.stopping()
             for t in tasks + [waiter]:
                 t.cancel()
-            await asyncio.gather(*tasks, waiter, return_exceptions=True)
+            # Shutdown is bounded: a part that does not stop in time is logged and left behind (the
+            # mapping worker is a daemon process; it cannot outlive this one).
+            _, stuck = await asyncio.wait(tasks + [waiter], timeout=SHUTDOWN_TASKS_S)
+            if stuck:
+                log.error("shutdown_tasks_stuck", tasks=sorted(t.get_name() for t in stuck), waited_s=SHUTDOWN_TASKS_S)
             t_stop = time.monotonic()
-            await asyncio.get_running_loop().run_in_executor(None, self.perception.stop)
-            if self.perception.enabled:
-                log.info("online_mapping_stopped", seconds=round(time.monotonic() - t_stop, 3))
+            stopping = asyncio.get_running_loop().run_in_executor(None, self.perception.stop)
+            try:
+                await asyncio.wait_for(stopping, SHUTDOWN_MAPPING_S)
+                if self.perception.enabled:
+                    log.info("online_mapping_stopped", seconds=round(time.monotonic() - t_stop, 3))
+            except asyncio.TimeoutError:
+                log.error("online_mapping_stop_stuck", waited_s=SHUTDOWN_MAPPING_S)
             await self.relay.close()
             if self.tlog is not None:
                 self.tlog.close()
