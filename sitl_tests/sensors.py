@@ -58,15 +58,8 @@ SUN_DIRECTION_NED = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0]) 
 
 
 @dataclass(frozen=True)
-class PinholeIntrinsics:
-    """Pinhole model: focal lengths fx, fy and principal point cx, cy in pixels; image size."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
+class PinholeIntrinsics(Intrinsics):
+    """mapping.camera.Intrinsics (fx, fy, cx, cy in pixels; image size) with the simulator's helpers."""
 
     @classmethod
     def from_hfov(cls, width: int, height: int, hfov_deg: float) -> "PinholeIntrinsics":
@@ -79,8 +72,8 @@ class PinholeIntrinsics:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
     def pixel_rays_cam(self) -> np.ndarray:
-        """Rays (H*W, 3) in the camera frame with z = 1, row-major (v, u) order (mapping.camera's)."""
-        return Intrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height).pixel_rays()
+        """Rays (H*W, 3) in the camera frame with z = 1, row-major (v, u) order."""
+        return self.pixel_rays()
 
 
 @dataclass(frozen=True)
