@@ -1,4 +1,5 @@
-"""Build of the optional compiled twin of the filter's distance kernel (see filter/_curvature.c).
+"""Build of the optional compiled twins of the filter's distance kernel (filter/_curvature.c) and of its
+spatial index query (filter/_grid.c).
 
 Everything else lives in pyproject.toml. `optional=True`: without a C compiler the package still
 installs and the filter uses its numpy implementation.
@@ -6,4 +7,7 @@ installs and the filter uses its numpy implementation.
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("filter._curvature", ["filter/_curvature.c"], extra_compile_args=["-O2"], optional=True)])
+setup(ext_modules=[
+    Extension(name, [source], extra_compile_args=["-O2"], optional=True)
+    for name, source in (("filter._curvature", "filter/_curvature.c"), ("filter._grid", "filter/_grid.c"))
+])

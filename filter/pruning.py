@@ -34,7 +34,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+try:  # the compiled twin of _SizeClass.query_numpy; optional, see setup.py
+    from . import _grid as _compiled
+except ImportError:  # pragma: no cover - exercised where no C compiler was available
+    _compiled = None
 
 
 def query_ball(position: np.ndarray, velocity: np.ndarray, u: np.ndarray, rho: float, alpha: float, beta: float):
@@ -52,53 +56,160 @@ def static_ball(position: np.ndarray, velocity: np.ndarray, u_max: float, rho: f
     return position + (alpha + beta) * velocity / k, radius
 
 
+#: Edge of a grid cell, m, for ellipsoids small against it (a size class uses 2 R_max if larger).
+#: Query balls have radii of 0.3 - 1 m; 0.2 m cells keep them to a few dozen column ranges while the
+#: cells they cover add little beyond the ball.
+CELL_M = 0.2
+
+#: A size class smaller than this share of the next larger class is folded into it: its query radius
+#: grows by less than its own tiny radius, which costs far less than one more set of lookups.
+_MERGE_FRACTION = 0.1
+
+
+def _size_classes(radii: np.ndarray) -> list[np.ndarray]:
+    """Indices (ascending) of the ellipsoids of each size class (bounding radii within a factor of 2),
+    smallest class first."""
+    if radii.size == 0:
+        return []
+    cls = np.floor(np.log2(np.maximum(radii, 1e-9))).astype(np.int64)
+    merged: list[np.ndarray] = []
+    for c in np.unique(cls):  # few classes: one scan each beats sorting every index by class
+        members = np.flatnonzero(cls == c)
+        while merged and merged[-1].size < _MERGE_FRACTION * members.size:
+            members = np.sort(np.concatenate([merged.pop(), members]))
+        merged.append(members)
+    return merged
+
+
+class _Grid:
+    """Cell keys of one size class: cell (ix, iy, iz) of edge h from the class's lowest corner has key
+    (ix * ny + iy) * nz + iz, so a z-run of cells in one (x, y) column is one interval of keys."""
+
+    def __init__(self, centres: np.ndarray, r_max: float):
+        self.h = max(CELL_M, 2.0 * r_max)
+        self.origin = centres.min(axis=0)
+        span = centres.max(axis=0) - self.origin
+        while True:  # keys must fit in int64 (only an absurdly wide map needs coarser cells)
+            self.dims = (np.floor(span / self.h).astype(np.int64) + 1)
+            if float(np.prod(self.dims.astype(float))) < 2.0**62:
+                break
+            self.h *= 2.0
+
+    def keys(self, centres: np.ndarray) -> np.ndarray:
+        cell = np.floor((centres - self.origin) / self.h).astype(np.int64)
+        return (cell[:, 0] * self.dims[1] + cell[:, 1]) * self.dims[2] + cell[:, 2]
+
+    def key_ranges(self, centre: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """First and last key of each column's z-run of cells that meet B(centre, radius)."""
+        h, o, dims = self.h, self.origin, self.dims
+        lo = np.maximum(np.floor((centre - radius - o) / h).astype(np.int64), 0)
+        hi = np.minimum(np.floor((centre + radius - o) / h).astype(np.int64), dims - 1)
+        if (lo > hi).any():
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        ix = np.arange(lo[0], hi[0] + 1)
+        iy = np.arange(lo[1], hi[1] + 1)
+        # Squared distance from the centre to each column's (x, y) rectangle.
+        gx = o[0] + ix * h
+        gy = o[1] + iy * h
+        dx = np.maximum(np.maximum(gx - centre[0], centre[0] - gx - h), 0.0)
+        dy = np.maximum(np.maximum(gy - centre[1], centre[1] - gy - h), 0.0)
+        d2 = (dx * dx)[:, None] + (dy * dy)[None, :]
+        cx, cy = np.nonzero(d2 <= radius * radius)
+        dz = np.sqrt(radius * radius - d2[cx, cy])
+        z_lo = np.maximum(np.floor((centre[2] - dz - o[2]) / h).astype(np.int64), 0)
+        z_hi = np.minimum(np.floor((centre[2] + dz - o[2]) / h).astype(np.int64), dims[2] - 1)
+        ok = z_lo <= z_hi
+        base = ((ix[cx] * dims[1] + iy[cy]) * dims[2])[ok]
+        return base + z_lo[ok], base + z_hi[ok]
+
+
+class _SizeClass:
+    """One size class: its members in cell order, their keys, centres and radii."""
+
+    def __init__(self, centres: np.ndarray, radii: np.ndarray, members: np.ndarray):
+        self.r_max = float(radii[members].max())
+        self.grid = _Grid(centres[members], self.r_max)
+        keys = self.grid.keys(centres[members])
+        # Contiguous, so the compiled query reads them in place.
+        first, count = int(members[0]), members.size
+        if members[-1] - first + 1 == count and (keys[1:] >= keys[:-1]).all():
+            # Already contiguous and in cell order (see `cell_order`): views, and answers that need
+            # only an offset to become indices.
+            self.offset, self.ids = first, None
+            self.keys = keys
+            self.centres = np.ascontiguousarray(centres[first:first + count])
+            self.radii = np.ascontiguousarray(radii[first:first + count])
+        else:
+            order = np.argsort(keys, kind="stable")
+            self.offset, self.ids = 0, members[order]
+            self.keys, self.centres, self.radii = keys[order], centres[self.ids], radii[self.ids]
+
+    def query(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        """Indices (into the full arrays) of members whose bounding sphere meets B(centre, radius);
+        ascending when the class is in cell order. Compiled (filter/_grid.c) when it was built."""
+        if _compiled is None:
+            pos = self.positions_numpy(centre, radius)
+        else:
+            g = self.grid
+            pos = np.frombuffer(_compiled.query(
+                np.ascontiguousarray(centre, dtype=np.float64), float(radius), self.r_max, g.origin, g.h, g.dims,
+                self.keys, self.centres, self.radii), dtype=np.int64)
+        return pos + self.offset if self.ids is None else self.ids[pos]
+
+    def positions_numpy(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        """Positions in the class's cell order of the members meeting B(centre, radius), ascending:
+        the numpy reference of the compiled query."""
+        k_lo, k_hi = self.grid.key_ranges(centre, radius + self.r_max)
+        start = np.searchsorted(self.keys, k_lo, side="left")
+        length = np.searchsorted(self.keys, k_hi, side="right") - start
+        total = int(length.sum())
+        if total == 0:
+            return np.zeros(0, dtype=np.int64)
+        # The concatenated runs start[j] .. start[j] + length[j] - 1, in key order.
+        pos = np.arange(total) + np.repeat(start - (np.cumsum(length) - length), length)
+        d = self.centres[pos] - centre
+        return pos[np.einsum("ki,ki->k", d, d) <= (radius + self.radii[pos]) ** 2]
+
+
+def cell_order(centres: np.ndarray, bounding_radii: np.ndarray) -> np.ndarray:
+    """A permutation that puts ellipsoids in the index's cell order (by size class, then cell).
+
+    A `SpatialIndex` over arrays in this order keeps views instead of sorted copies and answers
+    ascending indices without a sort; its contiguous runs also make the evaluation of the
+    candidates read memory in order."""
+    parts = []
+    for members in _size_classes(bounding_radii):
+        keys = _Grid(centres[members], float(bounding_radii[members].max())).keys(centres[members])
+        parts.append(members[np.argsort(keys, kind="stable")])
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+
+
 class SpatialIndex:
     """Ellipsoids by bounding sphere, for "which may meet this ball" queries.
 
-    Centres are kept in one k-d tree per size class (bounding radii within a factor of 2), so a query
-    expands its radius only by the largest bounding radius of each class, not of the whole map. The
-    result is exact for bounding spheres: index i is returned iff |mu_i - c| <= radius + R_i.
-    A query touches only the ellipsoids near the ball, so its cost does not grow with the map at fixed
-    local density (k-d tree descent is logarithmic).
+    One uniform grid per size class (bounding radii within a factor of 2), stored as the class's
+    members sorted by cell key, so a query expands its radius only by the largest bounding radius
+    of its own class, and finds the cells meeting the ball as one key interval per (x, y) column
+    (binary search). The result is exact for bounding spheres: index i is returned iff
+    |mu_i - c| <= radius + R_i. A query touches only the cells near the ball plus a binary search,
+    so its cost does not grow with the map at fixed local density.
     """
 
-    MERGE_FRACTION = 0.1
-
     def __init__(self, centres: np.ndarray, bounding_radii: np.ndarray):
-        self.centres = centres
-        self.radii = bounding_radii
-        self._classes: list[tuple[cKDTree, np.ndarray, float]] = []
-        if centres.shape[0] == 0:
-            return
-        cls = np.floor(np.log2(np.maximum(bounding_radii, 1e-9))).astype(np.int64)
-        # Few classes: one scan per class beats sorting every index by class.
-        groups = [np.flatnonzero(cls == c) for c in np.unique(cls)]
-        # A small class is folded into the next larger one: its query radius grows by less than a
-        # factor of 2 of its own tiny radius, which costs far less than one more tree query.
-        merged: list[np.ndarray] = []
-        for members in groups:
-            while merged and merged[-1].size < self.MERGE_FRACTION * members.size:
-                members = np.concatenate([merged.pop(), members])
-            merged.append(members)
-        for members in merged:
-            tree = cKDTree(centres[members], leafsize=64, balanced_tree=False, compact_nodes=False)
-            self._classes.append((tree, members, float(bounding_radii[members].max())))
+        centres = np.asarray(centres, dtype=np.float64)
+        radii = np.asarray(bounding_radii, dtype=np.float64)
+        if centres.ndim != 2 or centres.shape[1] != 3 or radii.shape != centres.shape[:1]:
+            raise ValueError(f"SpatialIndex needs centres (K,3) and radii (K,), got {centres.shape} and {radii.shape}")
+        if not (np.isfinite(centres).all() and np.isfinite(radii).all()):
+            raise ValueError("SpatialIndex needs finite centres and radii")
+        self._classes = [_SizeClass(centres, radii, members) for members in _size_classes(radii)]
+        offsets = [c.offset for c in self._classes]
+        self._sorted = all(c.ids is None for c in self._classes) and offsets == sorted(offsets)
 
     def query(self, centre: np.ndarray, radius: float) -> np.ndarray:
         """Sorted indices of ellipsoids whose bounding sphere meets the closed ball B(centre, radius)."""
-        found = []
-        for tree, members, r_max in self._classes:
-            hits = tree.query_ball_point(centre, radius + r_max, return_sorted=False)
-            if hits:
-                found.append(members[np.asarray(hits, dtype=np.int64)])
+        found = [hits for c in self._classes if (hits := c.query(centre, radius)).size]
         if not found:
             return np.zeros(0, dtype=np.int64)
-        idx = np.concatenate(found)
-        d = self.centres[idx] - centre
-        keep = np.einsum("ki,ki->k", d, d) <= (radius + self.radii[idx]) ** 2
-        return np.sort(idx[keep])
-
-    def nearest(self, point: np.ndarray) -> np.ndarray:
-        """Index of the nearest centre in each size class (a cheap handle on the closest obstacle)."""
-        out = [members[tree.query(point)[1]] for tree, members, _ in self._classes]
-        return np.asarray(out, dtype=np.int64)
+        idx = found[0] if len(found) == 1 else np.concatenate(found)
+        return idx if self._sorted else np.sort(idx)

@@ -42,11 +42,22 @@ def row_slack(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> np.ndarray:
     return (a @ u - b) / scale
 
 
-def solve_hard(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float) -> QPOutcome:
-    """Eq. (2) with the rows (a, b) and the box |u_i| <= u_max."""
+def solve_hard(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float,
+               guess: np.ndarray | None = None) -> QPOutcome:
+    """Eq. (2) with the rows (a, b) and the box |u_i| <= u_max.
+
+    guess: rows (indices into a) believed to be active at the optimum, e.g. those binding at the
+    previous answer; `certified_guess` starts from them and returns only a point that satisfies
+    this strictly convex QP's KKT conditions, i.e. its unique optimum. Where that search gives up,
+    piqp solves the QP.
+    """
     bad = _check_inputs(u_des, a, b, u_max)
     if bad:
         return QPOutcome(None, f"failed: {bad}")
+    if guess is not None:
+        u = certified_guess(u_des, a, b, u_max, guess)
+        if u is not None:
+            return QPOutcome(u, "optimal")
     n = 3
     box = np.full(n, u_max)
     outcome = _run(
@@ -63,43 +74,114 @@ def solve_hard(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float) ->
     return QPOutcome(u, "optimal")
 
 
-def _polish(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, u: np.ndarray) -> np.ndarray:
-    """Refine the interior-point answer by solving the KKT system of its active set exactly.
+def certified_guess(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, start: np.ndarray) -> np.ndarray | None:
+    """The optimum of Eq. (2) by a few active-set changes from `start` (then from nothing), or None.
 
-    With at most 3 active constraints g_j u >= d_j (rows, or box faces written the same way), the
-    optimum is u = u_des + G^T lam with lam = (G G^T)^-1 (d - G u_des). It is kept only if lam >= 0
-    and it stays in the box (the caller checks the rows); otherwise the solver's answer stands.
+    The working set W (rows and box faces, at most 3: the problem has 3 unknowns) is held with
+    equality and its KKT point computed: a negative multiplier drops that member, else the most
+    violated constraint joins. A point with non-negative multipliers that violates no row and no
+    box face (to ROW_TOLERANCE) satisfies the KKT conditions, and the QP is strictly convex, so it
+    is the optimum. A search gives up after a few changes, on a dependent working set (parallel
+    rows of one flat surface) or on a fourth member; the caller then runs the solver.
     """
+    g = np.concatenate([a, -_EYE3, _EYE3])  # box faces as rows: -u_i >= -u_max, u_i >= -u_max
+    d = np.concatenate([b, np.full(6, -u_max)])
+    u = _active_set_search(u_des, g, d, [int(i) for i in start[:3]], 3) if start.size else None
+    if u is None:
+        u = _active_set_search(u_des, g, d, [], 4)
+    if u is None:
+        return None
+    u = np.clip(u, -u_max, u_max)
+    return u if np.isfinite(u).all() and (a.shape[0] == 0 or row_slack(a, b, u).min() >= -1.0) else None
+
+
+def _active_set_search(u_des: np.ndarray, g_all: np.ndarray, d_all: np.ndarray, work: list[int],
+                       max_changes: int) -> np.ndarray | None:
+    """The KKT point of rows g_all u >= d_all reached from working set `work`, or None (see
+    `certified_guess`)."""
+    norms, base = row_norms(g_all), 1.0 + np.abs(d_all)  # row_slack's scale, without the |u| term
+    for _ in range(max_changes + 1):
+        if work:
+            g = g_all[work]
+            lam = _solve_spd(g @ g.T, d_all[work] - g @ u_des)
+            if lam is None:
+                return None
+            if lam.min() < -1e-9:
+                del work[int(np.argmin(lam))]
+                continue
+            u = u_des + g.T @ lam
+        else:
+            u = u_des
+        slack = (g_all @ u - d_all) / (ROW_TOLERANCE * (base + norms * math.sqrt(float(u @ u))))
+        worst = int(np.argmin(slack))
+        if slack[worst] >= -1.0:
+            return u
+        if len(work) == 3 or worst in work:
+            return None
+        work.append(worst)
+    return None
+
+
+def _polish(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, u: np.ndarray) -> np.ndarray:
+    """Refine the interior-point answer u by solving the KKT system of its active set exactly (see
+    `kkt_point`); the solver's answer stands where that fails (the caller checks the rows)."""
     speed = math.sqrt(float(u @ u))
     rows = np.flatnonzero(a @ u - b <= 1e-6 * (1.0 + np.abs(b) + row_norms(a) * speed))
     upper, lower = u >= u_max * (1 - 1e-9), u <= -u_max * (1 - 1e-9)
+    polished = kkt_point(u_des, a, b, u_max, rows, upper, lower)
+    return u if polished is None else polished
+
+
+def kkt_point(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, rows: np.ndarray,
+              upper: np.ndarray, lower: np.ndarray) -> np.ndarray | None:
+    """The minimiser of ||u - u_des||^2 with the rows `rows` and the box faces `upper` / `lower`
+    (boolean (3,)) held with equality, if it has non-negative multipliers and lies in the box.
+
+    With at most 3 active constraints g_j u >= d_j (rows, or box faces written the same way), it is
+    u = u_des + G^T lam with lam = (G G^T)^-1 (d - G u_des). None if there are none or more than 3,
+    if G G^T is (nearly) singular, if some lam < 0, or if u leaves the box. The caller checks the
+    other rows.
+    """
     n_active = rows.size + int(upper.sum()) + int(lower.sum())
     if n_active == 0 or n_active > 3:
-        return u
+        return None
     g = np.concatenate([a[rows], -_EYE3[upper], _EYE3[lower]])
     d = np.concatenate([b[rows], np.full(n_active - rows.size, -u_max)])
     lam = _solve_spd(g @ g.T, d - g @ u_des)
     if lam is None:
-        return u
-    polished = u_des + g.T @ lam
-    if not np.isfinite(polished).all() or lam.min() < -1e-9 or np.abs(polished).max() > u_max * (1 + 1e-12):
-        return u
-    return np.clip(polished, -u_max, u_max)
+        return None
+    u = u_des + g.T @ lam
+    if not np.isfinite(u).all() or lam.min() < -1e-9 or np.abs(u).max() > u_max * (1 + 1e-12):
+        return None
+    return np.clip(u, -u_max, u_max)
 
 
 _EYE3 = np.eye(3)
 
 
 def _solve_spd(m: np.ndarray, r: np.ndarray) -> np.ndarray | None:
-    """Solve the Gram system m x = r of at most 3 unknowns; None if m is (nearly) singular."""
+    """Solve the Gram system m x = r of at most 3 unknowns by the adjugate (Cramer's rule); None if
+    m is (nearly) singular: for a Gram matrix det >= 0, and a det tiny relative to the product of
+    the diagonal means (nearly) dependent rows."""
     n = r.shape[0]
     if n == 1:
         return r / m[0, 0] if m[0, 0] > 1e-300 else None
-    # Gram matrices: det >= 0, and tiny relative to the diagonal's product means dependent rows.
-    det = float(np.linalg.det(m))
-    if not det > 1e-12 * float(np.prod(np.diag(m))):
+    if n == 2:
+        (a, b), (_, d) = m.tolist()
+        det = a * d - b * b
+        if not det > 1e-12 * a * d:
+            return None
+        r0, r1 = r.tolist()
+        return np.array([(d * r0 - b * r1) / det, (a * r1 - b * r0) / det])
+    (a, b, c), (_, d, e), (_, _, f) = m.tolist()
+    adj = ((d * f - e * e, c * e - b * f, b * e - c * d),
+           (c * e - b * f, a * f - c * c, b * c - a * e),
+           (b * e - c * d, b * c - a * e, a * d - b * b))
+    det = a * adj[0][0] + b * adj[0][1] + c * adj[0][2]
+    if not det > 1e-12 * a * d * f:
         return None
-    return np.linalg.solve(m, r)
+    r0, r1, r2 = r.tolist()
+    return np.array([(row[0] * r0 + row[1] * r1 + row[2] * r2) / det for row in adj])
 
 
 def solve_slack(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, penalty: float) -> QPOutcome:

@@ -36,10 +36,12 @@ from . import qp
 from .barrier import BarrierRows, cbf_rows
 from .distance import Curvature, point_ellipsoid_curvature, point_points_curvature
 from .ellipsoids import EllipsoidSet
-from .pruning import SpatialIndex, query_ball, static_ball
+from .pruning import SpatialIndex, cell_order, query_ball, static_ball
 from .robot import RobotShape
 
 VARIANTS = ("safer_splat", "full", "ball", "means")
+#: A row binds at u if a u - b is below this many row tolerances (qp.row_slack units).
+_BINDING_SLACK = 1e3
 
 
 @dataclass(frozen=True)
@@ -130,7 +132,9 @@ class FilterResult:
     constrain the command; +inf when none could (free space, or an empty map); NaN when the step
     braked before evaluating any (bad input, solver failure). n_candidates:
     ellipsoids evaluated; n_constraints: rows in the final QP (0 when u_des passed). status: see the
-    module docstring. rounds: active-set rounds. active: indices of the final QP's rows.
+    module docstring. rounds: active-set rounds. active: the final QP's rows, as the filter's own
+    (prepared, cell-ordered) row ids, which the next step starts from; active_in_map: the same rows
+    as positions in the EllipsoidSet the map was built from.
     """
 
     u: np.ndarray
@@ -141,6 +145,7 @@ class FilterResult:
     status: str
     rounds: int = 0
     active: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
+    active_in_map: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64), repr=False)
 
 
 class _PreparedMap:
@@ -168,11 +173,24 @@ class _PreparedMap:
             # Contiguous float64, so the compiled kernel reads them in place.
             self.means, self.rot, self.axes = (np.ascontiguousarray(x, dtype=np.float64) for x in (m, r, a))
             radii = self.axes[:, 0] if self.n else np.zeros(0)
+        # Map position of each prepared row (None: the same position).
+        self.source = None if keep.all() else np.flatnonzero(keep)
+        if config.variant != "full" and self.n:
+            order = cell_order(self.means, radii)
+            if (order[1:] != order[:-1] + 1).any():
+                self.means, radii = self.means[order], radii[order]
+                if not self.points_only:
+                    self.rot, self.axes = self.rot[order], self.axes[order]
+                self.source = order if self.source is None else self.source[order]
         self.radii = radii
         self.index = SpatialIndex(self.means, radii) if config.variant != "full" else None
         self.stamps = np.zeros(self.n, dtype=np.int32)
         self.slots = np.zeros(self.n, dtype=np.int32)
         self._stamp = 0
+
+    def map_positions(self, idx: np.ndarray) -> np.ndarray:
+        """Positions in the EllipsoidSet the map was built from of prepared rows `idx`."""
+        return idx if self.source is None else np.sort(self.source[idx])
 
     def next_stamp(self) -> int:
         """A fresh step id: a row belongs to the current step iff stamps[i] equals it."""
@@ -305,6 +323,8 @@ class _Step:
         self.v_f = self.robot.to_filter_frame(v)
         self.cache = _RowCache(m)
         self._balls: list[tuple[np.ndarray, float, np.ndarray]] = []
+        # Rows (map indices) expected to bind at the next QP's answer: the QP's first try.
+        self.guess = np.zeros(0, dtype=np.int64)
 
     def near(self, centre: np.ndarray, radius: float) -> np.ndarray:
         """Sorted indices of the ellipsoids whose bounding sphere meets B(centre, radius).
@@ -323,9 +343,11 @@ class _Step:
         return idx[np.einsum("ki,ki->k", d, d) <= (radius + self.m.radii[idx]) ** 2]
 
     def activate(self, active: np.ndarray, fresh: np.ndarray) -> np.ndarray:
-        """The active set grown by `fresh` (sorted, unique); marks their cached rows."""
+        """The active set (sorted) grown by `fresh` (unique, none active yet); marks their cached rows.
+        The rows binding at the last answer and the most violated fresh row are the next QP's guess."""
         self.cache.active[self.cache.lookup(fresh)] = True
-        return np.union1d(active, fresh)
+        self.guess = np.concatenate((self.guess, fresh[:1]))
+        return np.sort(np.concatenate((active, fresh)))
 
     def run(self, warm: tuple[np.ndarray, np.ndarray] | None) -> FilterResult:
         m, c, robot = self.m, self.c, self.robot
@@ -340,12 +362,14 @@ class _Step:
             # step's answer usually lands), evaluated in one batch.
             warm_active, u_last = warm
             centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last), robot.rho, c.alpha, c.beta)
-            self.evaluate(np.union1d(warm_active, self.near(centre, radius)))
+            self.evaluate(self.near(centre, radius))
+            self.evaluate(warm_active)
             active = self.activate(active, warm_active)
+            self.guess = warm_active
         u, relaxed = self.u_box, False
         for rounds in range(1, c.max_refinements + 1):
             if active.size:
-                u, relaxed, failed = self.solve_rows(self.cache.lookup(active))
+                u, relaxed, failed = self.solve_rows(active)
                 if failed:
                     return self.sf.brake(self.v, f"braking: {failed}")
             if every is None:
@@ -397,7 +421,7 @@ class _Step:
             return np.zeros(0, dtype=np.int64)
         pos = self.cache.lookup(result.active)
         slack = qp.row_slack(self.cache.a[pos], self.cache.b[pos], result.u)
-        return result.active[slack < 1e3]
+        return result.active[slack < _BINDING_SLACK]
 
     def evaluate(self, idx: np.ndarray) -> np.ndarray:
         """Rows for `idx` (computed once per step); returns their positions in the cache."""
@@ -409,21 +433,26 @@ class _Step:
         return self.cache.lookup(idx)
 
     def solve_all(self, idx: np.ndarray) -> FilterResult:
-        u, relaxed, failed = self.solve_rows(self.evaluate(idx))
+        self.evaluate(idx)
+        self.guess = idx[:0]
+        u, relaxed, failed = self.solve_rows(idx)
         if failed:
             return self.sf.brake(self.v, f"braking: {failed}")
         return self.result(u, relaxed, idx, 1)
 
-    def solve_rows(self, pos: np.ndarray):
-        """QP over the cached rows at `pos`; returns (u, relaxed, failure reason or '').
+    def solve_rows(self, idx: np.ndarray):
+        """QP over the cached rows of ellipsoids `idx` (sorted); returns (u, relaxed, failure reason or '').
 
-        u is `self.u_box` itself (not a copy) when that already satisfies the rows."""
+        u is `self.u_box` itself (not a copy) when that already satisfies the rows. The rows binding at
+        the answer become the next solve's guess."""
+        pos = self.cache.lookup(idx)
         a, b = self.cache.a[pos], self.cache.b[pos]
         if qp.row_slack(a, b, self.u_box).min(initial=np.inf) >= -1.0:
             return self.u_box, False, ""
         lim = self.c.accel_limit_mps2  # u_box violates a row here, so the QP is needed
-        hard = qp.solve_hard(self.u_box, a, b, lim)
+        hard = qp.solve_hard(self.u_box, a, b, lim, np.searchsorted(idx, self.guess))
         if hard.status == "optimal":
+            self.guess = idx[qp.row_slack(a, b, hard.u) < _BINDING_SLACK]
             return hard.u, False, ""
         soft = qp.solve_slack(self.u_box, a, b, lim, self.c.slack_penalty)
         if soft.status == "optimal":
@@ -446,7 +475,7 @@ class _Step:
             out = u
             n_rows = int(active.size)
         return FilterResult(np.array(out, dtype=np.float64), status != "unchanged", h_min, cache.count,
-                            n_rows, status, rounds, active)
+                            n_rows, status, rounds, active, self.m.map_positions(active))
 
     def beyond_recovery(self) -> bool:
         """True if the robot cannot stop before the barrier of an ellipsoid it is outside of.

@@ -8,7 +8,8 @@ from filter import FilterConfig, SafetyFilter, qp
 from filter.barrier import cbf_rows
 from filter.distance import point_ellipsoid
 from filter.ellipsoids import quat_to_matrix
-from filter.pruning import SpatialIndex, query_ball, static_ball
+from filter import pruning
+from filter.pruning import SpatialIndex, cell_order, query_ball, static_ball
 from filter.robot import RobotShape
 
 from .maps import clutter, combine, wall
@@ -45,6 +46,75 @@ def test_spatial_index_matches_brute_force_bounding_spheres():
         c, r = rng.uniform(-5, 5, 3), rng.uniform(0, 2)
         brute = np.flatnonzero(np.linalg.norm(centres - c, axis=1) <= r + radii)
         np.testing.assert_array_equal(index.query(c, r), brute)
+
+
+def _index_cases():
+    """(centres, radii) of several shapes: mixed size classes, a flat wall of splats, huge ellipsoids
+    beside tiny ones, every centre in one point, a single ellipsoid."""
+    rng = np.random.default_rng(5)
+    mixed = rng.uniform(-3, 3, (3000, 3)), np.exp(rng.uniform(np.log(1e-5), np.log(2.0), 3000))
+    y, z = np.meshgrid(np.linspace(-2, 2, 60), np.linspace(-2, 0, 30))
+    wall_c = np.stack([np.full(y.size, 1.0), y.ravel(), z.ravel()], axis=1)
+    wall_r = np.full(y.size, 0.03)
+    huge = np.concatenate([wall_c, [[0.0, 0.0, -1.0], [5.0, 5.0, 5.0]]]), np.concatenate([wall_r, [4.0, 0.5]])
+    same = np.zeros((50, 3)) + 0.3, np.full(50, 0.1)
+    single = np.array([[1.0, -2.0, 0.5]]), np.array([0.2])
+    return {"mixed": mixed, "wall": (wall_c, wall_r), "huge": huge, "same": same, "single": single}
+
+
+@pytest.mark.parametrize("case", ["mixed", "wall", "huge", "same", "single"])
+@pytest.mark.parametrize("in_cell_order", [False, True])
+def test_grid_index_matches_brute_force_compiled_and_numpy(case, in_cell_order, monkeypatch):
+    centres, radii = _index_cases()[case]
+    if in_cell_order:
+        order = cell_order(centres, radii)
+        assert np.array_equal(np.sort(order), np.arange(len(radii)))
+        centres, radii = centres[order], radii[order]
+    rng = np.random.default_rng(11)
+    queries = [(rng.uniform(-4, 4, 3), rng.uniform(0, 2.5)) for _ in range(60)]
+    queries += [(np.array([50.0, 0.0, 0.0]), 1.0), (np.array([0.3, 0.3, 0.3]), 0.0), (centres[0], 0.0),
+                (np.array([0.0, 0.0, -40.0]), 39.0)]
+    backends = [pruning._compiled, None] if pruning._compiled is not None else [None]
+    for backend in backends:
+        monkeypatch.setattr(pruning, "_compiled", backend)
+        index = SpatialIndex(centres, radii)
+        assert index._sorted == (in_cell_order or case in ("same", "single"))
+        for c, r in queries:
+            brute = np.flatnonzero(np.linalg.norm(centres - c, axis=1) <= r + radii)
+            np.testing.assert_array_equal(index.query(c, r), brute)
+
+
+def test_grid_index_refuses_bad_input():
+    with pytest.raises(ValueError, match="finite"):
+        SpatialIndex(np.array([[0.0, np.nan, 0.0]]), np.array([0.1]))
+    with pytest.raises(ValueError, match="centres"):
+        SpatialIndex(np.zeros((3, 2)), np.ones(3))
+    assert SpatialIndex(np.zeros((0, 3)), np.zeros(0)).query(np.zeros(3), 1.0).size == 0
+
+
+def test_filter_answers_do_not_depend_on_the_map_order():
+    """The filter reorders the map into cell order; it must report rows in the map it was given and
+    return the same command as for the map in any other order."""
+    emap = combine(clutter(300, (-1.5, 0, -1), 0.5, seed=2), wall(0.8, (-1, 1), (-2, 0), spacing=0.08))
+    perm = np.random.default_rng(3).permutation(len(emap))
+    shuffled = type(emap)(emap.means[perm], emap.quats[perm], emap.scales[perm], emap.opacities[perm])
+    a, b = SafetyFilter(emap, FilterConfig()), SafetyFilter(shuffled, FilterConfig())
+    rng = np.random.default_rng(4)
+    n_filtered = 0
+    for _ in range(200):
+        p = rng.uniform([-0.7, -1.0, -1.5], [0.4, 1.0, -0.5])
+        v, u = rng.normal(size=3) * 0.5, rng.uniform(-5, 5, 3)
+        ra, rb = a.filter(p, v, u), b.filter(p, v, u)
+        np.testing.assert_allclose(ra.u, rb.u, atol=1e-7)
+        assert ra.status == rb.status
+        if ra.status == "filtered":
+            n_filtered += 1
+            np.testing.assert_array_equal(np.sort(perm[rb.active_in_map]), np.sort(ra.active_in_map))
+            # Every reported row is a real constraint of the given map, binding or close to it.
+            rows = cbf_rows(point_ellipsoid(p, emap.means[ra.active_in_map], emap.quats[ra.active_in_map],
+                                            emap.scales[ra.active_in_map]), v, a.robot.rho, 3.0, 3.0, recover=False)
+            assert qp.row_slack(rows.a, rows.b, ra.u).min() >= -1.0
+    assert n_filtered > 20
 
 
 def _robot_barrier(robot: RobotShape, p, mu, rot, axes):
