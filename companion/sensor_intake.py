@@ -50,6 +50,7 @@ from mapping.keyframes import KeyframeConfig, KeyframeSelector
 from .pose_history import PoseHistory
 from .sensor_sources import DepthStreamSource, FrameSource, SensorFrame, TumReplaySource, VideoCaptureSource
 from .timesync import TimeSync, TimeSyncConfig
+from .timeouts import wait_for
 
 log = structlog.get_logger("safer_splat.sensors")
 
@@ -280,7 +281,7 @@ class SensorIntake:
         try:
             while True:
                 try:
-                    frame = await asyncio.wait_for(queue.get(), poll_s)
+                    frame = await wait_for(queue.get(), poll_s)
                 except asyncio.TimeoutError:
                     frame = None
                 ready = self.add(frame) if frame is not None else self.poll()

@@ -51,6 +51,7 @@ from mapping.tum import open_recording
 
 from .pose_history import PoseHistory
 from .sensor_frames import MAX_PAYLOAD_BYTES, FrameDecoder, WireFrame, encode_frame  # noqa: F401 (re-export)
+from .timeouts import wait_for
 
 log = structlog.get_logger("safer_splat.sensors")
 
@@ -340,8 +341,7 @@ class DepthStreamSource(FrameSource):
                     break
             attempt += 1
             try:
-                reader, writer = await asyncio.wait_for(asyncio.open_connection(self.host, self.port),
-                                                        self.connect_timeout_s)
+                reader, writer = await wait_for(asyncio.open_connection(self.host, self.port), self.connect_timeout_s)
             except (OSError, asyncio.TimeoutError) as exc:
                 c.connect_failures += 1
                 if c.connect_failures == 1 or c.connect_failures % 30 == 0:
@@ -355,7 +355,7 @@ class DepthStreamSource(FrameSource):
             try:
                 while not self._closed:
                     try:
-                        data = await asyncio.wait_for(reader.read(_READ_CHUNK), self.idle_timeout_s)
+                        data = await wait_for(reader.read(_READ_CHUNK), self.idle_timeout_s)
                     except asyncio.TimeoutError:
                         log.warning("depth_stream_idle", source=self.name, idle_s=self.idle_timeout_s)
                         break

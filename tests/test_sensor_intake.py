@@ -14,7 +14,7 @@ from companion.config import ConfigError, DaemonConfig, LinkUrl, config_from_dic
 from companion.pose_history import PoseHistory
 from companion.sensor_intake import (IntakeConfig, SensorIntake, build_pose_history, build_sensor_intake,
                                      build_sources, build_timesync, intake_config)
-from companion.sensor_sources import DepthStreamSource, SensorFrame, TumReplaySource, VideoCaptureSource
+from companion.sensor_sources import DepthStreamSource, FrameSource, SensorFrame, TumReplaySource, VideoCaptureSource
 from mapping.camera import Intrinsics, SensorMount, quat_wxyz_to_matrix
 from mapping.keyframes import KeyframeConfig
 from mapping.tum import open_recording
@@ -232,6 +232,41 @@ def test_a_failing_source_does_not_stop_the_others(tmp_path):
 
     kfs, si = asyncio.run(asyncio.wait_for(main(), 60))
     assert len(kfs) == 2 and "broken" in si.stale_sources(math.inf)
+
+
+def test_a_cancelled_intake_stops_and_closes_its_sources_even_when_the_cancel_comes_with_a_frame():
+    # The daemon's shutdown cancels the keyframe loop at any moment, sooner or later in the loop
+    # iteration in which a frame reaches it; a live source never ends on its own.
+    consumer = []
+
+    class Live(FrameSource):
+        async def frames(self):
+            t = 0.0
+            while not self._closed:
+                yield rgb(t, source="cam")
+                if consumer:  # the intake has just queued that frame: its wait for one is over
+                    consumer.pop().cancel()
+                t += 0.01
+                await asyncio.sleep(0.01)
+
+    async def main():
+        si, src = intake(), Live("cam")
+
+        async def consume():
+            async for _ in si.keyframes([src]):
+                pass
+
+        task = asyncio.create_task(consume())
+        consumer.append(task)
+        done, _ = await asyncio.wait({task}, timeout=5.0)
+        if not done:
+            await src.close()
+            await asyncio.wait({task}, timeout=5.0)
+        return bool(done), task, src, si
+
+    ended, task, src, si = asyncio.run(main())
+    assert ended and task.cancelled() and src._closed
+    assert si.counters()["frames"] == 0  # the frame that came with the cancel was not taken
 
 
 # --- the sensors: config section ------------------------------------------------------------------------

@@ -239,6 +239,50 @@ def test_depth_stream_source_keeps_trying_while_nobody_listens():
     assert c["connect_failures"] >= 3 and c["frames"] == 0 and not c["connected"]
 
 
+def test_a_depth_stream_cancelled_as_bytes_arrive_stops_and_closes_its_connection(monkeypatch):
+    # On a busy stream a read completes every few loop iterations; the daemon's shutdown cancels the
+    # source's task at any moment, so sooner or later together with a read. The task must still end.
+    class Writer:
+        closed = False
+
+        def close(self):
+            self.closed = True
+
+    writer = Writer()
+    streams = []
+
+    async def connect(host, port):
+        return streams[0], writer
+
+    monkeypatch.setattr(asyncio, "open_connection", connect)
+
+    async def main():
+        reader = asyncio.StreamReader()
+        streams.append(reader)
+        src = DepthStreamSource("127.0.0.1", 9, idle_timeout_s=60.0)
+
+        async def consume():
+            async for _ in src.frames():
+                pass
+
+        task = asyncio.create_task(consume())
+        while not src.counters()["connected"]:
+            await asyncio.sleep(0)
+        for _ in range(3):
+            await asyncio.sleep(0)  # the source waits in reader.read()
+        reader.feed_data(encode_frame("depth32f_m", _depth(), 1000, "vehicle", sequence=0))
+        task.cancel()  # in the same loop iteration as the read completes
+        done, _ = await asyncio.wait({task}, timeout=5.0)
+        if not done:
+            await src.close()
+            reader.feed_eof()
+            await asyncio.wait({task}, timeout=5.0)
+        return bool(done), task, src.counters()
+
+    ended, task, c = run(main())
+    assert ended and task.cancelled() and writer.closed and not c["connected"]
+
+
 class socktools_free_port:
     """A local TCP port that nothing listens on (bound, then released)."""
 
