@@ -188,6 +188,12 @@ class MappingWorker:
             return
         self._incarnation += 1
         wire, commands, events = self._ctx.Queue(maxsize=1), self._ctx.Queue(), self._ctx.Queue()
+        # What the parent puts is disposable, so its exit never waits for a queue's feeder thread: a
+        # keyframe is megabytes, a stalled or dead worker leaves it half-written in the pipe, and this
+        # process holds the pipe's read end too, so the write neither finishes nor fails. Without this,
+        # a process that exits before stop() (the daemon leaves a stuck stop behind) hangs at exit.
+        wire.cancel_join_thread()
+        commands.cancel_join_thread()
         proc = self._ctx.Process(target=_child_main, name=f"mapping-worker-{self._incarnation}", daemon=True,
                                  args=(self.config, self.snapshot_name, wire, commands, events, self._incarnation))
         self._ready = False

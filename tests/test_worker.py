@@ -240,6 +240,46 @@ def test_stop_with_a_dead_worker_saves_the_last_snapshot(worker, tmp_path):
     np.testing.assert_allclose(g.colours(), 0.25, atol=1e-5)
 
 
+_EXIT_WITHOUT_STOP = """
+import os, signal, sys, time
+import numpy as np
+from mapping.camera import Intrinsics, Keyframe, SensorMount
+from mapping.worker import MappingWorker
+from tests.test_worker import _config
+
+w = MappingWorker(_config())
+w.start()
+deadline = time.monotonic() + 60
+while not w.ready:
+    assert time.monotonic() < deadline, w.counters()
+    w.poll()
+    time.sleep(0.01)
+os.kill(w.pid, signal.SIGSTOP)  # stalled: the keyframe below stays half-written in the pipe
+mount = SensorMount(Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480))
+w.submit(Keyframe(1.0, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros((480, 640, 3), np.uint8), mount,
+                  np.ones((480, 640), np.float32), mount))
+time.sleep(0.3)
+os.kill(w.pid, signal.SIGKILL)  # and then gone, unnoticed: nobody polls or stops any more
+time.sleep(0.3)
+print("exiting", w.counters()["sent"], flush=True)
+"""
+
+
+def test_a_process_that_exits_without_stop_is_not_held_by_a_keyframe_stuck_in_the_pipe(worker):
+    # The daemon leaves a mapping stop that overruns behind and exits; a keyframe the worker never
+    # read must not keep the process from exiting (multiprocessing joins queue feeder threads at exit).
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        done = subprocess.run([sys.executable, "-c", _EXIT_WITHOUT_STOP], cwd=root, capture_output=True, text=True,
+                              timeout=60)
+    except subprocess.TimeoutExpired as exc:
+        raise AssertionError(f"the process did not exit: {exc.stdout!r}") from None
+    assert done.returncode == 0 and "exiting 1" in done.stdout, done.stdout + done.stderr
+
+
 def test_a_map_bigger_than_the_capacity_is_refused_and_reported(worker):
     w = worker(capacity=2 * PER_KEYFRAME)
     w.start()
