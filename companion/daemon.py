@@ -23,6 +23,7 @@ import gc
 import json
 import math
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -76,6 +77,35 @@ def write_status(path: str, snapshot: dict) -> None:
         os.replace(tmp, target)
     except OSError as exc:
         log.warning("status_write_failed", path=path, error=str(exc))
+
+
+def on_daemon_thread(fn: Callable[[], object], name: str) -> asyncio.Future:
+    """A future of fn(), run on a daemon thread of its own. Not the loop's default executor: its
+    threads are joined when asyncio.run ends and again at interpreter exit, so a call that never
+    returns there would hold the process after the bounded shutdown gave up on it."""
+    loop = asyncio.get_running_loop()
+    fut = loop.create_future()
+
+    def settle(ok: bool, value) -> None:
+        if fut.done():  # the awaiting task gave up on it (timeout)
+            return
+        if ok:
+            fut.set_result(value)
+        else:
+            fut.set_exception(value)
+
+    def run() -> None:
+        try:
+            ok, value = True, fn()
+        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task
+            ok, value = False, exc
+        try:
+            loop.call_soon_threadsafe(settle, ok, value)
+        except RuntimeError:  # the loop is closed: nobody waits any more
+            pass
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    return fut
 
 
 def make_endpoint(name: str, url: LinkUrl):
@@ -409,7 +439,7 @@ class Daemon:
             if stuck:
                 log.error("shutdown_tasks_stuck", tasks=sorted(t.get_name() for t in stuck), waited_s=SHUTDOWN_TASKS_S)
             t_stop = time.monotonic()
-            stopping = asyncio.get_running_loop().run_in_executor(None, self.perception.stop)
+            stopping = on_daemon_thread(self.perception.stop, "online-mapping-stop")
             try:
                 await asyncio.wait_for(stopping, SHUTDOWN_MAPPING_S)
                 if self.perception.enabled:
