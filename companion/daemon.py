@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import inspect
 import json
 import math
 import os
@@ -129,6 +130,7 @@ class DaemonCounters:
     commands_sent: int = 0
     state_messages: int = 0
     transitions: int = 0
+    shutdown_steps_failed: dict = field(default_factory=dict)  # per step name (Daemon.run)
 
 
 class Daemon:
@@ -430,7 +432,7 @@ class Daemon:
                 sdnotify.ready(f"vehicle link up, map {self.safety_filter.map_size} ellipsoids")
             await stopper
         finally:
-            sdnotify.stopping()
+            await self._shutdown_step("sdnotify_stopping", sdnotify.stopping)
             for t in tasks + [waiter]:
                 t.cancel()
             # Shutdown is bounded: a part that does not stop in time is logged and left behind (the
@@ -438,15 +440,34 @@ class Daemon:
             _, stuck = await asyncio.wait(tasks + [waiter], timeout=SHUTDOWN_TASKS_S)
             if stuck:
                 log.error("shutdown_tasks_stuck", tasks=sorted(t.get_name() for t in stuck), waited_s=SHUTDOWN_TASKS_S)
-            t_stop = time.monotonic()
-            stopping = on_daemon_thread(self.perception.stop, "online-mapping-stop")
-            try:
-                await asyncio.wait_for(stopping, SHUTDOWN_MAPPING_S)
-                if self.perception.enabled:
-                    log.info("online_mapping_stopped", seconds=round(time.monotonic() - t_stop, 3))
-            except asyncio.TimeoutError:
-                log.error("online_mapping_stop_stuck", waited_s=SHUTDOWN_MAPPING_S)
-            await self.relay.close()
+            await self._shutdown_step("online_mapping_stop", self._stop_mapping)
+            await self._shutdown_step("relay_close", self.relay.close)
             if self.tlog is not None:
-                self.tlog.close()
-            log.info("daemon_stopped", **self.counters_snapshot())
+                await self._shutdown_step("tlog_close", self.tlog.close)
+            await self._shutdown_step("daemon_stopped_log",
+                                      lambda: log.info("daemon_stopped", **self.counters_snapshot()))
+
+    async def _shutdown_step(self, step: str, action: Callable[[], object]) -> None:
+        """action() (awaited when it returns an awaitable). An error is logged and counted and the
+        shutdown goes on: a mapping stop that fails must not leave the links open or the tlog unflushed."""
+        try:
+            result = action()
+            if inspect.isawaitable(result):
+                await result
+        except Exception as exc:  # noqa: BLE001 - every later step still runs
+            failed = self.counters.shutdown_steps_failed
+            failed[step] = failed.get(step, 0) + 1
+            log.error("shutdown_step_failed", step=step, error=f"{type(exc).__name__}: {exc}", exc_info=True)
+
+    async def _stop_mapping(self) -> None:
+        """Stop the mapping worker (it saves the map first) within SHUTDOWN_MAPPING_S, on a daemon
+        thread that is left behind if it overruns; its error is raised here."""
+        t_stop = time.monotonic()
+        stopping = on_daemon_thread(self.perception.stop, "online-mapping-stop")
+        try:
+            await asyncio.wait_for(stopping, SHUTDOWN_MAPPING_S)
+        except asyncio.TimeoutError:
+            log.error("online_mapping_stop_stuck", waited_s=SHUTDOWN_MAPPING_S)
+            return
+        if self.perception.enabled:
+            log.info("online_mapping_stopped", seconds=round(time.monotonic() - t_stop, 3))

@@ -1,6 +1,7 @@
 """The daemon's shutdown is bounded: a mapping stop that never returns is logged and left behind on a
 thread that cannot hold the process (the loop's default executor would: asyncio.run joins it at its
-end, the interpreter again at exit)."""
+end, the interpreter again at exit). Every step of it runs even when an earlier one fails: the failure
+is logged (shutdown_step_failed) and counted."""
 
 from __future__ import annotations
 
@@ -59,3 +60,53 @@ def test_a_mapping_stop_that_fails_reaches_the_awaiting_task():
         return await daemon_module.on_daemon_thread(lambda: 42, "test")
 
     assert asyncio.run(main()) == 42
+
+
+STEPS = ("online_mapping_stop", "relay_close", "tlog_close")
+
+
+@pytest.mark.parametrize("failing", STEPS)
+def test_every_shutdown_step_runs_when_an_earlier_one_fails_and_the_failure_is_logged_and_counted(failing, tmp_path):
+    daemon = Daemon(config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14977"},
+                                      "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14976"}],
+                                      "telemetry": {"tlog_path": str(tmp_path / "flight.tlog")}}), None)
+    ran = []
+
+    def step(name, original):
+        # The real step runs first, then the failing one raises: nothing is left open by the test.
+        def fail_if_chosen():
+            if name == failing:
+                raise OSError(f"{name} broke")
+
+        async def run_async(result):
+            await result
+            fail_if_chosen()
+
+        def action():
+            ran.append(name)
+            result = original()
+            if asyncio.iscoroutine(result):
+                return run_async(result)
+            fail_if_chosen()
+            return result
+        return action
+
+    daemon.perception.stop = step("online_mapping_stop", daemon.perception.stop)
+    daemon.relay.close = step("relay_close", daemon.relay.close)
+    daemon.tlog.close = step("tlog_close", daemon.tlog.close)
+
+    async def main():
+        stop = asyncio.Event()
+        run = asyncio.create_task(daemon.run(stop))
+        while not daemon.links_up and not run.done():
+            await asyncio.sleep(0.01)
+        stop.set()
+        await run  # does not raise: the failure is logged
+
+    with capture_logs() as lines:
+        asyncio.run(main())
+    assert ran == list(STEPS)
+    failed = [line for line in lines if line["event"] == "shutdown_step_failed"]
+    assert [(f["step"], f["error"], f["log_level"]) for f in failed] == [(failing, f"OSError: {failing} broke", "error")]
+    assert lines[-1]["event"] == "daemon_stopped"
+    assert lines[-1]["daemon"]["shutdown_steps_failed"] == {failing: 1}
