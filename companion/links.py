@@ -24,7 +24,7 @@ from types import ModuleType
 from typing import Any
 
 from companion.mavlink_frames import Frame, FrameSplitter, SplitStats, _default_dialect
-from companion.timeouts import wait_for
+from companion.timeouts import open_connection
 
 log = logging.getLogger(__name__)
 
@@ -323,9 +323,7 @@ class TcpClientEndpoint(_StreamEndpoint):
         self._writer: asyncio.StreamWriter | None = None
 
     async def _session_open(self) -> None:
-        self._reader, self._writer = await wait_for(
-            asyncio.open_connection(self.host, self.port), self.connect_timeout_s
-        )
+        self._reader, self._writer = await open_connection(self.host, self.port, self.connect_timeout_s)
         sock = self._writer.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

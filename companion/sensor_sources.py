@@ -51,7 +51,7 @@ from mapping.tum import open_recording
 
 from .pose_history import PoseHistory
 from .sensor_frames import MAX_PAYLOAD_BYTES, FrameDecoder, WireFrame, encode_frame  # noqa: F401 (re-export)
-from .timeouts import wait_for
+from .timeouts import open_connection, wait_for
 
 log = structlog.get_logger("safer_splat.sensors")
 
@@ -341,7 +341,7 @@ class DepthStreamSource(FrameSource):
                     break
             attempt += 1
             try:
-                reader, writer = await wait_for(asyncio.open_connection(self.host, self.port), self.connect_timeout_s)
+                reader, writer = await open_connection(self.host, self.port, self.connect_timeout_s)
             except (OSError, asyncio.TimeoutError) as exc:
                 c.connect_failures += 1
                 if c.connect_failures == 1 or c.connect_failures % 30 == 0:

@@ -321,6 +321,34 @@ def test_tcp_client_reconnects_with_backoff_and_relays_raw_frames():
     run(main())
 
 
+def test_a_tcp_connection_that_opens_as_the_link_is_closed_is_closed_too(monkeypatch):
+    class Writer:
+        closed = False
+
+        def close(self):
+            self.closed = True
+
+    writer = Writer()
+    opened: list[asyncio.Future] = []
+
+    async def connect(host, port):
+        opened.append(asyncio.get_running_loop().create_future())
+        return await opened[-1]
+
+    monkeypatch.setattr(asyncio, "open_connection", connect)
+
+    async def main():
+        ep = TcpClientEndpoint("tcp", LOCALHOST, 9)
+        await ep.start()
+        await until(lambda: opened, what="connect")
+        opened[0].set_result((asyncio.StreamReader(), writer))  # the connect completes ...
+        await ep.close()  # ... in the loop iteration of the close's cancel
+        return ep
+
+    ep = run(main())
+    assert writer.closed and not ep.connected and ep.counters.connects == 0
+
+
 def test_serial_device_frames_both_ways_and_reopens_when_it_comes_back(tmp_path):
     async def main():
         link = tmp_path / "ttyPX4"

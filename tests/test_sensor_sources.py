@@ -283,6 +283,41 @@ def test_a_depth_stream_cancelled_as_bytes_arrive_stops_and_closes_its_connectio
     assert ended and task.cancelled() and writer.closed and not c["connected"]
 
 
+def test_a_depth_stream_connection_that_opens_as_the_source_is_cancelled_is_closed(monkeypatch):
+    class Writer:
+        closed = False
+
+        def close(self):
+            self.closed = True
+
+    writer = Writer()
+    opened: list[asyncio.Future] = []
+
+    async def connect(host, port):
+        opened.append(asyncio.get_running_loop().create_future())
+        return await opened[-1]
+
+    monkeypatch.setattr(asyncio, "open_connection", connect)
+
+    async def main():
+        src = DepthStreamSource("127.0.0.1", 9)
+
+        async def consume():
+            async for _ in src.frames():
+                pass
+
+        task = asyncio.create_task(consume())
+        while not opened:
+            await asyncio.sleep(0)
+        opened[0].set_result((asyncio.StreamReader(), writer))  # the connect completes ...
+        task.cancel()  # ... in the same loop iteration as the cancel
+        done, _ = await asyncio.wait({task}, timeout=5.0)
+        return bool(done), task, src.counters()
+
+    ended, task, c = run(main())
+    assert ended and task.cancelled() and writer.closed and not c["connected"]
+
+
 class socktools_free_port:
     """A local TCP port that nothing listens on (bound, then released)."""
 

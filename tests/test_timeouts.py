@@ -8,7 +8,7 @@ import asyncio
 
 import pytest
 
-from companion.timeouts import wait_for
+from companion.timeouts import open_connection, wait_for
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -58,3 +58,99 @@ def test_the_result_and_the_error_of_the_awaitable_come_through():
             await wait_for(fails(), 5.0)
 
     asyncio.run(main())
+
+
+class Writer:
+    """Stands in for the asyncio.StreamWriter of an opened connection."""
+
+    closed = False
+
+    def close(self):
+        self.closed = True
+
+
+def test_a_connection_that_opens_with_the_cancel_is_closed_before_the_cancel_reaches_the_caller(monkeypatch):
+    writer = Writer()
+    opened: list[asyncio.Future] = []
+
+    async def connect(host, port):
+        opened.append(asyncio.get_running_loop().create_future())
+        return await opened[0]
+
+    monkeypatch.setattr(asyncio, "open_connection", connect)
+    closed_at_cancel = []
+
+    async def main():
+        async def caller():
+            try:
+                await open_connection("127.0.0.1", 9, 10.0)
+            except asyncio.CancelledError:
+                closed_at_cancel.append(writer.closed)
+                raise
+
+        task = asyncio.create_task(caller())
+        while not opened:
+            await asyncio.sleep(0)
+        opened[0].set_result((asyncio.StreamReader(), writer))  # the connect completes ...
+        task.cancel()  # ... in the same loop iteration as the cancel
+        done, _ = await asyncio.wait({task}, timeout=5.0)
+        return done, task
+
+    done, task = asyncio.run(main())
+    assert done and task.cancelled() and closed_at_cancel == [True]
+
+
+def test_a_result_that_comes_after_the_cancel_is_discarded_and_a_cancelled_one_is_not():
+    async def main():
+        discarded = []
+        gate = asyncio.Event()
+
+        async def ignores_its_cancel():
+            try:
+                await gate.wait()
+            except asyncio.CancelledError:
+                pass  # e.g. a handshake that completes anyway
+            await asyncio.sleep(0)
+            return "late"
+
+        for aw in (ignores_its_cancel(), asyncio.sleep(10.0)):
+            task = asyncio.create_task(wait_for(aw, 10.0, discard=discarded.append))
+            for _ in range(3):
+                await asyncio.sleep(0)
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            for _ in range(3):
+                await asyncio.sleep(0)  # the late result arrives after the caller is gone
+        assert await wait_for(asyncio.sleep(0, "kept"), 5.0, discard=discarded.append) == "kept"
+        return discarded
+
+    assert asyncio.run(main()) == ["late"]
+
+
+def test_a_failing_discard_does_not_replace_the_callers_cancellation():
+    async def main():
+        reported = []
+        loop = asyncio.get_running_loop()
+        loop.set_exception_handler(lambda _, context: reported.append(context["exception"]))
+        got = asyncio.Event()
+
+        def discard(_):
+            raise OSError("close failed")
+
+        async def value():
+            await got.wait()
+            return 1
+
+        task = asyncio.create_task(wait_for(value(), 10.0, discard=discard))
+        for _ in range(3):
+            await asyncio.sleep(0)
+        got.set()
+        await asyncio.sleep(0)  # value() is scheduled to finish with the cancel below
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        return reported
+
+    reported = asyncio.run(main())
+    assert [str(e) for e in reported] == ["close failed"]
