@@ -96,19 +96,23 @@ class EllipsoidSet:
             )
         if opacities is None:
             opacities = np.ones(k)
-        opacities = np.asarray(opacities, dtype=np.float64).reshape(-1)
+        opacities = np.array(opacities, dtype=np.float64).reshape(-1)  # a copy, as _as_2d makes
         if opacities.shape[0] != k:
             raise ValueError(f"opacities must have length {k}, got {opacities.shape[0]}")
 
         finite = _rows_finite(means) & _rows_finite(quats) & _rows_finite(scales) & np.isfinite(opacities)
         good_scale = _row_min(scales) > 0
         safe_quats = quats if finite.all() else np.where(np.isfinite(quats), quats, 0.0)
-        qnorm = np.sqrt(np.einsum("ij,ij->i", safe_quats, safe_quats))
+        qnorm = np.sqrt(_row_sq_norm(safe_quats))
         good_quat = qnorm >= 1e-12
         keep = finite & good_scale & good_quat
         bad_frame = np.zeros(k, dtype=bool)
         if principal is not None:
-            rot_sorted = np.array(principal[0], dtype=np.float64).reshape(-1, 3, 3)
+            rot_in = np.asarray(principal[0])
+            if rot_in.shape[1:] not in ((3, 3), (9,)):
+                raise ValueError(f"principal rotations must have shape (K,3,3) or (K,9), got {rot_in.shape}")
+            # Converted as (K,9): numpy's float32 -> float64 copy of a (K,3,3) array is ~3x slower.
+            rot_sorted = np.array(rot_in.reshape(-1, 9), dtype=np.float64).reshape(-1, 3, 3)
             axes_sorted = _as_2d(principal[1], 3, "principal semi-axes")
             if rot_sorted.shape[0] != k or axes_sorted.shape[0] != k:
                 raise ValueError(f"principal frames must have length {k}, got {rot_sorted.shape[0]}, {axes_sorted.shape[0]}")
@@ -131,14 +135,16 @@ class EllipsoidSet:
             means, quats, scales, opacities, qnorm = means[keep], quats[keep], scales[keep], opacities[keep], qnorm[keep]
             if principal is not None:
                 rot_sorted, axes_sorted = rot_sorted[keep], axes_sorted[keep]
+        # Every array here is the set's own copy (see _as_2d), so the repairs are made in place.
         self._principal = None
         if principal is not None:
             # Thin axes raised as `scales` are; the order stays descending.
-            self._principal = (np.ascontiguousarray(rot_sorted), np.maximum(axes_sorted, MIN_SEMI_AXIS_M))
+            self._principal = (np.ascontiguousarray(rot_sorted), np.maximum(axes_sorted, MIN_SEMI_AXIS_M, out=axes_sorted))
+        quats /= qnorm[:, None]
         self.means = np.ascontiguousarray(means)
-        self.quats = np.ascontiguousarray(quats / qnorm[:, None])
-        self.scales = np.ascontiguousarray(np.maximum(scales, MIN_SEMI_AXIS_M))
-        self.opacities = np.ascontiguousarray(np.clip(opacities, 0.0, 1.0))
+        self.quats = np.ascontiguousarray(quats)
+        self.scales = np.ascontiguousarray(np.maximum(scales, MIN_SEMI_AXIS_M, out=scales))
+        self.opacities = np.ascontiguousarray(np.clip(opacities, 0.0, 1.0, out=opacities))
         for arr in (self.means, self.quats, self.scales, self.opacities):
             arr.setflags(write=False)
 
@@ -173,6 +179,14 @@ def _rows_finite(a: np.ndarray) -> np.ndarray:
         return np.ones(a.shape[0], dtype=bool)
     with np.errstate(over="ignore", invalid="ignore"):
         return np.isfinite(np.einsum("ij->i", a))
+
+
+def _row_sq_norm(a: np.ndarray) -> np.ndarray:
+    """Per row: the sum of squares, column by column (several times faster than einsum for K x 4)."""
+    out = a[:, 0] * a[:, 0]
+    for j in range(1, a.shape[1]):
+        out += a[:, j] * a[:, j]
+    return out
 
 
 def _row_min(a: np.ndarray) -> np.ndarray:

@@ -71,14 +71,27 @@ def _size_classes(radii: np.ndarray) -> list[np.ndarray]:
     smallest class first."""
     if radii.size == 0:
         return []
-    cls = np.floor(np.log2(np.maximum(radii, 1e-9))).astype(np.int64)
-    merged: list[np.ndarray] = []
-    for c in np.unique(cls):  # few classes: one scan each beats sorting every index by class
-        members = np.flatnonzero(cls == c)
-        while merged and merged[-1].size < _MERGE_FRACTION * members.size:
-            members = np.sort(np.concatenate([merged.pop(), members]))
-        merged.append(members)
-    return merged
+    _, exponent = np.frexp(np.maximum(radii, 1e-9))  # radius in [2^(e-1), 2^e)
+    low, high = int(exponent.min()), int(exponent.max())
+    if low == high:
+        return [np.arange(radii.size)]
+    counts = np.bincount(exponent - low)
+    groups: list[list[int]] = []  # exponents (minus low) of each class
+    sizes: list[int] = []
+    for e in np.flatnonzero(counts).tolist():
+        size, members = int(counts[e]), [e]
+        while sizes and sizes[-1] < _MERGE_FRACTION * size:
+            size += sizes.pop()
+            members = groups.pop() + members
+        sizes.append(size)
+        groups.append(members)
+    if len(groups) == 1:
+        return [np.arange(radii.size)]
+    label = np.zeros(counts.size, dtype=np.int64)
+    for c, members in enumerate(groups):
+        label[members] = c
+    of_each = label[exponent - low]
+    return [np.flatnonzero(of_each == c) for c in range(len(groups))]
 
 
 class _Grid:
@@ -87,8 +100,9 @@ class _Grid:
 
     def __init__(self, centres: np.ndarray, r_max: float):
         self.h = max(CELL_M, 2.0 * r_max)
-        self.origin = centres.min(axis=0)
-        span = centres.max(axis=0) - self.origin
+        # Column by column: numpy's reductions along the long axis of a (K,3) array are ~8x slower.
+        self.origin = np.array([centres[:, j].min() for j in range(3)])
+        span = np.array([centres[:, j].max() for j in range(3)]) - self.origin
         while True:  # keys must fit in int64 (only an absurdly wide map needs coarser cells)
             self.dims = (np.floor(span / self.h).astype(np.int64) + 1)
             if float(np.prod(self.dims.astype(float))) < 2.0**62:
@@ -96,8 +110,16 @@ class _Grid:
             self.h *= 2.0
 
     def keys(self, centres: np.ndarray) -> np.ndarray:
-        cell = np.floor((centres - self.origin) / self.h).astype(np.int64)
-        return (cell[:, 0] * self.dims[1] + cell[:, 1]) * self.dims[2] + cell[:, 2]
+        """Cell keys of centres inside the grid's extent (c - origin >= 0, so truncation is floor)."""
+        def cell(j):
+            return ((centres[:, j] - self.origin[j]) / self.h).astype(np.int64)
+
+        key = cell(0)
+        key *= self.dims[1]
+        key += cell(1)
+        key *= self.dims[2]
+        key += cell(2)
+        return key
 
     def key_ranges(self, centre: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
         """First and last key of each column's z-run of cells that meet B(centre, radius)."""
@@ -124,25 +146,26 @@ class _Grid:
 
 
 class _SizeClass:
-    """One size class: its members in cell order, their keys, centres and radii."""
+    """One size class: its members in cell order, their keys, centres and radii (contiguous, so the
+    compiled query reads them in place)."""
 
     def __init__(self, centres: np.ndarray, radii: np.ndarray, members: np.ndarray):
-        self.r_max = float(radii[members].max())
-        self.grid = _Grid(centres[members], self.r_max)
-        keys = self.grid.keys(centres[members])
-        # Contiguous, so the compiled query reads them in place.
         first, count = int(members[0]), members.size
-        if members[-1] - first + 1 == count and (keys[1:] >= keys[:-1]).all():
-            # Already contiguous and in cell order (see `cell_order`): views, and answers that need
-            # only an offset to become indices.
+        contiguous = int(members[-1]) - first + 1 == count
+        own_c = centres[first:first + count] if contiguous else centres[members]
+        own_r = radii[first:first + count] if contiguous else radii[members]
+        self.r_max = float(own_r.max())
+        self.grid = _Grid(own_c, self.r_max)
+        keys = self.grid.keys(own_c)
+        if contiguous and (keys[1:] >= keys[:-1]).all():
+            # Already in cell order (see `SpatialIndex.in_cell_order`): views, and answers that
+            # need only an offset to become indices.
             self.offset, self.ids = first, None
-            self.keys = keys
-            self.centres = np.ascontiguousarray(centres[first:first + count])
-            self.radii = np.ascontiguousarray(radii[first:first + count])
+            self.keys, self.centres, self.radii = keys, np.ascontiguousarray(own_c), np.ascontiguousarray(own_r)
         else:
-            order = np.argsort(keys, kind="stable")
+            order = np.argsort(keys)
             self.offset, self.ids = 0, members[order]
-            self.keys, self.centres, self.radii = keys[order], centres[self.ids], radii[self.ids]
+            self.keys, self.centres, self.radii = keys[order], own_c[order], own_r[order]
 
     def query(self, centre: np.ndarray, radius: float) -> np.ndarray:
         """Indices (into the full arrays) of members whose bounding sphere meets B(centre, radius);
@@ -171,19 +194,6 @@ class _SizeClass:
         return pos[np.einsum("ki,ki->k", d, d) <= (radius + self.radii[pos]) ** 2]
 
 
-def cell_order(centres: np.ndarray, bounding_radii: np.ndarray) -> np.ndarray:
-    """A permutation that puts ellipsoids in the index's cell order (by size class, then cell).
-
-    A `SpatialIndex` over arrays in this order keeps views instead of sorted copies and answers
-    ascending indices without a sort; its contiguous runs also make the evaluation of the
-    candidates read memory in order."""
-    parts = []
-    for members in _size_classes(bounding_radii):
-        keys = _Grid(centres[members], float(bounding_radii[members].max())).keys(centres[members])
-        parts.append(members[np.argsort(keys, kind="stable")])
-    return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
-
-
 class SpatialIndex:
     """Ellipsoids by bounding sphere, for "which may meet this ball" queries.
 
@@ -202,9 +212,38 @@ class SpatialIndex:
             raise ValueError(f"SpatialIndex needs centres (K,3) and radii (K,), got {centres.shape} and {radii.shape}")
         if not (np.isfinite(centres).all() and np.isfinite(radii).all()):
             raise ValueError("SpatialIndex needs finite centres and radii")
+        self.centres, self.radii = centres, radii
         self._classes = [_SizeClass(centres, radii, members) for members in _size_classes(radii)]
         offsets = [c.offset for c in self._classes]
         self._sorted = all(c.ids is None for c in self._classes) and offsets == sorted(offsets)
+
+    @classmethod
+    def in_cell_order(cls, centres: np.ndarray, bounding_radii: np.ndarray) -> tuple["SpatialIndex", np.ndarray | None]:
+        """An index over the ellipsoids permuted into its cell order (by size class, then cell), and
+        that permutation, or None where they already were in it.
+
+        The index's `centres` and `radii` are the permuted arrays; the caller permutes its other
+        per-ellipsoid arrays the same way. In cell order the index keeps views instead of sorted
+        copies, answers ascending indices without a sort, and the candidates of a query lie in a
+        few contiguous runs of memory."""
+        index = cls(centres, bounding_radii)
+        if index._sorted:
+            return index, None
+        order = np.concatenate([np.arange(c.offset, c.offset + c.keys.size) if c.ids is None else c.ids
+                                for c in index._classes])
+        if len(index._classes) == 1:
+            index.centres, index.radii = index._classes[0].centres, index._classes[0].radii
+        else:
+            index.centres = np.concatenate([c.centres for c in index._classes])
+            index.radii = np.concatenate([c.radii for c in index._classes])
+        start = 0
+        for c in index._classes:
+            n = c.keys.size
+            c.centres, c.radii = index.centres[start:start + n], index.radii[start:start + n]
+            c.offset, c.ids = start, None
+            start += n
+        index._sorted = True
+        return index, order
 
     def query(self, centre: np.ndarray, radius: float) -> np.ndarray:
         """Sorted indices of ellipsoids whose bounding sphere meets the closed ball B(centre, radius)."""

@@ -36,7 +36,7 @@ from . import qp
 from .barrier import BarrierRows, cbf_rows
 from .distance import Curvature, point_ellipsoid_curvature, point_points_curvature
 from .ellipsoids import EllipsoidSet
-from .pruning import SpatialIndex, cell_order, query_ball, static_ball
+from .pruning import SpatialIndex, query_ball, static_ball
 from .robot import RobotShape
 
 VARIANTS = ("safer_splat", "full", "ball", "means")
@@ -175,15 +175,15 @@ class _PreparedMap:
             radii = self.axes[:, 0] if self.n else np.zeros(0)
         # Map position of each prepared row (None: the same position).
         self.source = None if keep.all() else np.flatnonzero(keep)
-        if config.variant != "full" and self.n:
-            order = cell_order(self.means, radii)
-            if (order[1:] != order[:-1] + 1).any():
-                self.means, radii = self.means[order], radii[order]
+        self.index = None
+        if config.variant != "full":
+            self.index, order = SpatialIndex.in_cell_order(self.means, radii)
+            if order is not None:
+                self.means, radii = self.index.centres, self.index.radii
                 if not self.points_only:
                     self.rot, self.axes = self.rot[order], self.axes[order]
                 self.source = order if self.source is None else self.source[order]
         self.radii = radii
-        self.index = SpatialIndex(self.means, radii) if config.variant != "full" else None
         self.stamps = np.zeros(self.n, dtype=np.int32)
         self.slots = np.zeros(self.n, dtype=np.int32)
         self._stamp = 0

@@ -340,11 +340,17 @@ class SnapshotWriter:
             raise SnapshotError("snapshot writer is closed")
         return self._seg
 
-    def publish(self, means, quats_wxyz, semi_axes, opacity, timestamp_s: float, colours=None) -> int:
+    def publish(self, means, quats_wxyz, semi_axes, opacity, timestamp_s: float, colours=None,
+                in_filter_order: bool = False) -> int:
         """Publish one complete snapshot; returns its version. Never waits for readers.
 
         Arrays as in the module docstring (any float dtype; stored float32); colours default to grey.
         NaN and degenerate entries are carried as they are: `filter.EllipsoidSet` sanitises them.
+        in_filter_order: store the Gaussians permuted into the cell order of the filter's spatial
+        index (`filter.pruning.SpatialIndex.in_cell_order`, on the values as stored), so that the
+        filter taking this map skips that sort and the permutation of every array (tens of ms at
+        300K Gaussians, off the daemon's cores' busiest thread); a map whose entries the filter
+        would drop is stored as given.
 
         Raises:
             SnapshotCapacityError: more Gaussians than the capacity (counted in `n_refused` and in the
@@ -359,6 +365,9 @@ class SnapshotWriter:
                                 f"this writer (pid {os.getpid()}) must stop publishing")
         src = _check_arrays(means, quats_wxyz, semi_axes, opacity, colours)
         src.update(_principal_frames(src["quats_wxyz"], src["semi_axes"]))
+        order = _filter_order(src) if in_filter_order else None
+        if order is not None:
+            src = {field: None if a is None else a[order] for field, a in src.items()}
         count = src["means"].shape[0]
         if count > seg.capacity:
             self.n_refused += 1
@@ -391,10 +400,11 @@ class SnapshotWriter:
         self.n_published += 1
         return version
 
-    def publish_gaussians(self, g, timestamp_s: float, confidence_scale: float = 1.0) -> int:
+    def publish_gaussians(self, g, timestamp_s: float, confidence_scale: float = 1.0,
+                          in_filter_order: bool = False) -> int:
         """Publish a `mapping.gaussians.Gaussians`: semi-axes = exp(log_scales) * confidence_scale."""
         return self.publish(g.means, g.unit_quats(), g.semi_axes(confidence_scale), g.opacities(), timestamp_s,
-                            g.colours())
+                            g.colours(), in_filter_order)
 
     def close(self) -> None:
         """Unmap (the segment stays for others). Idempotent."""
@@ -429,6 +439,20 @@ def _principal_frames(quats_wxyz: np.ndarray, semi_axes: np.ndarray) -> dict:
         q = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
     rot, axes = sort_axes_descending(quat_to_matrix(q), np.asarray(semi_axes, dtype=np.float64))
     return {"rot_sorted": rot.reshape(-1, 9), "axes_sorted": axes}
+
+
+def _filter_order(src: dict) -> np.ndarray | None:
+    """The permutation into the filter's cell order of the map in `src`, computed on the float32
+    values a reader will see; None if it is in that order already or has rows the filter drops."""
+    from filter.ellipsoids import MIN_SEMI_AXIS_M
+    from filter.pruning import SpatialIndex
+
+    means = np.asarray(src["means"], dtype=np.float32).astype(np.float64)
+    axes = np.asarray(src["axes_sorted"], dtype=np.float32).astype(np.float64)
+    rot = np.asarray(src["rot_sorted"], dtype=np.float32)
+    if not (np.isfinite(means).all() and np.isfinite(axes).all() and np.isfinite(rot).all() and (axes > 0).all()):
+        return None
+    return SpatialIndex.in_cell_order(means, np.maximum(axes[:, 0], MIN_SEMI_AXIS_M))[1]
 
 
 def _check_arrays(means, quats_wxyz, semi_axes, opacity, colours) -> dict:
@@ -673,9 +697,9 @@ class MapFollower:
 
     def poll_once(self) -> bool:
         """Apply the newest snapshot if it is newer than the last applied; True if it applied one."""
-        if self.reader.latest_version() <= self.applied_version:
-            return False
         try:
+            if self.reader.latest_version() <= self.applied_version:
+                return False
             got = self.reader.read_ellipsoids()
             if got is None:
                 return False
@@ -734,7 +758,8 @@ def _bench_writer(name: str, n: int, n_snapshots: int, period_s: float, delay_s:
         t_next = time.monotonic() + period_s
         m = base["means"].copy()
         m[:, 0] += np.float32(k * 1e-4)
-        writer.publish(m, base["quats_wxyz"], base["semi_axes"], base["opacity"], float(k), base["colours"])
+        writer.publish(m, base["quats_wxyz"], base["semi_axes"], base["opacity"], float(k), base["colours"],
+                       in_filter_order=True)  # as the mapping worker publishes
         time.sleep(max(0.0, t_next - time.monotonic()))
     writer.close()
 

@@ -508,7 +508,7 @@ class _Child:
         self.last_publish = now
         try:
             g = self.mapper.gaussians()
-            version = self.writer.publish_gaussians(g, self.map_time_s, self.c.confidence_scale)
+            version = self.writer.publish_gaussians(g, self.map_time_s, self.c.confidence_scale, in_filter_order=True)
         except SnapshotCapacityError as exc:
             self.changed = False  # retried when the map changes again, not in a hot loop
             self.send("error", where="publish", error=str(exc), capacity=self.writer.capacity)

@@ -41,6 +41,24 @@ def test_kept_rows_are_the_good_ones_in_order():
     np.testing.assert_array_equal(e.means[:, 0], [0.0, 2.0, 4.0])
 
 
+@pytest.mark.parametrize("with_principal", [False, True])
+def test_repairs_never_touch_the_callers_arrays(with_principal):
+    """The set repairs its own copies: quaternions normalised, thin axes raised, opacities clipped."""
+    means, quats, scales = _good(4)
+    quats[0] = [2.0, 0, 0, 0]
+    scales[1] = [0.1, 0.1, 1e-12]
+    op = np.array([0.5, 1.7, -0.2, 0.9])
+    rot = np.tile(np.eye(3), (4, 1, 1))
+    axes = scales.copy()
+    given = [a.copy() for a in (means, quats, scales, op, rot, axes)]
+    e = EllipsoidSet(means, quats, scales, op, principal=(rot, axes) if with_principal else None)
+    for before, after in zip(given, (means, quats, scales, op, rot, axes)):
+        np.testing.assert_array_equal(before, after)
+    assert e.quats[0, 0] == 1.0 and e.scales.min() == MIN_SEMI_AXIS_M and e.opacities.min() == 0.0
+    if with_principal:
+        assert e.principal_frames()[1].min() == MIN_SEMI_AXIS_M
+
+
 def test_map_arrays_are_read_only():
     e = EllipsoidSet(*_good(3))
     with pytest.raises(ValueError):

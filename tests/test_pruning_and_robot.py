@@ -9,7 +9,7 @@ from filter.barrier import cbf_rows
 from filter.distance import point_ellipsoid
 from filter.ellipsoids import quat_to_matrix
 from filter import pruning
-from filter.pruning import SpatialIndex, cell_order, query_ball, static_ball
+from filter.pruning import SpatialIndex, query_ball, static_ball
 from filter.robot import RobotShape
 
 from .maps import clutter, combine, wall
@@ -59,17 +59,32 @@ def _index_cases():
     huge = np.concatenate([wall_c, [[0.0, 0.0, -1.0], [5.0, 5.0, 5.0]]]), np.concatenate([wall_r, [4.0, 0.5]])
     same = np.zeros((50, 3)) + 0.3, np.full(50, 0.1)
     single = np.array([[1.0, -2.0, 0.5]]), np.array([0.2])
-    return {"mixed": mixed, "wall": (wall_c, wall_r), "huge": huge, "same": same, "single": single}
+    # A few tiny ellipsoids among many small ones, and among them a few mid-sized: classes folded
+    # into the next larger one.
+    folded = rng.uniform(-2, 2, (2100, 3)), np.concatenate([np.full(30, 1e-4), np.full(70, 0.01), np.full(2000, 0.05)])
+    return {"mixed": mixed, "wall": (wall_c, wall_r), "huge": huge, "same": same, "single": single, "folded": folded}
 
 
-@pytest.mark.parametrize("case", ["mixed", "wall", "huge", "same", "single"])
+def test_small_size_classes_are_folded_into_the_next():
+    centres, radii = _index_cases()["folded"]
+    classes = pruning._size_classes(radii)
+    assert len(classes) == 1 and np.array_equal(classes[0], np.arange(radii.size))
+    mixed = pruning._size_classes(_index_cases()["mixed"][1])
+    assert len(mixed) > 5 and np.array_equal(np.sort(np.concatenate(mixed)), np.arange(3000))
+
+
+@pytest.mark.parametrize("case", ["mixed", "wall", "huge", "same", "single", "folded"])
 @pytest.mark.parametrize("in_cell_order", [False, True])
 def test_grid_index_matches_brute_force_compiled_and_numpy(case, in_cell_order, monkeypatch):
     centres, radii = _index_cases()[case]
     if in_cell_order:
-        order = cell_order(centres, radii)
-        assert np.array_equal(np.sort(order), np.arange(len(radii)))
-        centres, radii = centres[order], radii[order]
+        index, order = SpatialIndex.in_cell_order(centres, radii)
+        if order is not None:
+            assert np.array_equal(np.sort(order), np.arange(len(radii)))
+            centres, radii = centres[order], radii[order]
+            np.testing.assert_array_equal(index.centres, centres)
+            np.testing.assert_array_equal(index.radii, radii)
+        assert SpatialIndex.in_cell_order(centres, radii)[1] is None  # in cell order now
     rng = np.random.default_rng(11)
     queries = [(rng.uniform(-4, 4, 3), rng.uniform(0, 2.5)) for _ in range(60)]
     queries += [(np.array([50.0, 0.0, 0.0]), 1.0), (np.array([0.3, 0.3, 0.3]), 0.0), (centres[0], 0.0),

@@ -381,6 +381,48 @@ def test_map_follower_swaps_new_snapshots_into_the_filter_and_survives_errors(no
         assert sf.map_size == 9
 
 
+def test_map_follower_survives_a_reader_that_fails_before_reading(no_leaks):
+    with SnapshotWriter(capacity=100) as w, SnapshotReader(w.name) as r:
+        follower = MapFollower(r, lambda emap, meta: None)
+        real = r.latest_version
+
+        def closed():
+            raise SnapshotError("snapshot reader is closed")
+
+        r.latest_version = closed
+        assert not follower.poll_once()
+        assert follower.n_errors == 1 and "closed" in follower.last_error
+        r.latest_version = real
+        w.publish(*_one(7, 5.0), 1.0)
+        assert follower.poll_once() and follower.applied_version == 1
+
+
+def test_a_map_published_in_filter_order_is_the_same_map_and_needs_no_reordering(no_leaks):
+    rng = np.random.default_rng(3)
+    n = 5000
+    means = rng.uniform([2, -5, -5], [12, 5, 5], (n, 3))
+    quats = rng.normal(size=(n, 4))
+    semi = np.exp(rng.uniform(np.log(0.003), np.log(0.3), (n, 3)))
+    with SnapshotWriter(capacity=n) as w, SnapshotReader(w.name) as r:
+        w.publish(means, quats, semi, np.full(n, 0.9), 1.0)
+        plain, _ = r.read_ellipsoids()
+        w.publish(means, quats, semi, np.full(n, 0.9), 2.0, in_filter_order=True)
+        ordered, meta = r.read_ellipsoids()
+    assert meta.version == 2
+    # The same Gaussians (a permutation of them) ...
+    key = lambda e: np.lexsort(e.means.T)  # noqa: E731
+    for field in ("means", "quats", "scales", "opacities"):
+        np.testing.assert_array_equal(getattr(plain, field)[key(plain)], getattr(ordered, field)[key(ordered)])
+    # ... which the filter takes as they are, and which it answers exactly as the plain map.
+    sf_plain, sf_ordered = SafetyFilter(plain, FilterConfig()), SafetyFilter(ordered, FilterConfig())
+    assert sf_plain._map.source is not None and sf_ordered._map.source is None
+    for _ in range(50):
+        p, v, u = rng.uniform([0, -2, -2], [3, 2, 2]), rng.normal(size=3), rng.uniform(-5, 5, 3)
+        a, b = sf_plain.filter(p, v, u), sf_ordered.filter(p, v, u)
+        assert a.status == b.status
+        np.testing.assert_allclose(a.u, b.u, atol=1e-7)
+
+
 def test_the_control_loop_keeps_filtering_while_a_map_is_swapped_in(no_leaks):
     """Never blocked: filter steps run (and use the old map) while the follower builds a new one."""
     sf = SafetyFilter(EllipsoidSet.empty(), FilterConfig())
