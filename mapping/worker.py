@@ -55,7 +55,10 @@ EXIT_FATAL = 2  # could not start: the mapper factory failed to import or constr
 EXIT_MAPPER_FAILING = 3  # max_consecutive_errors mapper calls failed in a row
 EXIT_WRITER_TAKEN_OVER = 4  # another writer attached to the snapshot segment
 
-_EVENT_TEXT_MAX = 600  # characters of an error message in an event; keeps events under PIPE_BUF
+#: UTF-8 bytes of one text (an error message, a path) in an event, and of a traceback's end. An event
+#: carries at most two texts, so it stays well below PIPE_BUF (4096 bytes, pickled) whatever the script.
+_EVENT_TEXT_MAX_BYTES = 600
+_EVENT_TRACE_MAX_BYTES = 400
 
 
 @dataclass(frozen=True)
@@ -444,10 +447,7 @@ class _Child:
         self.last_publish = -float("inf")
 
     def send(self, kind: str, **info) -> None:
-        for k, v in info.items():
-            if isinstance(v, str) and len(v) > _EVENT_TEXT_MAX:
-                info[k] = v[: _EVENT_TEXT_MAX - 3] + "..."
-        self.events.put((kind, info))
+        self.events.put(_event(kind, **info))
 
     def build_mapper(self, snapshot_name: str) -> None:
         prior, seeded_version, source = None, 0, "none"
@@ -482,7 +482,7 @@ class _Child:
     def failed(self, where: str, exc: Exception) -> None:
         self.consecutive_errors += 1
         self.send("error", where=where, error=f"{type(exc).__name__}: {exc}",
-                  trace=traceback.format_exc(limit=4)[-400:], consecutive=self.consecutive_errors)
+                  trace=_trace(), consecutive=self.consecutive_errors)
         if self.consecutive_errors >= self.c.max_consecutive_errors:
             raise SystemExit(EXIT_MAPPER_FAILING)
 
@@ -562,6 +562,37 @@ class _Child:
             self.publish()
 
 
+def _event(kind: str, **info) -> tuple[str, dict]:
+    """An event for the parent, every text in it cut to _EVENT_TEXT_MAX_BYTES of UTF-8: one event is
+    one atomic pipe write (module docstring), and a message in a non-Latin script takes up to 4 bytes
+    a character."""
+    return kind, {k: _clip(v, _EVENT_TEXT_MAX_BYTES) if isinstance(v, str) else v for k, v in info.items()}
+
+
+def _trace() -> str:
+    """The end of the traceback being handled (its innermost frames and the error)."""
+    return _clip(traceback.format_exc(limit=4), _EVENT_TRACE_MAX_BYTES, keep_end=True)
+
+
+def _clip(text: str, max_bytes: int, keep_end: bool = False) -> str:
+    """text, or its start (its end if keep_end) with "..." marking the cut, at most max_bytes of UTF-8
+    in all; never half a character."""
+    def size(t: str) -> int:
+        return len(t.encode("utf-8", "surrogatepass"))  # as pickle encodes it (a path may hold surrogates)
+
+    if size(text) <= max_bytes:
+        return text
+    budget = max_bytes - 3
+    lo, hi = 0, min(len(text), budget)  # the most characters that fit: at least 1 byte each
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if size(text[len(text) - mid:] if keep_end else text[:mid]) <= budget:
+            lo = mid
+        else:
+            hi = mid - 1
+    return "..." + text[len(text) - lo:] if keep_end else text[:lo] + "..."
+
+
 def _child_main(config: WorkerConfig, snapshot_name: str, wire, commands, events, incarnation: int) -> None:
     """Entry point of the spawned worker process."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -579,13 +610,12 @@ def _child_main(config: WorkerConfig, snapshot_name: str, wire, commands, events
         child = _Child(config, snapshot_name, wire, commands, events, incarnation)
         child.build_mapper(snapshot_name)
     except Exception as exc:  # noqa: BLE001 - reported, then a nonzero exit makes the parent retry
-        events.put(("fatal", {"error": f"{type(exc).__name__}: {exc}"[:_EVENT_TEXT_MAX],
-                              "trace": traceback.format_exc(limit=4)[-400:]}))
+        events.put(_event("fatal", error=f"{type(exc).__name__}: {exc}", trace=_trace()))
         _exit(events, EXIT_FATAL)
     try:
         code = child.run()
     except SnapshotError as exc:
-        events.put(("fatal", {"error": f"{type(exc).__name__}: {exc}"[:_EVENT_TEXT_MAX]}))
+        events.put(_event("fatal", error=f"{type(exc).__name__}: {exc}"))
         code = EXIT_WRITER_TAKEN_OVER
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else EXIT_FATAL

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import struct
 import threading
 import time
 
@@ -11,7 +12,8 @@ import pytest
 from mapping.camera import Intrinsics, Keyframe, SensorMount
 from mapping.gaussians import Gaussians
 from mapping.ply import read_ply
-from mapping.worker import EXIT_FATAL, EXIT_MAPPER_FAILING, MappingWorker, WorkerConfig, resolve_factory
+from mapping.worker import (EXIT_FATAL, EXIT_MAPPER_FAILING, MappingWorker, WorkerConfig, _clip, _event,
+                            resolve_factory)
 
 PER_KEYFRAME = 3  # Gaussians the test mapper adds per keyframe
 
@@ -313,3 +315,28 @@ def test_config_is_validated_with_the_field_named():
 def test_the_default_factory_is_the_real_mapper_imported_lazily():
     assert WorkerConfig().mapper_factory == "mapping.mapper:Mapper"
     assert resolve_factory("tests.test_worker:RecordingMapper") is RecordingMapper
+
+
+def test_an_error_event_in_a_non_latin_script_stays_one_atomic_pipe_write():
+    # Cyrillic, CJK and an emoji: 2, 3 and 4 bytes a character in UTF-8. Cut at 600 characters, this
+    # message was 2 KB and its traceback as much again: past PIPE_BUF (4096 bytes) in one event.
+    message = "RuntimeError: " + "кадр глубины 深度フレーム 🚁 " * 300
+    kind, info = _event("error", where="add_keyframe", error=message, trace="Traceback ...\n" + message,
+                        consecutive=1)
+    from multiprocessing.reduction import ForkingPickler
+
+    wire = struct.pack("!i", 0) + bytes(ForkingPickler.dumps((kind, info)))  # as multiprocessing.Queue writes it
+    assert len(wire) < 2048  # well below PIPE_BUF
+    for original, text in ((message, info["error"]), ("Traceback ...\n" + message, info["trace"])):
+        assert text == original[: len(text) - 3] + "..."
+        assert 600 - 4 < len(text.encode("utf-8")) <= 600  # cut after the last whole character that fits
+    assert (kind, info["where"], info["consecutive"]) == ("error", "add_keyframe", 1)
+
+
+def test_a_text_is_cut_on_whole_characters_from_either_end():
+    text = "é" * 10 + "🚁" * 10  # 2-byte, then 4-byte characters
+    head, tail = _clip(text, 16), _clip(text, 16, keep_end=True)
+    assert head == "é" * 6 + "..." and tail == "..." + "🚁" * 3  # 12 + 3, 3 + 12 bytes: no half character
+    assert _clip("short", 16) == "short" and _clip("x" * 16, 16) == "x" * 16
+    undecodable_path = os.fsdecode(b"/maps/\xff" * 200)  # a lone surrogate per undecodable byte
+    assert len(_clip(undecodable_path, 600).encode("utf-8", "surrogatepass")) <= 600
