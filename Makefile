@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 
 .PHONY: demo test
 
-$(VENV)/.installed: pyproject.toml setup.py filter/_curvature.c filter/_grid.c
+$(VENV)/.installed: pyproject.toml setup.py $(wildcard filter/*.c)
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet torch==2.13.0

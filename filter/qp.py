@@ -20,6 +20,11 @@ import numpy as np
 import piqp
 from scipy import sparse
 
+try:  # the compiled twin of certified_guess_numpy; optional, see setup.py
+    from . import _active_set as _compiled
+except ImportError:  # pragma: no cover - exercised where no C compiler was available
+    _compiled = None
+
 #: Relative tolerance on a row a^T u >= b: satisfied if a^T u - b >= -ROW_TOLERANCE * (1 + |b| + |a||u|).
 ROW_TOLERANCE = 1e-7
 _DENSE_MAX_ROWS = 200  # larger slack QPs (the `full` variant) use piqp's sparse solver
@@ -75,6 +80,19 @@ def solve_hard(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float,
 
 
 def certified_guess(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, start: np.ndarray) -> np.ndarray | None:
+    """The optimum of Eq. (2) by a few active-set changes from `start` (then from nothing), or None;
+    compiled (filter/_active_set.c) when it was built, else `certified_guess_numpy`."""
+    if _compiled is None:
+        return certified_guess_numpy(u_des, a, b, u_max, start)
+    u = np.empty(3)
+    found = _compiled.certified_guess(np.ascontiguousarray(u_des, dtype=np.float64),
+                                      np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+                                      float(u_max), ROW_TOLERANCE, np.ascontiguousarray(start, dtype=np.int64), u)
+    return u if found else None
+
+
+def certified_guess_numpy(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float,
+                          start: np.ndarray) -> np.ndarray | None:
     """The optimum of Eq. (2) by a few active-set changes from `start` (then from nothing), or None.
 
     The working set W (rows and box faces, at most 3: the problem has 3 unknowns) is held with
@@ -113,9 +131,11 @@ def _active_set_search(u_des: np.ndarray, g_all: np.ndarray, d_all: np.ndarray, 
         else:
             u = u_des
         slack = (g_all @ u - d_all) / (ROW_TOLERANCE * (base + norms * math.sqrt(float(u @ u))))
-        worst = int(np.argmin(slack))
+        worst = int(np.argmin(slack))  # the first most violated (or the first NaN)
         if slack[worst] >= -1.0:
             return u
+        if not math.isfinite(slack[worst]):
+            return None
         if len(work) == 3 or worst in work:
             return None
         work.append(worst)

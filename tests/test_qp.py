@@ -44,14 +44,15 @@ def random_qp(rng, m):
     return u_des, a, b, u_max
 
 
+@pytest.mark.parametrize("guess", [qp.certified_guess, qp.certified_guess_numpy])
 @pytest.mark.parametrize("m", [1, 2, 3, 5, 12])
-def test_certified_guess_returns_only_the_optimum(m):
+def test_certified_guess_returns_only_the_optimum(m, guess):
     rng = np.random.default_rng(m)
     found, trials = 0, 300 if m <= 5 else 100
     for _ in range(trials):
         u_des, a, b, u_max = random_qp(rng, m)
         start = rng.choice(m, size=min(m, int(rng.integers(0, 4))), replace=False)
-        u = qp.certified_guess(u_des, a, b, u_max, start)
+        u = guess(u_des, a, b, u_max, start)
         ref = brute_force_qp(u_des, a, b, u_max)
         if u is None:
             continue  # it may give up; the solver then answers
@@ -60,6 +61,25 @@ def test_certified_guess_returns_only_the_optimum(m):
         np.testing.assert_allclose(u, ref, atol=1e-6 * (1 + np.abs(ref).max()))
         assert np.abs(u).max() <= u_max
     assert found > trials // 4  # a shortcut worth having: many small QPs are answered without the solver
+
+
+@pytest.mark.skipif(qp._compiled is None, reason="the compiled twin was not built (no C compiler)")
+@pytest.mark.parametrize("m", [0, 1, 2, 4, 12, 60])
+def test_compiled_certified_guess_matches_the_numpy_reference(m):
+    rng = np.random.default_rng(200 + m)
+    n_found = 0
+    for _ in range(400):
+        u_des, a, b, u_max = random_qp(rng, m) if m else (rng.uniform(-8, 8, 3), np.zeros((0, 3)), np.zeros(0), 5.0)
+        start = rng.choice(m, size=min(m, int(rng.integers(0, 5))), replace=False) if m else np.zeros(0, np.int64)
+        got, ref = qp.certified_guess(u_des, a, b, u_max, start), qp.certified_guess_numpy(u_des, a, b, u_max, start)
+        assert (got is None) == (ref is None)
+        if ref is not None:
+            n_found += 1
+            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+    assert n_found > 50 or m > 12  # with 60 random rows neither finds a point: agreeing on None is the check
+    with pytest.raises(IndexError):
+        qp._compiled.certified_guess(np.zeros(3), np.zeros(3), np.zeros(1), 5.0, qp.ROW_TOLERANCE,
+                                     np.array([7], dtype=np.int64), np.empty(3))
 
 
 @pytest.mark.parametrize("m", [1, 3, 8])
