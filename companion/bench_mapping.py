@@ -93,6 +93,7 @@ def format_report(r: dict) -> str:
               f"  publish -> visible:          {pct('publish_to_visible')}",
               f"  publish -> EllipsoidSet:     {pct('publish_to_ellipsoid_set')}",
               f"  publish -> filter holds it:  {pct('publish_to_filter')}",
+              f"    after the first read of each slot: {pct('publish_to_filter_steady')}",
               f"  control step before / during updates: {pct('control_step_baseline')} / "
               f"{pct('control_step_during_updates')}; longest control gap {s['control_max_gap_ms']:.1f} ms"]
     return "\n".join(lines)

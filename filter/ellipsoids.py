@@ -101,7 +101,8 @@ class EllipsoidSet:
             raise ValueError(f"opacities must have length {k}, got {opacities.shape[0]}")
 
         finite = _rows_finite(means) & _rows_finite(quats) & _rows_finite(scales) & np.isfinite(opacities)
-        good_scale = _row_min(scales) > 0
+        smallest = _row_min(scales)
+        good_scale = smallest > 0
         safe_quats = quats if finite.all() else np.where(np.isfinite(quats), quats, 0.0)
         qnorm = np.sqrt(_row_sq_norm(safe_quats))
         good_quat = qnorm >= 1e-12
@@ -120,7 +121,7 @@ class EllipsoidSet:
                                  & (axes_sorted[:, 0] >= axes_sorted[:, 1]) & (axes_sorted[:, 1] >= axes_sorted[:, 2])
                                  & (axes_sorted[:, 2] > 0))
             keep &= ~bad_frame
-        thin = keep & (_row_min(scales) < MIN_SEMI_AXIS_M)
+        thin = keep & (smallest < MIN_SEMI_AXIS_M)
         clipped = keep & ((opacities < 0) | (opacities > 1))
         self.report = SanitiseReport(
             n_input=k,

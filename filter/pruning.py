@@ -165,7 +165,7 @@ class _SizeClass:
         else:
             order = np.argsort(keys)
             self.offset, self.ids = 0, members[order]
-            self.keys, self.centres, self.radii = keys[order], own_c[order], own_r[order]
+            self.keys, self.centres, self.radii = keys[order], np.take(own_c, order, axis=0), own_r[order]
 
     def query(self, centre: np.ndarray, radius: float) -> np.ndarray:
         """Indices (into the full arrays) of members whose bounding sphere meets B(centre, radius);

@@ -181,7 +181,7 @@ class _PreparedMap:
             if order is not None:
                 self.means, radii = self.index.centres, self.index.radii
                 if not self.points_only:
-                    self.rot, self.axes = self.rot[order], self.axes[order]
+                    self.rot, self.axes = np.take(self.rot, order, axis=0), np.take(self.axes, order, axis=0)
                 self.source = order if self.source is None else self.source[order]
         self.radii = radii
         self.stamps = np.zeros(self.n, dtype=np.int32)

@@ -364,10 +364,11 @@ class SnapshotWriter:
             raise SnapshotError(f"snapshot segment {seg.name!r} was taken over by writer pid {int(h[_H_WRITER_PID])}; "
                                 f"this writer (pid {os.getpid()}) must stop publishing")
         src = _check_arrays(means, quats_wxyz, semi_axes, opacity, colours)
-        src.update(_principal_frames(src["quats_wxyz"], src["semi_axes"]))
         order = _filter_order(src) if in_filter_order else None
         if order is not None:
-            src = {field: None if a is None else a[order] for field, a in src.items()}
+            # np.take: ~4x faster than a[order] on (K, w) rows.
+            src = {field: None if a is None else np.take(a, order, axis=0) for field, a in src.items()}
+        src.update(_principal_frames(src["quats_wxyz"], src["semi_axes"]))
         count = src["means"].shape[0]
         if count > seg.capacity:
             self.n_refused += 1
@@ -443,16 +444,22 @@ def _principal_frames(quats_wxyz: np.ndarray, semi_axes: np.ndarray) -> dict:
 
 def _filter_order(src: dict) -> np.ndarray | None:
     """The permutation into the filter's cell order of the map in `src`, computed on the float32
-    values a reader will see; None if it is in that order already or has rows the filter drops."""
+    values a reader will see (the filter's bounding radius is the largest semi-axis; rounding to
+    float32 keeps which one that is); None if it is in that order already or has rows the filter
+    drops (non-finite, a semi-axis that is not positive, a zero quaternion)."""
     from filter.ellipsoids import MIN_SEMI_AXIS_M
     from filter.pruning import SpatialIndex
 
     means = np.asarray(src["means"], dtype=np.float32).astype(np.float64)
-    axes = np.asarray(src["axes_sorted"], dtype=np.float32).astype(np.float64)
-    rot = np.asarray(src["rot_sorted"], dtype=np.float32)
-    if not (np.isfinite(means).all() and np.isfinite(axes).all() and np.isfinite(rot).all() and (axes > 0).all()):
+    semi = np.asarray(src["semi_axes"], dtype=np.float32)
+    quats = np.asarray(src["quats_wxyz"], dtype=np.float32).astype(np.float64)
+    opacity = np.asarray(src["opacity"], dtype=np.float32)
+    if not (np.isfinite(means).all() and np.isfinite(semi).all() and np.isfinite(quats).all()
+            and np.isfinite(opacity).all() and (semi > 0).all()
+            and (np.einsum("ij,ij->i", quats, quats) >= 1e-24).all()):
         return None
-    return SpatialIndex.in_cell_order(means, np.maximum(axes[:, 0], MIN_SEMI_AXIS_M))[1]
+    radii = np.maximum(semi.max(axis=1).astype(np.float64), MIN_SEMI_AXIS_M)
+    return SpatialIndex.in_cell_order(means, radii)[1]
 
 
 def _check_arrays(means, quats_wxyz, semi_axes, opacity, colours) -> dict:
@@ -772,7 +779,7 @@ def _percentiles(xs_s: list[float]) -> dict:
             "max_ms": float(a.max())}
 
 
-def bench(n_gaussians: int = 300_000, n_snapshots: int = 8, period_s: float = 0.5, control_hz: float = 100.0,
+def bench(n_gaussians: int = 300_000, n_snapshots: int = 12, period_s: float = 0.5, control_hz: float = 100.0,
           with_filter: bool = True, n_slots: int = 3, switch_interval_s: float | None = None) -> dict:
     """Publish -> visible latency of map snapshots, measured across processes.
 
@@ -789,7 +796,9 @@ def bench(n_gaussians: int = 300_000, n_snapshots: int = 8, period_s: float = 0.
 
     Latencies are from the end of the writer's publish (its `published_monotonic_s`, the
     system-wide monotonic clock) to: the version being seen (`visible`), the EllipsoidSet built
-    (`ellipsoids`), the filter holding the new map (`filter`). Returns a dict of figures in ms.
+    (`ellipsoids`), the filter holding the new map (`filter`; `filter_steady` leaves out the first
+    `n_slots` snapshots, whose reads also map the slot's pages). The writer publishes in the
+    filter's cell order, as the mapping worker does. Returns a dict of figures in ms.
     """
     import multiprocessing as mp
 
@@ -868,6 +877,9 @@ def bench(n_gaussians: int = 300_000, n_snapshots: int = 8, period_s: float = 0.
         "publish_to_ellipsoid_set": _percentiles(built),
         "update_map": _percentiles(swap_s) if with_filter else {"n": 0},
         "publish_to_filter": _percentiles(swapped) if with_filter else {"n": 0},
+        # Once each slot has been read and the reader's allocations have settled: what a running
+        # daemon sees (the first read of a slot maps its pages, ~100 ms at 300K).
+        "publish_to_filter_steady": _percentiles(swapped[n_slots:]) if with_filter else {"n": 0},
         "reader_retries": reader.retries,
         "control_step_baseline": _percentiles([d for t, d in steps if t < t_split]),
         "control_step_during_updates": _percentiles([d for t, d in steps if t >= t_split]),
