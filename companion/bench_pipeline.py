@@ -26,8 +26,11 @@ daemon process, with no change to the daemon: its `SafetyFilter.filter`, `Contro
 * snapshot age at the filter, at each filter step: seconds since the map it filters against was
   swapped in (`Daemon._map_time`), and for the online map the age of its newest keyframe (vehicle
   clock through the TIMESYNC offset) at that moment;
-* per applied snapshot: publish -> held by the filter (the follower's latency), and its newest
-  keyframe -> held by the filter;
+* per applied snapshot: publish -> held by the filter (the follower's latency), and the age of its
+  newest keyframe when the filter took it (refinement-only snapshots included: they carry the newest
+  keyframe of their map, so between keyframes this figure grows with the keyframe interval);
+* per keyframe submitted during the flight: captured (its time, vehicle clock) -> the filter holds the
+  first snapshot that includes it, and where that time goes (`companion.online_map.STAGES`);
 * Python's garbage collections in the daemon's process (`gc.callbacks`): how many, how many of the
   full (generation 2) kind, and the longest pause. A collection stops every thread of the process,
   the safety tick included; the long tick intervals line up with the full collections.
@@ -52,6 +55,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from .online_map import STAGES
 
 SCENE = "room"
 SETPOINT_HZ = 20.0
@@ -204,6 +209,7 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
             client.close()
         applied = list(daemon.perception.online.applied) if daemon.perception.online is not None else []
         timesync = daemon.perception.timesync
+        stages = daemon.perception.keyframe_stages(t0) if daemon.perception.online is not None else None
     truth = read_log(out / "truth.csv")
     period_s = 1.0 / daemon.cfg.control.safety_tick_hz
     intervals = np.diff(np.asarray(probe.tick_times))
@@ -234,6 +240,9 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
         "keyframe_age_s": _stats(probe.keyframe_age_s),
         "keyframe_to_filter_s": _stats(kf_lat),
         "snapshot_publish_to_filter_ms": _stats(probe.publish_to_filter_s, 1e3),
+        "keyframe_captured_to_filter_s": _stats(stages["total"] if stages else []),
+        "keyframe_stages_ms": {name: _stats(stages[name] if stages else [], 1e3) for name, _, _ in STAGES},
+        "keyframes_not_applied": stages["not_applied"] if stages else 0,
         "map_size_end": int(map_size),
         "keyframes_mapped": int(mapping_after.get("keyframes_mapped", 0)),
         "keyframes_mapped_during": int(mapping_after.get("keyframes_mapped", 0)
@@ -254,12 +263,16 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
     return report
 
 
-def run(seconds: float, as_json: bool, seed: int = 0) -> dict:
+def run(seconds: float, as_json: bool, seed: int = 0, modes=MODES) -> dict:
+    """Fly `modes` (a subset of MODES, in that order; prior_ply needs online) and print the report."""
+    modes = [m for m in MODES if m in modes]
+    if "prior_ply" in modes and "online" not in modes:
+        raise ValueError("bench pipeline: prior_ply flies the map the online run saved; it needs online")
     ctx = mp.get_context("spawn")
     results = []
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
         prior_ply = None
-        for mode in MODES:
+        for mode in modes:
             print(f"bench pipeline: {mode} ({seconds:g} s of flight) ...", file=sys.stderr, flush=True)
             out = Path(tmp) / mode
             out.mkdir()
@@ -291,6 +304,10 @@ def run(seconds: float, as_json: bool, seed: int = 0) -> dict:
 
 def _f(d: dict, key: str, fmt: str = "{:.3f}") -> str:
     return fmt.format(d[key]) if d.get("n") else "n/a"
+
+
+def _p50_max(d: dict) -> str:
+    return f"{d['p50']:.0f} / {d['max']:.0f}" if d.get("n") else "n/a"
 
 
 def format_table(report: dict) -> str:
@@ -326,8 +343,15 @@ def format_table(report: dict) -> str:
     row("map age at filter max s", lambda r: _f(r["map_age_s"], "max", "{:.2f}"))
     row("newest keyframe age p50 s", lambda r: _f(r["keyframe_age_s"], "p50", "{:.2f}"))
     row("newest keyframe age max s", lambda r: _f(r["keyframe_age_s"], "max", "{:.2f}"))
-    row("keyframe -> filter p50 s", lambda r: _f(r["keyframe_to_filter_s"], "p50", "{:.2f}"))
-    row("keyframe -> filter max s", lambda r: _f(r["keyframe_to_filter_s"], "max", "{:.2f}"))
+    row("newest kf -> filter p50 s", lambda r: _f(r["keyframe_to_filter_s"], "p50", "{:.2f}"))
+    row("newest kf -> filter max s", lambda r: _f(r["keyframe_to_filter_s"], "max", "{:.2f}"))
+    row("keyframes (stages below)", lambda r: str(r.get("keyframe_captured_to_filter_s", {}).get("n", 0)))
+    row("kf captured->filter p50 s", lambda r: _f(r.get("keyframe_captured_to_filter_s", {}), "p50", "{:.2f}"))
+    row("kf captured->filter max s", lambda r: _f(r.get("keyframe_captured_to_filter_s", {}), "max", "{:.2f}"))
+    row("kf stages p50 / max ms", lambda r: "")
+    for name, _, _ in STAGES:
+        row(f"  {name}", lambda r, name=name: _p50_max(r.get("keyframe_stages_ms", {}).get(name, {})))
+    row("kf submitted, not applied", lambda r: str(r.get("keyframes_not_applied", 0)))
     row("publish -> filter p50 ms", lambda r: _f(r["snapshot_publish_to_filter_ms"], "p50", "{:.1f}"))
     row("publish -> filter max ms", lambda r: _f(r["snapshot_publish_to_filter_ms"], "max", "{:.1f}"))
     row("snapshots applied (flight)", lambda r: str(r["snapshots_applied_during"]))
@@ -343,7 +367,9 @@ def format_table(report: dict) -> str:
         f"at the end: {report['modes'][0].get('map_saved_gaussians', '?')} Gaussians); prior_ply: that saved map "
         "at start, prior_scene: the scene's splat map at start; both with no sensors and no worker.",
         "map age = since the filter's map was swapped in (prior: since load); newest keyframe age = vehicle time "
-        "minus the newest keyframe in the filter's map; jitter = tick interval - period.",
+        "minus the newest keyframe in the filter's map; newest kf -> filter: that age at each snapshot swapped in "
+        "(refinement-only ones included); kf captured -> filter: per keyframe, until the filter holds a map with it, "
+        "and its stages; jitter = tick interval - period.",
         "vehicle simulator, pilot (and, online, the sensor renderer) share the daemon's process in this loopback.",
     ]
     return "\n".join(lines)

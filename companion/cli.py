@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--seconds", type=float, default=20.0,
                     help="measured seconds of flight per configuration (default 20)")
     bp.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    bp.add_argument("--modes", default="online,prior_ply,prior_scene",
+                    help="comma-separated configurations to fly, of online, prior_ply (needs online), prior_scene "
+                         "(default all three)")
     cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
     dm = sub.add_parser("demo", help="the whole loopback on a built-in scene with an adversarial MAVSDK pilot")
@@ -209,9 +212,16 @@ def main(argv: list[str] | None = None) -> int:
         if not args.seconds > 0:
             print("safer-splat: --seconds must be > 0", file=sys.stderr)
             return 2
+        from .bench_pipeline import MODES
         from .bench_pipeline import run as run_bench_pipeline
 
-        run_bench_pipeline(args.seconds, args.json)
+        modes = [m.strip() for m in args.modes.split(",") if m.strip()]
+        unknown = sorted(set(modes) - set(MODES))
+        if unknown or not modes or ("prior_ply" in modes and "online" not in modes):
+            print(f"safer-splat: --modes {args.modes!r}: must name some of {', '.join(MODES)} "
+                  "(prior_ply only with online)", file=sys.stderr)
+            return 2
+        run_bench_pipeline(args.seconds, args.json, modes=modes)
         return 0
     if args.command == "check-config":
         from .config import ConfigError, load_config

@@ -157,8 +157,9 @@ def run_demo(scene: str = "room", duration_s: float = 90.0, seed: int = 0, out_d
 
 
 def _mapping_figures(daemon: Daemon, t0: float) -> dict:
-    """Online mapping: keyframes, snapshots, first map, and surface-seen -> filter latency (the
-    newest keyframe's time in a snapshot to the moment the filter held it, in the vehicle clock)."""
+    """Online mapping: keyframes, snapshots, first map, and surface-seen -> filter latency: per keyframe,
+    its capture to the moment the filter held a map with it; and the age of each swapped-in snapshot's
+    newest keyframe (refinement-only snapshots included), in the vehicle clock."""
     p = daemon.perception
     c = p.counters()
     lat = []
@@ -167,11 +168,14 @@ def _mapping_figures(daemon: Daemon, t0: float) -> dict:
         if vt is not None and map_time_s > 0:
             lat.append(vt - map_time_s)
     first = p.online.applied[0][0] - t0 if p.online.applied else None
+    total = p.keyframe_stages(t0)["total"]
     return {"keyframes_seen": c["intake"]["selected"], "keyframes_mapped": c["mapping"]["keyframes_mapped"],
             "keyframes_dropped": c["mapping"]["dropped"], "snapshots_applied": c["mapping"]["snapshots_applied"],
             "first_map_after_s": None if first is None else round(first, 2),
             "keyframe_to_filter_p50_s": round(float(np.median(lat)), 3) if lat else None,
             "keyframe_to_filter_max_s": round(float(np.max(lat)), 3) if lat else None,
+            "keyframe_captured_to_filter_p50_s": round(float(np.median(total)), 3) if total else None,
+            "keyframe_captured_to_filter_max_s": round(float(np.max(total)), 3) if total else None,
             "worker_restarts": c["mapping"]["restarts"]}
 
 
@@ -311,8 +315,10 @@ def format_report(r: dict) -> str:
     if m:
         lines.append(f"  online map: first map {m['first_map_after_s']} s after start; {m['keyframes_mapped']} of "
                      f"{m['keyframes_seen']} keyframes mapped ({m['keyframes_dropped']} dropped as the worker fell "
-                     f"behind), {m['snapshots_applied']} snapshots; newest keyframe -> filter holds it: p50 "
-                     f"{m['keyframe_to_filter_p50_s']} s, max {m['keyframe_to_filter_max_s']} s")
+                     f"behind), {m['snapshots_applied']} snapshots; keyframe captured -> filter holds it: p50 "
+                     f"{m['keyframe_captured_to_filter_p50_s']} s, max {m['keyframe_captured_to_filter_max_s']} s "
+                     f"(newest keyframe's age at each swap: p50 {m['keyframe_to_filter_p50_s']} s, "
+                     f"max {m['keyframe_to_filter_max_s']} s)")
     return "\n".join(lines)
 
 

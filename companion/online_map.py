@@ -5,6 +5,7 @@
     online.submit(keyframe)       # never blocks (drop-oldest inside the worker handle)
     events = online.poll(now_s)   # call at a few Hz: liveness, restarts; returns what to tell the GCS
     online.stop(save_path)
+    keyframe_stages(...)          # where a keyframe's capture -> filter time went (Perception.keyframe_stages)
 
 Snapshots reach the filter through `mapping.snapshot.MapFollower` on its own thread: building the
 EllipsoidSet and the filter's index never runs on the event loop, and the filter keeps its previous
@@ -14,6 +15,7 @@ belongs to this process), the filter keeps it, and the worker is restarted from 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -25,6 +27,20 @@ from mapping.snapshot import MapFollower
 from mapping.worker import MappingWorker, WorkerConfig
 
 log = structlog.get_logger()
+
+#: The stages of keyframe -> filter: (name, from, to), each a stage time of `keyframe_stages`.
+STAGES = (
+    ("capture -> daemon", "captured", "arrived"),  # sensor: rendering, transport, decoding
+    ("pairing / pose wait", "arrived", "selected"),  # SensorIntake: RGB partner, odometry after it
+    ("selected -> submitted", "selected", "submitted"),
+    ("daemon queue", "submitted", "sent"),  # MappingWorker's deque -> the worker's size-1 queue
+    ("worker pickup", "sent", "received"),  # in the queue while the worker finishes what it does
+    ("seeding", "received", "seeded"),
+    ("publish", "seeded", "published"),
+    ("follower notices", "published", "seen"),
+    ("EllipsoidSet", "seen", "read"),
+    ("update_map", "read", "applied"),
+)
 
 
 @dataclass(frozen=True)
@@ -93,3 +109,40 @@ class OnlineMap:
     def stop(self, save_path: str | None = None) -> None:
         self.follower.stop()
         self.worker.stop(save_path=save_path)
+
+
+def keyframe_stages(intake_times, worker_stages, follower_history, companion_time_s: Callable,
+                    since_s: float) -> dict:
+    """Where the time from a keyframe's capture to the filter holding it goes, from the stage times the
+    intake, the worker handle, the worker and the follower keep (all on the monotonic clock, which is
+    system-wide; the capture through the TIMESYNC offset).
+
+    Per keyframe submitted at or after `since_s` (monotonic s) that reached the filter: the duration
+    (s) of each of `STAGES` and the total (captured -> applied), as lists under the stage's name and
+    "total"; plus "not_applied": the keyframes submitted since then that no applied snapshot holds
+    (dropped, failed, or still on their way).
+
+    intake_times: SensorIntake.recent_keyframe_times(); worker_stages: MappingWorker.keyframe_stages();
+    follower_history: MapFollower.history; companion_time_s: vehicle time -> monotonic s (or None)."""
+    arrived = {t: (a, sel) for t, a, sel in intake_times}
+    history = sorted(follower_history)
+    out: dict = {name: [] for name, _, _ in STAGES}
+    out["total"], out["not_applied"] = [], 0
+    for rec in worker_stages:
+        if rec.get("submitted", -math.inf) < since_s:
+            continue
+        snap = next((h for h in history if "version" in rec and h[0] >= rec["version"]), None)
+        if snap is None:
+            out["not_applied"] += 1
+            continue
+        at = dict(rec)
+        at["captured"] = companion_time_s(rec["t_s"])
+        if rec["t_s"] in arrived:
+            at["arrived"], at["selected"] = arrived[rec["t_s"]]
+        at["seen"], at["read"], at["applied"] = snap[3], snap[4], snap[5]
+        for name, a, b in STAGES:
+            if at.get(a) is not None and at.get(b) is not None:
+                out[name].append(at[b] - at[a])
+        if at["captured"] is not None:
+            out["total"].append(at["applied"] - at["captured"])
+    return out

@@ -19,7 +19,7 @@ from typing import Callable
 
 import structlog
 
-from .online_map import OnlineMap
+from .online_map import OnlineMap, keyframe_stages
 from .sensor_intake import build_pose_history, build_sensor_intake, build_sources, build_timesync
 
 log = structlog.get_logger("safer_splat")
@@ -108,6 +108,14 @@ class Perception:
         return {"enabled": True, "keyframes_submitted": self.keyframes_submitted, "intake": self.intake.counters(),
                 "sources": {s.name: s.counters() for s in self.sources}, "mapping": self.online.counters(),
                 "stale": sorted(self._stale), "clock": self.timesync.status()}
+
+    def keyframe_stages(self, since_s: float = -float("inf")) -> dict:
+        """Per keyframe submitted since `since_s` (monotonic s): its capture -> filter time and stages
+        (`companion.online_map.keyframe_stages`); empty lists while mapping is off."""
+        if not self.enabled:
+            return keyframe_stages([], [], [], self.timesync.companion_time_s, since_s)
+        return keyframe_stages(self.intake.recent_keyframe_times(), self.online.worker.keyframe_stages(),
+                               list(self.online.follower.history), self.timesync.companion_time_s, since_s)
 
     def stop(self) -> None:
         if self.online is not None:

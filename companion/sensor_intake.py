@@ -108,6 +108,9 @@ class SensorIntake:
         self._pending: collections.deque[_Pending] = collections.deque()
         self._last_frame: dict[str, float] = {}  # source -> arrival (companion s) of its last frame
         self._registered: dict[str, float] = {}  # source -> when it was registered
+        # (t_s vehicle, depth frame arrival, selected) of the recent keyframes, companion monotonic s:
+        # the first two stages of the keyframe -> filter latency (`recent_keyframe_times`).
+        self._keyframe_times: collections.deque[tuple[float, float, float]] = collections.deque(maxlen=256)
         self._c = {"frames": 0, "frames_rgb": 0, "frames_depth": 0, "paired": 0, "offered": 0, "selected": 0,
                    "dropped": {r: 0 for r in DROP_REASONS}, "no_pose_reasons": {}, "per_source": {}}
 
@@ -164,6 +167,7 @@ class SensorIntake:
             self._pending.popleft()
             if isinstance(verdict, Keyframe):
                 out.append(verdict)
+                self._keyframe_times.append((verdict.t_s, entry.arrival_s, now))
         return out
 
     def _resolve(self, depth: SensorFrame, final: bool):
@@ -236,6 +240,11 @@ class SensorIntake:
         """Seconds since `source`'s last frame (inf if none)."""
         last = self._last_frame.get(source)
         return math.inf if last is None else self._now(now_s) - last
+
+    def recent_keyframe_times(self) -> list[tuple[float, float, float]]:
+        """(t_s, arrived_s, selected_s) of the last 256 keyframes: the keyframe's time (vehicle clock),
+        when its depth frame arrived and when it was selected (companion clock, the `now_s` given)."""
+        return list(self._keyframe_times)
 
     def counters(self) -> dict:
         """frames (+ per kind, per source), paired, offered, selected (= keyframes made), dropped by

@@ -61,6 +61,7 @@ so a full /dev/shm is a clear error at start instead of a SIGBUS in the worker l
 
 from __future__ import annotations
 
+import collections
 import mmap
 import os
 import secrets
@@ -698,6 +699,10 @@ class MapFollower:
         self.n_errors = 0
         self.last_error = ""
         self.last_latency_s = float("nan")  # publish -> on_map returned, monotonic clock
+        #: The recent applied snapshots (at most 256), oldest first: (version, map timestamp_s, and the
+        #: monotonic times (s, system-wide) it was published, seen here, read (the EllipsoidSet built)
+        #: and applied (on_map returned)).
+        self.history: collections.deque[tuple[int, float, float, float, float, float]] = collections.deque(maxlen=256)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._log = structlog.get_logger().bind(part="map_follower")
@@ -707,12 +712,14 @@ class MapFollower:
         try:
             if self.reader.latest_version() <= self.applied_version:
                 return False
+            seen = time.monotonic()
             got = self.reader.read_ellipsoids()
             if got is None:
                 return False
             emap, meta = got
             if meta.version <= self.applied_version:
                 return False
+            read = time.monotonic()
             self.on_map(emap, meta)
         except Exception as exc:  # noqa: BLE001 - the filter keeps its last map
             self.n_errors += 1
@@ -722,7 +729,9 @@ class MapFollower:
             return False
         self.applied_version = meta.version
         self.n_applied += 1
-        self.last_latency_s = time.monotonic() - meta.published_monotonic_s
+        applied = time.monotonic()
+        self.last_latency_s = applied - meta.published_monotonic_s
+        self.history.append((meta.version, meta.timestamp_s, meta.published_monotonic_s, seen, read, applied))
         return True
 
     def start(self) -> "MapFollower":

@@ -59,6 +59,10 @@ EXIT_WRITER_TAKEN_OVER = 4  # another writer attached to the snapshot segment
 #: carries at most two texts, so it stays well below PIPE_BUF (4096 bytes, pickled) whatever the script.
 _EVENT_TEXT_MAX_BYTES = 600
 _EVENT_TRACE_MAX_BYTES = 400
+#: Keyframes whose stage times the parent keeps (`MappingWorker.keyframe_stages`), and a published
+#: event carries at most (its keyframes seeded since the last publish: normally one).
+_STAGES_KEPT = 256
+_STAGES_PER_EVENT = 16
 
 
 @dataclass(frozen=True)
@@ -176,6 +180,8 @@ class MappingWorker:
         self._c = dict(submitted=0, dropped=0, sent=0, restarts=0, snapshots_published=0, mapper_errors=0,
                        publish_errors=0, saves_ok=0, saves_failed=0, keyframes_mapped=0, gaussians=0)
         self._keyframes_before = 0  # keyframes mapped by earlier incarnations
+        # Stage times (monotonic s, system-wide) of the recent keyframes by t_s: `keyframe_stages`.
+        self._stages: collections.OrderedDict[float, dict] = collections.OrderedDict()
         self._keyframes_now = 0
         self.last_error = ""
         self.last_exitcode: int | None = None
@@ -230,6 +236,7 @@ class MappingWorker:
                 self._pending.popleft()
                 self._c["dropped"] += 1
             self._pending.append(keyframe)
+            self._stage(getattr(keyframe, "t_s", None), "submitted")
             self._pump()
         return True
 
@@ -245,8 +252,27 @@ class MappingWorker:
                 return
             except (ValueError, OSError):  # queue closed under us (stop); the frame stays pending
                 return
-            self._pending.popleft()
+            kf = self._pending.popleft()
             self._c["sent"] += 1
+            self._stage(getattr(kf, "t_s", None), "sent")
+
+    def _stage(self, t_s: float | None, stage: str, at_s: float | None = None) -> None:
+        if t_s is None:
+            return
+        rec = self._stages.get(t_s)
+        if rec is None:
+            rec = self._stages[t_s] = {"t_s": t_s}
+            while len(self._stages) > _STAGES_KEPT:
+                self._stages.popitem(last=False)
+        rec[stage] = time.monotonic() if at_s is None else at_s
+
+    def keyframe_stages(self) -> list[dict]:
+        """The recent keyframes (at most 256, oldest first), each a dict of t_s (its time, the clock of
+        Keyframe.t_s) and the monotonic time (s, system-wide) of each stage it reached: submitted (to
+        this handle), sent (handed to the worker's queue), received (by the worker), seeded,
+        published (the end of the first publish that included it) and version (that snapshot's)."""
+        with self._lock:
+            return [dict(r) for r in self._stages.values()]
 
     def poll(self) -> bool:
         """Process the worker's events, notice a dead worker and restart it (with backoff), hand over
@@ -380,6 +406,12 @@ class MappingWorker:
             self._log.info("mapping_worker_started", **info)
         elif kind == "published":
             c["snapshots_published"] += 1
+            with self._lock:
+                for t_s, received, seeded in info.get("seeded", ()):
+                    self._stage(t_s, "received", received)
+                    self._stage(t_s, "seeded", seeded)
+                    self._stage(t_s, "published", info["published_s"])
+                    self._stage(t_s, "version", info["version"])
             c["gaussians"], self._keyframes_now = info["gaussians"], info["keyframes"]
             c["keyframes_mapped"] = self._keyframes_before + self._keyframes_now
         elif kind == "error":
@@ -445,6 +477,7 @@ class _Child:
         self.refine_calls_left = 0
         self.consecutive_errors = 0
         self.last_publish = -float("inf")
+        self.unpublished: list[tuple[float, float, float]] = []  # (t_s, received, seeded) since the last publish
 
     def send(self, kind: str, **info) -> None:
         self.events.put(_event(kind, **info))
@@ -486,11 +519,13 @@ class _Child:
         if self.consecutive_errors >= self.c.max_consecutive_errors:
             raise SystemExit(EXIT_MAPPER_FAILING)
 
-    def add(self, kf) -> None:
+    def add(self, kf, received_s: float) -> None:
         """Seed a keyframe and publish at once: the surfaces it saw reach the filter without waiting
         for refinement, which runs only while no keyframe is waiting (run loop)."""
         self.keyframes += 1
         if self.call("add_keyframe", self.mapper.add_keyframe, kf):
+            self.unpublished.append((float(kf.t_s), received_s, time.monotonic()))
+            del self.unpublished[:-_STAGES_PER_EVENT]
             self.map_time_s = max(self.map_time_s, float(kf.t_s))
             self.changed = True
             self.refine_calls_left = self.c.idle_refine_calls
@@ -519,8 +554,10 @@ class _Child:
             self.failed("gaussians", exc)
             return
         self.changed = False
+        done = time.monotonic()
+        seeded, self.unpublished = self.unpublished, []
         self.send("published", version=version, gaussians=len(g), keyframes=self.keyframes,
-                  publish_s=time.monotonic() - now)
+                  publish_s=done - now, published_s=done, seeded=seeded)
 
     def save(self, path: str) -> None:
         from .ply import write_ply
@@ -556,7 +593,7 @@ class _Child:
             except queue.Empty:
                 kf = None
             if kf is not None:
-                self.add(kf)
+                self.add(kf, time.monotonic())
             elif busy:
                 self.refine_idle()
             self.publish()

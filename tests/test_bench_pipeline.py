@@ -8,7 +8,10 @@ from __future__ import annotations
 import time
 from types import SimpleNamespace
 
+import pytest
+
 from companion.bench_pipeline import _Probe, _stats, format_table
+from companion.online_map import STAGES, keyframe_stages
 
 
 class _Core:
@@ -80,6 +83,9 @@ def test_stats_and_table_cover_every_mode_and_missing_figures():
                 "snapshot_publish_to_filter_ms": some if online else _stats([]), "snapshots_applied_during": 2,
                 "map_size_end": 10, "keyframes_mapped_during": 1, "keyframes_mapped": 1, "keyframes_dropped": 0,
                 "setpoints_filtered": 5, "setpoints_modified": 1, "min_clearance_m": 0.1, "first_map_wait_s": 0.5,
+                "keyframe_captured_to_filter_s": some if online else _stats([]),
+                "keyframe_stages_ms": {name: some if online else _stats([]) for name, _, _ in STAGES},
+                "keyframes_not_applied": 0,
                 "filter": {"alpha": 3.0, "beta": 3.0, "robot_radius_m": 0.25, "epsilon_m": 0.05,
                            "accel_limit_mps2": 5.0, "variant": "safer_splat"}}
 
@@ -90,3 +96,32 @@ def test_stats_and_table_cover_every_mode_and_missing_figures():
     assert "online" in text and "prior_ply" in text and "prior_scene" in text
     assert "filter step p99 ms" in text and "tick |jitter| p99 ms" in text and "n/a" in text
     assert "GC longest pause ms" in text
+    assert "kf captured->filter p50 s" in text and all(name in text for name, _, _ in STAGES)
+
+
+def test_keyframe_stages_follow_each_keyframe_to_the_first_applied_snapshot_that_holds_it():
+    intake = [(5.0, 100.10, 100.12), (6.0, 101.10, 101.15), (7.0, 102.10, 102.11)]
+    worker = [
+        {"t_s": 4.0, "submitted": 99.0, "sent": 99.0, "received": 99.1, "seeded": 99.2, "published": 99.3,
+         "version": 1},  # before the window
+        {"t_s": 5.0, "submitted": 100.12, "sent": 100.12, "received": 100.2, "seeded": 100.25, "published": 100.3,
+         "version": 2},
+        {"t_s": 6.0, "submitted": 101.15, "sent": 101.3, "received": 101.4, "seeded": 101.45, "published": 101.5,
+         "version": 4},
+        {"t_s": 7.0, "submitted": 102.11, "sent": 102.11},  # not mapped (yet)
+    ]
+    # Version 4 was lapped by the follower: the first snapshot applied with it is version 5.
+    history = [(2, 5.0, 100.3, 100.31, 100.33, 100.36), (3, 5.0, 100.8, 100.8, 100.82, 100.84),
+               (5, 6.0, 101.7, 101.7, 101.72, 101.75)]
+    got = keyframe_stages(intake, worker, history, lambda vehicle_s: vehicle_s + 95.0, since_s=100.0)
+    assert set(got) == {name for name, _, _ in STAGES} | {"total", "not_applied"}
+    assert got["not_applied"] == 1
+    assert got["total"] == pytest.approx([0.36, 0.75])  # captured at 100.0 and 101.0 (monotonic)
+    assert got["capture -> daemon"] == pytest.approx([0.10, 0.10])
+    assert got["pairing / pose wait"] == pytest.approx([0.02, 0.05])
+    assert got["daemon queue"] == pytest.approx([0.0, 0.15])
+    assert got["follower notices"] == pytest.approx([0.01, 0.2])
+    assert got["update_map"] == pytest.approx([0.03, 0.03])
+    for name, _, _ in STAGES:  # the stages add up to the total
+        assert len(got[name]) == 2
+    assert [sum(got[name][i] for name, _, _ in STAGES) for i in range(2)] == pytest.approx(got["total"])

@@ -72,6 +72,14 @@ def test_depth_frame_takes_the_nearest_rgb_and_the_interpolated_pose():
     assert (c["frames"], c["frames_rgb"], c["frames_depth"], c["paired"], c["selected"]) == (4, 3, 1, 1, 1)
 
 
+def test_each_keyframe_keeps_when_its_depth_frame_arrived_and_when_it_was_selected():
+    si = intake()
+    si.add(rgb(0.49), now_s=10.0)
+    si.add(depth(0.50), now_s=10.02)
+    assert si.add(rgb(0.55), now_s=10.05) != []
+    assert si.recent_keyframe_times() == [(0.50, 10.02, 10.05)]
+
+
 def test_no_rgb_within_the_tolerance_drops_the_frame_as_unpaired():
     si = intake(pairing_tolerance_s=0.02)
     si.add(rgb(0.40))

@@ -397,6 +397,20 @@ def test_map_follower_survives_a_reader_that_fails_before_reading(no_leaks):
         assert follower.poll_once() and follower.applied_version == 1
 
 
+def test_map_follower_keeps_when_each_snapshot_was_published_seen_read_and_applied(no_leaks):
+    with SnapshotWriter(capacity=100) as w, SnapshotReader(w.name) as r:
+        follower = MapFollower(r, lambda emap, meta: None)
+        w.publish(*_one(7, 5.0), 1.5)
+        t_published = time.monotonic()
+        assert follower.poll_once()
+        w.publish(*_one(8, 5.0), 2.5)
+        assert follower.poll_once() and not follower.poll_once()
+    assert [(v, ts) for v, ts, *_ in follower.history] == [(1, 1.5), (2, 2.5)]
+    for _, _, published, seen, read, applied in follower.history:
+        assert published <= seen <= read <= applied
+    assert follower.history[0][2] <= t_published <= follower.history[0][3]
+
+
 def test_a_map_published_in_filter_order_is_the_same_map_and_needs_no_reordering(no_leaks):
     rng = np.random.default_rng(3)
     n = 5000

@@ -120,6 +120,20 @@ def test_keyframes_reach_the_mapper_and_a_snapshot_appears(worker):
     assert len(emap) == 2 * PER_KEYFRAME
 
 
+def test_each_keyframe_keeps_the_time_of_every_stage_up_to_its_first_snapshot(worker):
+    w = worker()
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(1.0))
+    _until(w, lambda: _snapshot_times(w) == [1.0], what="keyframe in a snapshot")
+    _until(w, lambda: "published" in w.keyframe_stages()[-1], what="the published event")
+    [rec] = w.keyframe_stages()
+    assert rec["t_s"] == 1.0 and rec["version"] == w.reader.latest_version()
+    order = ("submitted", "sent", "received", "seeded", "published")
+    assert [rec[k] for k in order] == sorted(rec[k] for k in order)
+    assert rec["published"] <= time.monotonic()
+
+
 def test_submit_never_blocks_and_drops_the_oldest_while_the_worker_is_stalled(worker):
     w = worker(queue_size=3)
     w.start()
