@@ -18,6 +18,7 @@ from filter import FilterResult, SafetyFilter
 
 from .safety_state import SafetyInputs, SafetyState, SafetyStateMachine, Transition
 from .setpoints import Demand, demand_from_local_setpoint
+from .speed_governor import SpeedGovernor
 from .state_intake import StateIntake
 
 
@@ -33,7 +34,8 @@ class ControlGains:
 
 @dataclass(frozen=True)
 class Command:
-    """What to send now. u_ned is None when the daemon must stay silent (idle / passthrough)."""
+    """What to send now. u_ned is None when the daemon must stay silent (idle / passthrough).
+    u_des_ned is the pilot's demand; speed_limit_mps the speed governor's limit this tick (None: off)."""
 
     state: SafetyState
     u_ned: np.ndarray | None
@@ -41,20 +43,28 @@ class Command:
     demand: Demand | None
     result: FilterResult | None
     transition: Transition | None
+    speed_limit_mps: float | None = None
 
 
 class ControlCore:
+    """governor, with map_lag_s(now_s) -> the online map's lag in s (NaN if unknown): the pilot's
+    demand is held to `companion.speed_governor`'s limit before the filter sees it."""
+
     def __init__(self, safety_filter: SafetyFilter, machine: SafetyStateMachine, intake: StateIntake,
-                 gains: ControlGains, filter_enabled: bool = True):
+                 gains: ControlGains, filter_enabled: bool = True, governor: SpeedGovernor | None = None,
+                 map_lag_s=None):
         self.filter = safety_filter
         self.machine = machine
         self.intake = intake
         self.gains = gains
         self.filter_enabled = filter_enabled
+        self.governor = governor
+        self.map_lag_s = map_lag_s
         self.map_ready = False
         self._setpoint = None
         self._setpoint_s = -math.inf
         self.refusals: dict[str, int] = {}
+        self.speed_limited = 0  # ticks whose demand the speed governor changed
 
     def on_setpoint(self, msg, now_s: float) -> tuple[Command | None, str]:
         """A SET_POSITION_TARGET_LOCAL_NED the policy sends to the filter. Returns the command to
@@ -75,13 +85,18 @@ class ControlCore:
             odometry_age_s=self.intake.age_s(now_s),
             map_ready=self.map_ready,
         )
-        result = demand = None
+        result = demand = v_lim = None
         if self.machine.decide(inputs)[0] is SafetyState.FILTERING:
             vs = self.intake.state
             demand, _ = demand_from_local_setpoint(self._setpoint, vs, self.gains.velocity_tracking_gain_per_s,
                                                    self.gains.position_tracking_gain_per_s)
             if demand is not None:
-                result = self.filter.filter(vs.position_ned, vs.velocity_ned, demand.accel_ned)
+                u_des = demand.accel_ned
+                if self.governor is not None and self.map_lag_s is not None:
+                    v_lim = self.governor.limit_mps(self.map_lag_s(now_s))
+                    u_des, limited = self.governor.shape(vs.velocity_ned, u_des, v_lim)
+                    self.speed_limited += limited
+                result = self.filter.filter(vs.position_ned, vs.velocity_ned, u_des)
             # The filter braking for "cannot stop before the barrier" is a decision, not an error.
             error = result is None or (result.status.startswith("braking") and "cannot stop" not in result.status)
             inputs = SafetyInputs(inputs.filter_enabled, inputs.setpoint_age_s, inputs.odometry_age_s,
@@ -91,8 +106,8 @@ class ControlCore:
         if state in (SafetyState.IDLE, SafetyState.PASSTHROUGH):
             return Command(state, None, None, None, None, transition)
         if state.sends_brake:
-            return Command(state, self._brake(now_s), None, demand, result, transition)
-        return Command(state, result.u, demand.accel_ned, demand, result, transition)
+            return Command(state, self._brake(now_s), None, demand, result, transition, v_lim)
+        return Command(state, result.u, demand.accel_ned, demand, result, transition, v_lim)
 
     def _brake(self, now_s: float) -> np.ndarray:
         """u = -k v scaled into the acceleration box.
