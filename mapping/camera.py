@@ -103,18 +103,29 @@ class Camera:
 class Keyframe:
     """One frame for the mapper: time (s), body pose (p_ned m, q_body_to_ned w,x,y,z), an RGB image
     (H,W,3 uint8, RGB order) with its mount and a ToF z-depth image (h,w float32 m, 0 invalid) with
-    its mount. Plain arrays and frozen dataclasses: it pickles across the worker's queue."""
+    its mount. Plain arrays and frozen dataclasses: it pickles across the worker's queue.
+
+    A depth-only keyframe (no camera, or no camera image near the depth frame's instant) has
+    ``rgb`` None, and ``rgb_mount`` None or the camera's: its geometry is mapped (grey), its colour
+    is not, and refinement uses it for the depth term only."""
 
     t_s: float
     p_ned: np.ndarray
     q_body_to_ned_wxyz: np.ndarray
-    rgb: np.ndarray
-    rgb_mount: SensorMount
+    rgb: np.ndarray | None
+    rgb_mount: SensorMount | None
     depth_m: np.ndarray
     depth_mount: SensorMount
 
     @property
-    def rgb_camera(self) -> Camera:
+    def has_rgb(self) -> bool:
+        return self.rgb is not None
+
+    @property
+    def rgb_camera(self) -> Camera | None:
+        """The posed RGB camera, None for a depth-only keyframe."""
+        if self.rgb is None or self.rgb_mount is None:
+            return None
         return Camera.from_body_pose(self.rgb_mount, self.p_ned, self.q_body_to_ned_wxyz)
 
     @property

@@ -6,6 +6,10 @@ with lambda = 0.2 (3DGS), SSIM over an 11x11 Gaussian window with sigma 1.5 and 
 C1 = 0.01^2, C2 = 0.03^2 for images in [0, 1] (Wang et al. 2004). The depth term compares rendered
 expected z-depth with ToF z-depth (metres) on the pixels where the ToF reading is valid (> 0) and
 the render covers the pixel.
+
+A depth-only view (its keyframe had no camera image, `mapping.camera.Keyframe`) has no I*: its loss
+is the depth term alone, w_d L1_valid(D, D*), so it shapes the geometry and says nothing about colour
+(`view_loss`).
 """
 
 from __future__ import annotations
@@ -66,6 +70,22 @@ def depth_loss(depth_m: torch.Tensor, alpha: torch.Tensor, tof_depth_m: torch.Te
     expected = depth_m / torch.where(covered, alpha, torch.ones_like(alpha))
     err = torch.where(covered, expected - tof_depth_m, depth_m - alpha * tof_depth_m)
     return err[valid].abs().mean()
+
+
+def view_loss(rgb: torch.Tensor, depth_m: torch.Tensor, alpha: torch.Tensor, target_rgb: torch.Tensor | None,
+              tof_depth_m: torch.Tensor, ssim_weight: float = 0.2, depth_weight: float = 0.5) -> torch.Tensor:
+    """L of the module docstring for one training view: a render's rgb (H,W,3), accumulated depth and
+    alpha (H,W) against the view's image (H,W,3 in [0,1], or None for a depth-only view: no L1 and no
+    D-SSIM term) and its ToF depth (H,W m, 0 unknown). A depth-only view with depth_weight 0 gives a
+    zero loss (still part of the graph)."""
+    if target_rgb is not None:
+        loss = photometric_loss(rgb, target_rgb, ssim_weight)
+        if depth_weight > 0:
+            loss = loss + depth_weight * depth_loss(depth_m, alpha, tof_depth_m)
+        return loss
+    if depth_weight > 0:
+        return depth_weight * depth_loss(depth_m, alpha, tof_depth_m)
+    return depth_m.sum() * 0.0
 
 
 def psnr(img: torch.Tensor, ref: torch.Tensor) -> float:

@@ -2,7 +2,10 @@
 
 Every keyframe is seeded at once (`mapping.seeding`), so the filter can see a surface within one
 keyframe; refinement (`mapping.refine`) then runs for as many iterations as the worker can afford,
-on views drawn from the running buffer, newest first-weighted.
+on views drawn from the running buffer, newest first-weighted. The buffer may mix RGB keyframes
+and depth-only ones (rgb None: no camera, or no image near the depth frame): those are seeded grey
+and trained on the ToF depth term alone (`mapping.refine`), so a drone with a ToF sensor and no
+camera still gets its geometry mapped and refined.
 
 Usage (the worker process drives exactly this):
     mapper = Mapper(MapperConfig(), prior=None)
@@ -28,8 +31,9 @@ from mapping.seeding import Seeder, SeedingConfig
 @dataclass(frozen=True)
 class MapperConfig:
     """seeding / refine: the two tiers' parameters. buffer_keyframes: training views kept (oldest
-    dropped). render_scale: training resolution relative to the RGB camera. recent_share: fraction
-    of iterations spent on the newest `recent_views` views (new surfaces converge first)."""
+    dropped). render_scale: training resolution relative to the RGB camera (to the ToF camera for a
+    depth-only keyframe). recent_share: fraction of iterations spent on the newest `recent_views`
+    views (new surfaces converge first)."""
 
     seeding: SeedingConfig = field(default_factory=SeedingConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)

@@ -2,7 +2,9 @@
 
 Adam on means, log-scales, quaternions, logit-opacities and degree-0 colour coefficients, against
 the loss of `mapping.losses` (L1 + 0.2 D-SSIM on RGB plus a ToF depth term), over a running buffer
-of training views. Every `densify_every` iterations the adaptive density control of 3DGS runs:
+of training views. A view made from a depth-only keyframe (no camera image) is trained on the depth
+term only, and its step leaves the colours alone (not even Adam's momentum moves them): it says
+nothing about colour. Every `densify_every` iterations the adaptive density control of 3DGS runs:
 
 - grow: Gaussians whose mean screen-space gradient (averaged over the views they were seen in, in
   gsplat's normalised units: d loss / d pixel times half the image width) exceeds `grow_grad2d` are
@@ -32,7 +34,7 @@ import torch
 
 from mapping.camera import Camera, Keyframe
 from mapping.gaussians import SH_C0, Gaussians
-from mapping.losses import depth_loss, photometric_loss
+from mapping.losses import view_loss
 from mapping.rasterize import rasterize
 
 PARAMS = ("means", "log_scales", "quats_wxyz", "opacity_logits", "f_dc")
@@ -98,21 +100,29 @@ class RefineConfig:
 class TrainingView:
     """One keyframe prepared for training: the RGB camera at render resolution, the target image
     (H,W,3) in [0,1], and the ToF depth reprojected into that camera (H,W) m, 0 where unknown
-    (nearest ToF point per pixel)."""
+    (nearest ToF point per pixel). A depth-only keyframe gives the ToF camera at render resolution
+    and rgb None (trained on the depth term only)."""
 
     camera: Camera
-    rgb: torch.Tensor
+    rgb: torch.Tensor | None
     depth_m: torch.Tensor
     t_s: float
+
+    @property
+    def has_rgb(self) -> bool:
+        return self.rgb is not None
 
     @classmethod
     def from_keyframe(cls, kf: Keyframe, render_scale: float = 0.5) -> "TrainingView":
         import cv2
 
-        cam = kf.rgb_camera
+        cam = kf.rgb_camera if kf.rgb is not None else kf.depth_camera
         k = cam.intrinsics.scaled(render_scale)
         cam = Camera(k, cam.R_world_to_cam, cam.t_world_to_cam)
-        rgb = cv2.resize(np.asarray(kf.rgb), (k.width, k.height), interpolation=cv2.INTER_AREA)
+        rgb = None
+        if kf.rgb is not None:
+            small = cv2.resize(np.asarray(kf.rgb), (k.width, k.height), interpolation=cv2.INTER_AREA)
+            rgb = torch.from_numpy(small.astype(np.float32) / 255.0)
         depth = np.zeros((k.height, k.width))
         points, _ = kf.depth_camera.backproject(kf.depth_m)
         if points.shape[0]:
@@ -126,8 +136,7 @@ class TrainingView:
             u, v, z = u[inside], v[inside], z[inside]
             order = np.argsort(-z)  # nearest written last wins
             depth[v[order], u[order]] = z[order]
-        return cls(cam, torch.from_numpy(rgb.astype(np.float32) / 255.0), torch.from_numpy(depth.astype(np.float32)),
-                   float(kf.t_s))
+        return cls(cam, rgb, torch.from_numpy(depth.astype(np.float32)), float(kf.t_s))
 
 
 class Refiner:
@@ -212,20 +221,24 @@ class Refiner:
                          torch.tensor(self.config.background, dtype=torch.float32), self.config.backend)
 
     def loss(self, view: TrainingView) -> torch.Tensor:
+        """`mapping.losses.view_loss` of the current map in the view (depth term only without rgb)."""
         c = self.config
         r = self.render(view.camera)
-        loss = photometric_loss(r.rgb, view.rgb, c.ssim_weight)
-        if c.depth_weight > 0:
-            loss = loss + c.depth_weight * depth_loss(r.depth, r.alpha, view.depth_m)
-        return loss
+        return view_loss(r.rgb, r.depth, r.alpha, view.rgb, view.depth_m, c.ssim_weight, c.depth_weight)
 
     def step(self, view: TrainingView) -> float:
-        """One Adam iteration on one view; density control when due. Returns the loss."""
-        if len(self) == 0:
+        """One Adam iteration on one view; density control when due. Returns the loss. A depth-only
+        view leaves the colours out of the step; with depth_weight 0 it has nothing to teach and is
+        skipped (0.0)."""
+        if len(self) == 0 or (view.rgb is None and self.config.depth_weight == 0):
             return 0.0
         self.optimizer.zero_grad(set_to_none=True)
         loss = self.loss(view)
         loss.backward()
+        if view.rgb is None:
+            # Its colour gradient is exactly zero; without a gradient Adam skips the colours, where a
+            # zero one would still move them by their momentum from the RGB views.
+            self.params["f_dc"].grad = None
         self._accumulate_screen_gradients(view.camera)
         self.optimizer.step()
         self.iterations += 1

@@ -8,8 +8,8 @@ optimiser refines it later. One entry point, ``seed_keyframe(keyframe, existing,
 Per keyframe:
 
 1. Check the inputs: depth (h, w) float metres matching the ToF intrinsics, RGB (H, W, 3) matching
-   the camera's, a finite pose and proper rotations; anything else raises ``ValueError``. Non-finite,
-   zero and negative depths are invalid pixels, never points.
+   the camera's or None (a depth-only keyframe), a finite pose and proper rotations; anything else
+   raises ``ValueError``. Non-finite, zero and negative depths are invalid pixels, never points.
 2. Flying pixels (``consistent_pixels``): a ToF pixel that straddles a depth discontinuity reports a
    depth between the foreground and the background, a point in free space. They are rejected with a
    neighbour-consistency test in inverse depth, which is affine in the pixel coordinates on any
@@ -42,6 +42,11 @@ Per keyframe:
    of the spacing covers a square grid without holes), normal semi-axis ``normal_semi_axis_m``;
    opacity ``opacity``; colour bilinearly sampled where the mean projects into the RGB camera,
    ``neutral_rgb`` elsewhere. At most ``max_new_per_frame``, nearest first.
+
+Depth-only keyframes (``rgb`` None: no camera, or no camera image near the depth frame) seed exactly
+the geometry the same depth frame seeds with an image: steps 2-6 read only the depth, the pose and the
+ToF mount. Only the colour differs: every Gaussian of such a keyframe is ``neutral_rgb`` (grey by
+default), for refinement to colour from the RGB keyframes that see it later, if any.
 
 Timing (per ToF frame at several map sizes)::
 
@@ -98,7 +103,8 @@ class SeedingConfig:
         explained_candidates: at most this many nearest candidates per point. Default 8.
         explained_min_opacity: Gaussians more transparent than this explain nothing. Default 0.05.
         opacity: opacity of new Gaussians, in (0, 1). Default 0.9.
-        neutral_rgb: colour (RGB in [0, 1]) of points outside the RGB camera's view. Default grey.
+        neutral_rgb: colour (RGB in [0, 1]) of points outside the RGB camera's view, and of every
+            Gaussian of a depth-only keyframe. Default grey (0.5, 0.5, 0.5).
         max_new_per_frame: cap on new Gaussians per keyframe, nearest kept. Default 20000.
     """
 
@@ -282,7 +288,9 @@ class Seeder:
         R = np.stack([lf.tangent, _cross(lf.normal, lf.tangent), lf.normal], axis=2)  # columns: local x, y, z
         a_t = np.clip(c.tangential_factor * lf.spacing, c.min_tangential_m, c.max_tangential_m)
         semi = np.stack([a_t, a_t, np.full(len(idx), c.normal_semi_axis_m)], axis=1)
-        colours = sample_colours(rgb, keyframe.rgb_camera, means, np.asarray(c.neutral_rgb, float))
+        # a depth-only keyframe (rgb None) has no camera to sample: neutral grey throughout
+        colours = sample_colours(rgb, keyframe.rgb_camera if rgb is not None else None, means,
+                                 np.asarray(c.neutral_rgb, float))
         new = Gaussians.from_geometry(means, matrix_to_quat_wxyz(R), semi, np.full(len(idx), c.opacity),
                                       colours)
         stats["n_new"] = len(new)
@@ -340,6 +348,9 @@ def _checked_inputs(kf: Keyframe) -> tuple[np.ndarray, np.ndarray | None]:
                          "(convert integer depth with its depth factor first)")
     rgb = kf.rgb
     if rgb is not None:
+        if kf.rgb_mount is None:
+            raise ValueError(f"keyframe t={kf.t_s}: an RGB image needs its rgb_mount (None is for depth-only "
+                             "keyframes, whose rgb is None)")
         _check_mount(kf.rgb_mount, "rgb_mount")
         rgb = np.asarray(rgb)
         kc = kf.rgb_mount.intrinsics
@@ -632,11 +643,11 @@ def _logit(p: float) -> float:
     return math.log(p / (1 - p))
 
 
-def sample_colours(rgb: np.ndarray | None, cam: Camera, points: np.ndarray, neutral: np.ndarray) -> np.ndarray:
+def sample_colours(rgb: np.ndarray | None, cam: Camera | None, points: np.ndarray, neutral: np.ndarray) -> np.ndarray:
     """Colours (N,3) in [0,1]: the RGB image (H,W,3 float [0,1]) sampled bilinearly where the points
-    project inside it (in front of the camera), `neutral` elsewhere. No occlusion test: a point the
-    ToF sees but the RGB camera does not takes the colour of what is in front of it, for the
-    optimiser to correct."""
+    project inside it (in front of the camera), `neutral` elsewhere, and everywhere without an image
+    (rgb None, a depth-only keyframe; cam is then unused). No occlusion test: a point the ToF sees but
+    the RGB camera does not takes the colour of what is in front of it, for the optimiser to correct."""
     out = np.tile(neutral, (len(points), 1))
     if rgb is None or len(points) == 0:
         return out

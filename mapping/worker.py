@@ -12,8 +12,9 @@ daemon-side handle that feeds it keyframes, watches it and restarts it.
     follower.stop(); worker.stop(save_path="map.ply")
 
 Process boundary (SPEC.md section 2): the parent and the child exchange only keyframes (plain
-arrays and frozen dataclasses), small tuples of numbers and strings, and the map itself through the
-shared-memory snapshot segment (`mapping.snapshot`). The parent creates and owns that segment, so it
+arrays and frozen dataclasses; a depth-only keyframe's rgb and rgb_mount are None), small tuples of
+numbers and strings, and the map itself through the shared-memory snapshot segment
+(`mapping.snapshot`). The parent creates and owns that segment, so it
 outlives any worker: if the worker dies, the last snapshot stays readable, the filter keeps using it,
 and the restarted worker is seeded from it (its geometry and colour; higher SH coefficients and the
 work since the last publish, at most 1 / publish_max_hz of mapping, are lost).

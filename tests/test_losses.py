@@ -1,11 +1,12 @@
-"""mapping.losses: SSIM against an independent scipy implementation, the depth term's masking, PSNR."""
+"""mapping.losses: SSIM against an independent scipy implementation, the depth term's masking, PSNR, a view's loss with
+and without its image."""
 
 import numpy as np
 import pytest
 import torch
 from scipy import ndimage
 
-from mapping.losses import SSIM_C1, SSIM_C2, depth_loss, photometric_loss, psnr, ssim
+from mapping.losses import SSIM_C1, SSIM_C2, depth_loss, photometric_loss, psnr, ssim, view_loss
 
 
 def _ssim_scipy(x: np.ndarray, y: np.ndarray) -> float:
@@ -62,3 +63,22 @@ def test_psnr_of_known_error():
     x = torch.zeros(10, 10, 3)
     assert psnr(x, x + 0.1) == pytest.approx(20.0)
     assert psnr(x, x) == float("inf")
+
+
+def test_view_loss_of_a_depth_only_view_is_the_depth_term_alone():
+    rng = np.random.default_rng(3)
+    img, ref = (torch.tensor(rng.uniform(size=(12, 16, 3)), dtype=torch.float32) for _ in range(2))
+    depth = torch.tensor(rng.uniform(1.0, 3.0, (12, 16)), dtype=torch.float32)
+    alpha = torch.tensor(rng.uniform(0.2, 1.0, (12, 16)), dtype=torch.float32)
+    tof = torch.tensor(np.where(rng.uniform(size=(12, 16)) < 0.8, rng.uniform(1.0, 3.0, (12, 16)), 0.0),
+                       dtype=torch.float32)
+    d = depth_loss(depth, alpha, tof)
+    assert float(view_loss(img, depth, alpha, ref, tof, 0.2, 0.5)) == pytest.approx(
+        float(photometric_loss(img, ref, 0.2) + 0.5 * d), rel=1e-6)
+    assert float(view_loss(img, depth, alpha, None, tof, 0.2, 0.5)) == pytest.approx(0.5 * float(d), rel=1e-6)
+    # no image and no depth weight: nothing to learn, a zero that still backpropagates
+    img.requires_grad_(True)
+    depth.requires_grad_(True)
+    zero = view_loss(img, depth, alpha, None, tof, 0.2, 0.0)
+    zero.backward()
+    assert float(zero.detach()) == 0.0 and img.grad is None and torch.count_nonzero(depth.grad) == 0

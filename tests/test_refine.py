@@ -101,3 +101,99 @@ def test_training_view_reprojects_tof_depth_into_the_rgb_camera():
     assert covered.float().mean() > 0.9
     np.testing.assert_allclose(view.depth_m[covered].numpy(), 2.0, atol=1e-5)
     assert math.isclose(view.camera.intrinsics.fx, 20.0)
+
+
+# --- depth-only keyframes (no camera image): the depth term only ---------------------------------------
+
+
+def _depth_loss_reference(depth: np.ndarray, alpha: np.ndarray, tof: np.ndarray) -> float:
+    """mapping.losses.depth_loss written out: expected depth where the render covers the pixel, else the
+    accumulated depth against alpha * ToF; the mean absolute error over the valid ToF pixels."""
+    covered = alpha > 0.5
+    err = np.where(covered, depth / np.where(covered, alpha, 1.0) - tof, depth - alpha * tof)
+    return float(np.abs(err[tof > 0]).mean())
+
+
+def test_training_view_of_a_depth_only_keyframe_is_the_tof_camera_without_an_image():
+    from mapping.camera import Keyframe, SensorMount
+
+    k_tof = Intrinsics(40.0, 40.0, 19.5, 14.5, 40, 30)
+    mount = SensorMount(k_tof, t_cam_in_body_m=np.array([0.1, 0.0, 0.0]))
+    kf = Keyframe(0.0, np.zeros(3), np.array([1.0, 0, 0, 0]), None, None, np.full((30, 40), 2.0, np.float32), mount)
+    view = TrainingView.from_keyframe(kf, render_scale=0.5)
+    assert view.rgb is None and not view.has_rgb
+    assert view.camera.intrinsics == k_tof.scaled(0.5)
+    np.testing.assert_allclose(view.camera.centre_ned, [0.1, 0.0, 0.0], atol=1e-12)
+    covered = view.depth_m > 0
+    assert covered.float().mean() > 0.9
+    np.testing.assert_allclose(view.depth_m[covered].numpy(), 2.0, atol=1e-5)
+
+
+def test_a_depth_only_view_trains_the_geometry_on_its_depth_and_leaves_the_colours_alone():
+    cfg = RefineConfig(backend="cpu", densify_every=0, lr_means_m=2e-3)
+    truth = _gaussians()
+    rgb_view = _view(truth, cfg)
+    depth_view = TrainingView(CAM, None, rgb_view.depth_m, 0.0)
+    start = Gaussians(truth.means + [0.0, 0.0, 0.1], truth.log_scales, truth.quats_wxyz, truth.opacity_logits,
+                      np.zeros_like(truth.f_dc), truth.f_rest)  # 10 cm too far, every colour grey
+    ref = Refiner(start, cfg)
+    for _ in range(3):  # RGB steps first: the colours have momentum now
+        ref.step(rgb_view)
+    with torch.no_grad():
+        r = ref.render(CAM)
+        expected = cfg.depth_weight * _depth_loss_reference(r.depth.numpy(), r.alpha.numpy(), depth_view.depth_m.numpy())
+        assert float(ref.loss(depth_view)) == pytest.approx(expected, rel=1e-5)
+        assert float(ref.loss(rgb_view)) > expected + 1e-3  # the photometric terms are not in it
+    colours = ref.params["f_dc"].detach().clone()
+    colour_state = {k: v.clone() for k, v in ref.optimizer.state[ref.params["f_dc"]].items()}
+    losses = [ref.step(depth_view) for _ in range(40)]
+    assert torch.equal(ref.params["f_dc"].detach(), colours)
+    for k, v in ref.optimizer.state[ref.params["f_dc"]].items():
+        assert torch.equal(v, colour_state[k]), k
+    assert losses[-1] < 0.5 * losses[0]
+    z_err = np.abs(ref.gaussians().means[:, 2] - truth.means[:, 2]).mean()
+    assert z_err < 0.5 * 0.1
+
+
+def test_a_depth_only_view_with_no_depth_weight_is_skipped():
+    cfg = RefineConfig(backend="cpu", densify_every=0, depth_weight=0.0)
+    truth = _gaussians()
+    ref = Refiner(truth, cfg)
+    before = ref.gaussians()
+    assert ref.step(TrainingView(CAM, None, _view(truth, cfg).depth_m, 0.0)) == 0.0
+    assert ref.iterations == 0 and np.array_equal(ref.gaussians().means, before.means)
+
+
+def test_refinement_over_a_buffer_mixing_rgb_and_depth_only_keyframes_runs_and_never_colours_from_no_image():
+    from mapping.camera import Keyframe
+    from mapping.mapper import Mapper, MapperConfig
+    from sitl_tests.flights import keyframe_from_rig
+    from sitl_tests.scenes import load_scene
+    from sitl_tests.sensors import SensorRig, default_tof
+
+    rig = SensorRig(load_scene("wall"), tof=default_tof(noise_std_m=0.0))
+    level = np.array([1.0, 0, 0, 0])
+    with_rgb = keyframe_from_rig(rig, 0.0, [0.0, 0.0, -1.5], level)
+    seen = keyframe_from_rig(rig, 1.0, [0.5, 0.3, -1.5], level)
+    grey = Keyframe(seen.t_s, seen.p_ned, seen.q_body_to_ned_wxyz, None, None, seen.depth_m, seen.depth_mount)
+    cfg = MapperConfig(refine=RefineConfig(backend="cpu", densify_every=4), render_scale=0.25)
+
+    only_grey = Mapper(cfg)
+    assert only_grey.add_keyframe(grey) > 0
+    seeded = only_grey.gaussians()
+    only_grey.refine(6)
+    assert len(only_grey.last_losses) == 6 and all(math.isfinite(x) for x in only_grey.last_losses)
+    after = only_grey.gaussians()
+    np.testing.assert_array_equal(seeded.colours(), 0.5)
+    np.testing.assert_allclose(after.colours(), 0.5, atol=1e-6)  # still the seeded grey (clones copy it)
+    n = min(len(after), len(seeded))
+    assert not np.array_equal(after.means[:n], seeded.means[:n])  # the depth term did move the geometry
+
+    mixed = Mapper(cfg)
+    mixed.add_keyframe(with_rgb)
+    mixed.add_keyframe(grey)
+    assert [v.has_rgb for v in mixed.views] == [True, False]
+    assert mixed.views[1].camera.intrinsics == grey.depth_mount.intrinsics.scaled(0.25)
+    mixed.refine(12)
+    assert len(mixed.last_losses) == 12 and all(math.isfinite(x) for x in mixed.last_losses)
+    assert len(mixed) > 0 and np.isfinite(mixed.gaussians().means).all()

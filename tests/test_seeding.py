@@ -1,5 +1,6 @@
 """mapping.seeding: Gaussians from ToF depth land on the surfaces the sensor saw, in the right frame."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -349,6 +350,39 @@ def test_a_keyframe_without_rgb_gets_neutral_colours():
     kf = _flat_keyframe(_plane())
     kf = Keyframe(kf.t_s, kf.p_ned, kf.q_body_to_ned_wxyz, None, kf.rgb_mount, kf.depth_m, kf.depth_mount)
     np.testing.assert_allclose(seed_keyframe(kf).colours(), 0.5, atol=1e-6)
+
+
+def _depth_only(kf: Keyframe) -> Keyframe:
+    return Keyframe(kf.t_s, kf.p_ned, kf.q_body_to_ned_wxyz, None, None, kf.depth_m, kf.depth_mount)
+
+
+def test_a_depth_only_keyframe_seeds_the_same_geometry_as_with_its_image_only_grey(wall_keyframe, wall_seeds):
+    """The checkered wall seen through the offset ToF, once with its camera image and once without."""
+    grey = Seeder().seed(_depth_only(wall_keyframe))
+    assert dataclasses.asdict(grey.stats) | {"elapsed_s": 0} == dataclasses.asdict(wall_seeds.stats) | {"elapsed_s": 0}
+    a, b = wall_seeds.new, grey.new
+    for name in ("means", "log_scales", "quats_wxyz", "opacity_logits"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
+    np.testing.assert_array_equal(b.colours(), np.full((len(b), 3), 0.5))  # SeedingConfig.neutral_rgb
+    assert np.ptp(a.colours()) > 0.2  # with the image: the checker's colours
+
+
+def test_a_depth_only_keyframe_is_explained_by_the_map_as_its_image_would_be(wall_keyframe):
+    rig = _offset_rig(_tilted_wall_scene(), seed=3)
+    moved = keyframe_from_rig(rig, 0.5, BODY_P + [0.3, -0.4, 0.0], quat_from_euler_wxyz(0.0, 0.0, math.radians(35.0)))
+    seeder = Seeder()
+    existing = seeder.seed(wall_keyframe).new
+    with_rgb, grey = seeder.seed(moved, existing), seeder.seed(_depth_only(moved), existing)
+    assert 0 < grey.stats.n_new < grey.stats.n_voxels and grey.stats.n_explained > 0
+    assert grey.stats.n_new == with_rgb.stats.n_new and grey.stats.n_explained == with_rgb.stats.n_explained
+    np.testing.assert_array_equal(grey.new.means, with_rgb.new.means)
+
+
+def test_an_rgb_image_without_its_mount_is_refused():
+    kf = _flat_keyframe(_plane())
+    bad = Keyframe(kf.t_s, kf.p_ned, kf.q_body_to_ned_wxyz, kf.rgb, None, kf.depth_m, kf.depth_mount)
+    with pytest.raises(ValueError, match="rgb_mount"):
+        Seeder().seed(bad)
 
 
 @pytest.mark.parametrize("kw, key", [

@@ -296,6 +296,35 @@ def test_a_process_that_exits_without_stop_is_not_held_by_a_keyframe_stuck_in_th
     assert done.returncode == 0 and "exiting 1" in done.stdout, done.stdout + done.stderr
 
 
+def test_the_worker_maps_depth_only_keyframes_among_rgb_ones_with_the_real_mapper(worker):
+    from mapping.mapper import MapperConfig
+    from mapping.refine import RefineConfig
+
+    # A wall 2 m ahead. The depth-only keyframe (rgb None across the queue) comes first, so it alone
+    # seeded the first map; the RGB one sees the wall further east; refinement then runs on both.
+    k = Intrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
+    wall = np.full((48, 64), 2.0, np.float32)
+    level = np.array([1.0, 0, 0, 0])
+    grey = Keyframe(1.0, np.zeros(3), level, None, None, wall, SensorMount(k))
+    coloured = Keyframe(2.0, np.array([0.0, 3.0, 0.0]), level, np.full((48, 64, 3), 200, np.uint8), SensorMount(k),
+                        wall, SensorMount(k))
+    w = worker(mapper_factory="mapping.mapper:Mapper", idle_refine_calls=3, refine_iterations=2,
+               mapper_config=MapperConfig(refine=RefineConfig(backend="cpu", densify_every=0), render_scale=0.5))
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(grey)
+    _until(w, lambda: w.counters()["keyframes_mapped"] == 1, what="the depth-only keyframe mapped")
+    view, _ = w.reader.read_copy()
+    n_grey = view.count
+    assert n_grey > 0 and np.allclose(view.means[:, 0], 2.0, atol=0.05)
+    w.submit(coloured)
+    _until(w, lambda: w.counters()["keyframes_mapped"] == 2, what="the RGB keyframe mapped")
+    published = w.counters()["snapshots_published"]
+    _until(w, lambda: w.counters()["snapshots_published"] > published, what="a refined map published")
+    c = w.counters()
+    assert c["mapper_errors"] == 0 and c["alive"] and c["gaussians"] > n_grey, c
+
+
 def test_a_map_bigger_than_the_capacity_is_refused_and_reported(worker):
     w = worker(capacity=2 * PER_KEYFRAME)
     w.start()
