@@ -672,7 +672,9 @@ def _keyframes(v, key):
 
 @dataclass(frozen=True)
 class SensorsConfig:
-    """Sensor intake: sources, mounts, time matching, staleness, keyframe selection."""
+    """Sensor intake: sources, mounts, time matching, staleness, keyframe selection. The map's geometry
+    needs the depth source only: without a camera (or while it delivers nothing) keyframes are
+    depth-only, mapped grey (companion.sensor_intake)."""
 
     camera: CameraConfig = _setting(None, lambda v, k: _build(CameraConfig, v, k), CameraConfig)
     depth: DepthConfig = _setting(None, lambda v, k: _build(DepthConfig, v, k), DepthConfig)
@@ -699,7 +701,9 @@ class SensorsConfig:
             return f"replay {self.replay_dir} at {self.replay_rate:g}x"
         if not self.enabled:
             return "none (the map does not grow)"
-        cam = "off" if self.camera.source is None else repr(self.camera.source)
+        # without a camera, keyframes are depth-only (companion.sensor_intake) unless the depth stream
+        # carries RGB frames, as the simulator's does
+        cam = repr(self.camera.source) if self.camera.source is not None else "off (grey map unless depth carries RGB)"
         tof = "off" if self.depth.stream is None else str(self.depth.stream)
         return f"camera {cam}, depth {tof}, pairing {self.pairing_tolerance_s:g} s, stale after {self.stale_timeout_s:g} s"
 

@@ -7,8 +7,10 @@
 
 Tasks: the keyframe loop (every source's frames, paired and posed by `SensorIntake`, offered to the
 keyframe selector, submitted to the worker without waiting); a watch at 2 Hz (worker deaths and
-restarts, sources that went stale or came back: each a STATUSTEXT once); TIMESYNC requests to the
-vehicle for the clock offset. The map reaches the filter through `OnlineMap`'s follower thread.
+restarts, sources that went stale or came back: each a STATUSTEXT once; a stale depth source stops
+the map from growing, a stale camera only takes its colour: keyframes are then made from depth
+alone, `stale_report`); TIMESYNC requests to the vehicle for the clock offset. The map reaches the
+filter through `OnlineMap`'s follower thread.
 """
 
 from __future__ import annotations
@@ -24,6 +26,18 @@ from .sensor_intake import build_pose_history, build_sensor_intake, build_source
 
 log = structlog.get_logger("safer_splat")
 WATCH_PERIOD_S = 0.5
+
+
+def stale_report(name: str, sources) -> tuple[str, dict]:
+    """The STATUSTEXT and the sensor_stale log fields for source `name` gone stale (or never heard
+    from). A camera (a source of RGB only, `FrameSource.kinds`) beside a depth source takes only the
+    colour with it: keyframes are then made from depth alone (`companion.sensor_intake`). Any other
+    source is the map's depth: without it the map stops growing."""
+    kinds = {s.name: s.kinds for s in sources}
+    if "depth" not in kinds.get(name, ("depth",)) and any("depth" in k for n, k in kinds.items() if n != name):
+        return (f"{name} stream stopped: depth only, no colour",
+                {"missing": "camera images", "effect": "keyframes from depth only: the geometry grows, without colour"})
+    return f"{name} stream stopped: map not growing", {}
 
 
 class Perception:
@@ -89,8 +103,9 @@ class Perception:
                 say(ev.text, ev.severity)
             stale = set(self.intake.stale_sources())
             for name in sorted(stale - self._stale):
-                log.warning("sensor_stale", source=name)
-                say(f"{name} stream stopped: map not growing", "warning")
+                text, fields = stale_report(name, self.sources)
+                log.warning("sensor_stale", source=name, **fields)
+                say(text, "warning")
             for name in sorted(self._stale - stale):
                 log.info("sensor_back", source=name)
                 say(f"{name} stream back: mapping", "info")

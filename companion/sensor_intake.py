@@ -5,20 +5,35 @@ For each depth frame (the geometry the map is built from, so its instant is the 
 1. its timestamp goes to the vehicle clock: as is for "vehicle" frames, through the TIMESYNC estimate
    for "companion" frames (refused while the offset is unknown or its error bound exceeds
    `max_clock_error_s`: a pose from the wrong instant puts obstacles in the wrong place);
-2. it is paired with the RGB frame nearest in time, within `pairing_tolerance_s`;
+2. it is paired with the RGB frame nearest in time, within `pairing_tolerance_s`; without a partner
+   it goes on as a depth-only frame (below);
 3. the body pose at its timestamp is interpolated from the odometry (`PoseHistory.pose_at`);
 4. the pose is offered to the `mapping.keyframes.KeyframeSelector`; a selected frame becomes a
    `mapping.camera.Keyframe` with the configured mounts (intrinsics and body-to-sensor extrinsics).
 
+Depth-only keyframes: the safety filter needs the geometry, and the geometry comes from the depth
+alone, so the map never waits for the camera. A depth frame without an RGB partner becomes a keyframe
+with ``rgb`` None (mapped grey, refined on its depth only) unless depth frames are finding partners
+(one did within `stale_timeout_s`, `pairing_rgb()`): then it is dropped as "unpaired", because a
+paired frame, and an RGB keyframe, is a frame or two away. So with no camera, with a camera that
+never delivers or stops, or with one whose frames never come within the tolerance, keyframes are
+depth-only from at most `stale_timeout_s` after the last pairing on; when pairing resumes, so do RGB
+keyframes. Counted: `keyframes_rgb`, `keyframes_depth_only` (`counters()`).
+
 A depth frame usually arrives before the odometry sample after it, and sometimes before its RGB
 partner: it waits (at most `frame_wait_s`, at most `max_pending` frames) until the pose can be
 interpolated and no closer RGB frame can still come, and is then used or dropped (counted by reason).
-The RGB image is taken as it is, although it was exposed up to `pairing_tolerance_s` away from the
-depth image (at 2 m/s and 20 ms, colours land up to 4 cm off; the geometry is not affected).
+It waits for RGB only while RGB frames arrive (one within `stale_timeout_s`, or, before the first,
+since the first source was registered: a stream that sends each RGB frame after its depth frame
+pairs from its first frame on, and a depth-only sensor costs at most `frame_wait_s` per frame in its
+first `stale_timeout_s`). The RGB image is taken as it is, although it was exposed up to
+`pairing_tolerance_s` away from the depth image (at 2 m/s and 20 ms, colours land up to 4 cm off;
+the geometry is not affected).
 
 Staleness: `stale_sources(now)` names the sources that delivered nothing for `stale_timeout_s`.
-Without frames no keyframes come and the map stops growing; the filter keeps protecting against
-what is mapped, and the daemon reports it (STATUSTEXT).
+Without depth frames no keyframes come and the map stops growing; without RGB frames keyframes are
+depth-only (no colour). The filter keeps protecting against what is mapped, and the daemon reports
+either (STATUSTEXT).
 
 Usage in the daemon::
 
@@ -62,12 +77,14 @@ DROP_REASONS = ("no_clock", "clock_uncertain", "unpaired", "no_pose", "size_mism
 class IntakeConfig:
     """How frames become keyframes (module docstring).
 
-    pairing_tolerance_s: the RGB frame must be this close in time to the depth frame, s.
+    pairing_tolerance_s: the RGB frame must be this close in time to the depth frame, s (without
+        one, a depth-only keyframe or, while other frames pair, a drop: module docstring).
     frame_wait_s: longest wait of a depth frame for its pose, partner or clock offset, s.
     max_pending: depth frames waiting at most (the oldest is dropped beyond).
     max_clock_error_s: companion-clock frames are refused while the clock offset's error bound is
         larger, s.
-    stale_timeout_s: a source with no frame for this long is stale, s.
+    stale_timeout_s: a source with no frame for this long is stale, s; also how long after the last
+        RGB frame depth frames wait for partners, and after the last pairing drop unpaired ones.
     rgb_buffer: RGB frames kept for pairing.
     keyframes: the selector's thresholds (mapping.keyframes.KeyframeConfig).
     """
@@ -105,20 +122,26 @@ class SensorIntake:
         self.selector = KeyframeSelector(self.config.keyframes)
         self._clock = clock
         self._rgb: collections.deque[SensorFrame] = collections.deque(maxlen=max(1, self.config.rgb_buffer))
+        self._rgb_seen_s: float | None = None  # last RGB frame taken, or the first registration (companion s)
+        self._paired_s = -math.inf  # when a depth frame last found its RGB partner (companion s)
         self._pending: collections.deque[_Pending] = collections.deque()
         self._last_frame: dict[str, float] = {}  # source -> arrival (companion s) of its last frame
         self._registered: dict[str, float] = {}  # source -> when it was registered
         # (t_s vehicle, depth frame arrival, selected) of the recent keyframes, companion monotonic s:
         # the first two stages of the keyframe -> filter latency (`recent_keyframe_times`).
         self._keyframe_times: collections.deque[tuple[float, float, float]] = collections.deque(maxlen=256)
-        self._c = {"frames": 0, "frames_rgb": 0, "frames_depth": 0, "paired": 0, "offered": 0, "selected": 0,
+        self._c = {"frames": 0, "frames_rgb": 0, "frames_depth": 0, "paired": 0, "depth_only": 0, "offered": 0,
+                   "selected": 0, "keyframes_rgb": 0, "keyframes_depth_only": 0,
                    "dropped": {r: 0 for r in DROP_REASONS}, "no_pose_reasons": {}, "per_source": {}}
 
     # -- frames in -------------------------------------------------------------------------------------
 
     def register_source(self, name: str, now_s: float | None = None) -> None:
         """Watch `name` for staleness from now on, before its first frame."""
-        self._registered.setdefault(name, self._now(now_s))
+        now = self._now(now_s)
+        self._registered.setdefault(name, now)
+        if self._rgb_seen_s is None:
+            self._rgb_seen_s = now  # RGB may come: depth frames wait for it (module docstring)
 
     def add(self, frame: SensorFrame, now_s: float | None = None) -> list[Keyframe]:
         """Take one frame (arrived at now_s, companion monotonic); returns the keyframes now ready."""
@@ -136,6 +159,7 @@ class SensorIntake:
                 self._drop("size_mismatch")
             else:
                 self._rgb.append(frame)
+                self._rgb_seen_s = now
         elif frame.kind == "depth":
             self._c["frames_depth"] += 1
             k = self.depth_mount.intrinsics
@@ -159,7 +183,7 @@ class SensorIntake:
         while self._pending:
             entry = self._pending[0]
             final = now - entry.arrival_s >= self.config.frame_wait_s
-            verdict = self._resolve(entry.frame, final)
+            verdict = self._resolve(entry.frame, final, now)
             if verdict == "wait":
                 # Later frames are newer: if this one cannot be resolved yet, neither can they, except
                 # by timing out, which happens to the oldest first.
@@ -170,8 +194,8 @@ class SensorIntake:
                 self._keyframe_times.append((verdict.t_s, entry.arrival_s, now))
         return out
 
-    def _resolve(self, depth: SensorFrame, final: bool):
-        """'wait', None (dropped, counted) or the Keyframe."""
+    def _resolve(self, depth: SensorFrame, final: bool, now: float):
+        """'wait', None (dropped or not selected, counted) or the Keyframe, RGB or depth-only."""
         cfg = self.config
         t = self._vehicle_t(depth)
         if isinstance(t, str):
@@ -186,10 +210,14 @@ class SensorIntake:
             newest = max(newest, tr)
             if abs(tr - t) < best_dt:
                 best, best_dt = rgb, abs(tr - t)
-        if newest < t + cfg.pairing_tolerance_s and not final:
+        if newest < t + cfg.pairing_tolerance_s and not final and self._rgb_arriving(now):
             return "wait"  # a closer RGB frame may still come
-        if best is None or best_dt > cfg.pairing_tolerance_s:
-            return self._drop("unpaired")
+        partner = best if best is not None and best_dt <= cfg.pairing_tolerance_s else None
+        if partner is not None:
+            if math.isfinite(now):  # not the last call of a replay, poll(inf)
+                self._paired_s = now
+        elif self.pairing_rgb(now):
+            return self._drop("unpaired")  # the camera pairs: an RGB keyframe is a frame or two away
         newest_pose = self.poses.newest_t
         if (newest_pose is None or newest_pose < t) and not final:
             return "wait"
@@ -201,13 +229,25 @@ class SensorIntake:
                 if n > before.get(r, 0):
                     reasons[r] = reasons.get(r, 0) + 1
             return self._drop("no_pose")
-        self._c["paired"] += 1
+        self._c["paired" if partner is not None else "depth_only"] += 1
         p, q = pose
         self._c["offered"] += 1
         if not self.selector.offer(t, p, q):
             return None
         self._c["selected"] += 1
-        return Keyframe(t, p, q, best.image, self.rgb_mount, depth.image, self.depth_mount)
+        if partner is None:
+            self._c["keyframes_depth_only"] += 1
+            return Keyframe(t, p, q, None, None, depth.image, self.depth_mount)
+        self._c["keyframes_rgb"] += 1
+        return Keyframe(t, p, q, partner.image, self.rgb_mount, depth.image, self.depth_mount)
+
+    def _rgb_arriving(self, now: float) -> bool:
+        return self._rgb_seen_s is not None and now - self._rgb_seen_s <= self.config.stale_timeout_s
+
+    def pairing_rgb(self, now_s: float | None = None) -> bool:
+        """Whether depth frames are finding RGB partners (one did within stale_timeout_s): while they
+        do, an unpaired depth frame is dropped; otherwise it becomes a depth-only keyframe."""
+        return self._now(now_s) - self._paired_s <= self.config.stale_timeout_s
 
     def _vehicle_t(self, frame: SensorFrame) -> float | str:
         if frame.clock == "vehicle":
@@ -247,10 +287,12 @@ class SensorIntake:
         return list(self._keyframe_times)
 
     def counters(self) -> dict:
-        """frames (+ per kind, per source), paired, offered, selected (= keyframes made), dropped by
-        reason, no_pose_reasons (PoseHistory refusals), pending."""
+        """frames (+ per kind, per source), paired (depth frames with an RGB partner and a pose),
+        depth_only (without a partner, with a pose), offered (the two), selected (= keyframes made:
+        keyframes_rgb + keyframes_depth_only), dropped by reason, no_pose_reasons (PoseHistory
+        refusals), pending, pairing_rgb (now)."""
         c = self._c
-        return {**{k: v for k, v in c.items() if not isinstance(v, dict)},
+        return {**{k: v for k, v in c.items() if not isinstance(v, dict)}, "pairing_rgb": self.pairing_rgb(),
                 "dropped": dict(c["dropped"]), "no_pose_reasons": dict(c["no_pose_reasons"]),
                 "per_source": dict(c["per_source"]), "pending": len(self._pending),
                 "no_pose": c["dropped"]["no_pose"]}

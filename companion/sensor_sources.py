@@ -3,8 +3,9 @@
 Every source is a `FrameSource`: an async iterator of `SensorFrame`s (``async for f in
 src.frames()``) with per-source counters (``src.counters(now_s)``). The daemon runs one task per
 source and hands the frames to `companion.sensor_intake`, which pairs them, times them against the
-odometry and makes keyframes for the mapping worker. A source that stops delivering only stops the
-map from growing; the filter keeps protecting against what is mapped (`SensorIntake.stale_sources`).
+odometry and makes keyframes for the mapping worker. A depth source that stops delivering only stops
+the map from growing, a camera that stops only its colour (keyframes are then made from depth alone);
+the filter keeps protecting against what is mapped (`SensorIntake.stale_sources`).
 
 Sources:
 
@@ -119,7 +120,10 @@ class SourceCounters:
 
 
 class FrameSource(abc.ABC):
-    """A sensor source (module docstring). Subclasses implement `frames()`."""
+    """A sensor source (module docstring). Subclasses implement `frames()`. `kinds`: the kinds of
+    frame it can deliver (a camera only "rgb": without it the map still grows, from depth alone)."""
+
+    kinds: tuple[str, ...] = KINDS
 
     def __init__(self, name: str, clock: Callable[[], float] = time.monotonic):
         self.name = name
@@ -160,6 +164,8 @@ class VideoCaptureSource(FrameSource):
     dropped and counted when full). capture_factory(source, api) -> an object with isOpened(), read(),
     get(prop) and release() (tests give a fake one).
     """
+
+    kinds = ("rgb",)
 
     def __init__(self, source: int | str, name: str = "camera", latency_s: float = 0.0, reconnect_s: float = 1.0,
                  queue_size: int = 2, capture_factory: Callable | None = None,

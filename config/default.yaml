@@ -222,15 +222,19 @@ logging:
   level: info
 
 # Sensor intake: the camera and ToF images the map is built from, matched to the odometry by time.
-# Without any source the map is only what it starts from (map.source). If a configured source stops
-# delivering, the map stops growing, the filter keeps protecting against what is mapped, and the
-# daemon says so (STATUSTEXT).
+# Without any source the map is only what it starts from (map.source). The geometry the filter needs
+# comes from the ToF depth alone: without a camera, or while it delivers nothing, keyframes are made
+# from depth only (mapped grey, refined on depth only), so protection never depends on the camera.
+# If the depth source stops delivering, the map stops growing; if only the camera stops, the map
+# keeps growing without colour. Either way the filter keeps protecting against what is mapped and
+# the daemon says so (STATUSTEXT "... stream stopped: map not growing" / "... depth only, no colour").
 sensors:
   # The RGB camera, read through OpenCV (cv2.VideoCapture) in a thread of its own.
   camera:
-    # null (no camera); a device index 0..63 as a number (0 = /dev/video0); a video file (replayed at
-    # its frame rate, then from the start again); an rtsp:// or http(s):// URL; or a GStreamer pipeline
-    # ending in appsink (needs an OpenCV built with GStreamer). Images are stamped on arrival.
+    # null (no camera: depth-only keyframes, a grey map, unless the depth stream carries RGB frames);
+    # a device index 0..63 as a number (0 = /dev/video0); a video file (replayed at its frame rate,
+    # then from the start again); an rtsp:// or http(s):// URL; or a GStreamer pipeline ending in
+    # appsink (needs an OpenCV built with GStreamer). Images are stamped on arrival.
     source: null
     # Exposure-to-arrival latency subtracted from the arrival time, s, in [0, 1]. Measure it per camera.
     latency_s: 0.0
@@ -289,6 +293,9 @@ sensors:
   # Replay speed, a multiple of real time, in [0, 100]; 0 = as fast as the mapper takes them.
   replay_rate: 1.0
   # A depth frame is paired with the RGB frame nearest in time, at most this far apart, s, in (0, 0.5].
+  # A depth frame without a partner becomes a depth-only keyframe (geometry, no colour), except while
+  # other depth frames are finding partners (one did within stale_timeout_s): it is then dropped and
+  # counted as unpaired, since a paired frame is a frame or two away.
   pairing_tolerance_s: 0.02
   # Longest a depth frame waits for its RGB partner, its pose (odometry after it) or the clock offset
   # before it is used as it is or dropped (counted), s, in (0, 5].
@@ -308,8 +315,10 @@ sensors:
   # Without TIMESYNC answers the offset comes from ODOMETRY stamps, assuming the quickest ODOMETRY
   # takes at most this long from the estimator to the companion, s, in (0, 1].
   odometry_latency_s: 0.02
-  # A source with no frame for this long is stale: the map stops growing and the daemon says so, s,
-  # in (0, 60].
+  # A source with no frame for this long is stale and the daemon says so: a stale depth source stops
+  # the map from growing; with the camera stale, keyframes are depth-only. Also: depth frames wait for
+  # an RGB partner only while an RGB frame came within this time (or, before the first one, since the
+  # start), and are made depth-only keyframes once none found a partner for this long. s, in (0, 60].
   stale_timeout_s: 1.0
   # Keyframe selection (which paired frames the mapper gets).
   keyframes:

@@ -1,6 +1,7 @@
 """companion.sensor_intake: depth frames are paired with RGB, timed against the odometry (through the clock
 offset for companion-stamped frames), selected and turned into keyframes with the configured mounts;
-everything dropped is counted by reason; silent sources are reported stale. Also the `sensors:` config."""
+without a camera, or once it stops, depth frames alone make (depth-only) keyframes; everything dropped is
+counted by reason; silent sources are reported stale. Also the `sensors:` config."""
 
 from __future__ import annotations
 
@@ -80,12 +81,42 @@ def test_each_keyframe_keeps_when_its_depth_frame_arrived_and_when_it_was_select
     assert si.recent_keyframe_times() == [(0.50, 10.02, 10.05)]
 
 
-def test_no_rgb_within_the_tolerance_drops_the_frame_as_unpaired():
+def _body_pose(t):
+    """The pose `poses()` samples, at any t: the interpolation's reference (linear in position, a constant
+    yaw rate, so slerp between samples is exact)."""
+    return np.array([t, 0.0, -1.0]), np.array([math.cos(0.1 * t), 0.0, 0.0, math.sin(0.1 * t)])
+
+
+def _assert_pose(kf):
+    p, q = _body_pose(kf.t_s)
+    np.testing.assert_allclose(kf.p_ned, p, atol=1e-9)
+    np.testing.assert_allclose(kf.q_body_to_ned_wxyz, q, atol=1e-9)
+
+
+def test_a_depth_frame_with_no_rgb_within_the_tolerance_becomes_a_depth_only_keyframe():
     si = intake(pairing_tolerance_s=0.02)
     si.add(rgb(0.40))
     si.add(depth(0.50))
-    assert si.add(rgb(0.60)) == []
-    assert si.counters()["dropped"]["unpaired"] == 1 and si.counters()["pending"] == 0
+    [kf] = si.add(rgb(0.60))  # nothing closer can come: no partner
+    assert kf.rgb is None and kf.rgb_mount is None and not kf.has_rgb and kf.rgb_camera is None
+    assert kf.t_s == 0.50 and kf.depth_m[0, 0] == pytest.approx(1.5) and kf.depth_mount is DEPTH_MOUNT
+    _assert_pose(kf)
+    c = si.counters()
+    assert (c["paired"], c["depth_only"], c["selected"], c["keyframes_rgb"], c["keyframes_depth_only"]) == (0, 1, 1, 0, 1)
+    assert c["dropped"]["unpaired"] == 0 and c["pending"] == 0
+
+
+def test_while_depth_frames_find_partners_one_without_is_dropped_as_unpaired():
+    # A paired frame (and an RGB keyframe) is a frame or two away: a grey keyframe would take its place.
+    si = intake(pairing_tolerance_s=0.02, stale_timeout_s=1.0)
+    si.add(rgb(0.40), now_s=0.0)
+    si.add(rgb(0.45), now_s=0.0)
+    assert len(si.add(depth(0.40), now_s=0.0)) == 1 and si.pairing_rgb(0.0)
+    si.add(depth(0.50), now_s=0.1)
+    assert si.add(rgb(0.60), now_s=0.2) == []
+    c = si.counters()
+    assert c["dropped"]["unpaired"] == 1 and c["keyframes_rgb"] == 1 and c["keyframes_depth_only"] == 0
+    assert not si.pairing_rgb(1.01)  # no partner for stale_timeout_s: depth frames alone make keyframes
 
 
 def test_a_frame_newer_than_the_odometry_waits_for_the_next_pose():
@@ -196,6 +227,103 @@ def test_sources_that_go_quiet_are_stale():
     si.add(rgb(0.6, source="cam"), now_s=2.6)
     assert si.stale_sources(2.7) == ["tof"] and si.last_frame_age_s("cam", 2.7) == pytest.approx(0.1)
     assert si.counters()["per_source"] == {"cam": 2}
+
+
+class Clock:
+    def __init__(self, t=0.0):
+        self.t = t
+
+    def __call__(self):
+        return self.t
+
+
+def test_with_only_a_depth_source_every_depth_frame_makes_a_keyframe_at_its_interpolated_pose():
+    clock = Clock(100.0)
+    si = SensorIntake(RGB_MOUNT, DEPTH_MOUNT, poses(0.0, 4.0), None,
+                      IntakeConfig(keyframes=EVERY_FRAME, frame_wait_s=0.2, stale_timeout_s=1.0), clock=clock)
+    si.register_source("tof")  # at the start (the async driver registers every source)
+    made, late = [], []
+    for k in range(31):  # 10 Hz for 3 s, no RGB ever
+        t = 0.5 + 0.1 * k
+        clock.t = 100.0 + 0.1 * k
+        ready = si.add(depth(t))
+        made += ready
+        if clock.t > 101.0 + 1e-9:  # RGB no longer expected: nothing waits for a partner
+            late.append(bool(ready) and ready[-1].t_s == t)
+    made += si.poll(math.inf)
+    assert [round(kf.t_s, 6) for kf in made] == [round(0.5 + 0.1 * k, 6) for k in range(31)]
+    for kf in made:
+        assert kf.rgb is None and kf.rgb_mount is None and kf.depth_mount is DEPTH_MOUNT
+        assert kf.depth_m[0, 0] == pytest.approx(1.0 + kf.t_s)
+        _assert_pose(kf)
+    assert late and all(late)
+    c = si.counters()
+    assert c["keyframes_depth_only"] == c["selected"] == 31 and c["keyframes_rgb"] == 0
+    assert sum(c["dropped"].values()) == 0 and c["pairing_rgb"] is False
+
+
+def test_the_async_driver_makes_keyframes_from_a_depth_only_source():
+    class DepthOnly(FrameSource):
+        async def frames(self):
+            for k in range(5):
+                yield depth(0.5 + 0.1 * k)
+
+    async def main():
+        si = intake()
+        return [kf async for kf in si.keyframes([DepthOnly("tof")])], si.counters()
+
+    kfs, c = asyncio.run(asyncio.wait_for(main(), 30))
+    assert [round(kf.t_s, 6) for kf in kfs] == [0.5, 0.6, 0.7, 0.8, 0.9]
+    assert all(kf.rgb is None for kf in kfs) and c["keyframes_depth_only"] == 5
+    for kf in kfs:
+        _assert_pose(kf)
+
+
+def test_when_the_camera_stops_mid_flight_depth_frames_go_on_making_keyframes_and_rgb_ones_resume_with_it():
+    clock = Clock()
+    si = SensorIntake(RGB_MOUNT, DEPTH_MOUNT, poses(0.0, 6.0), None,
+                      IntakeConfig(keyframes=EVERY_FRAME, frame_wait_s=0.2, stale_timeout_s=1.0), clock=clock)
+    made = []
+    for k in range(101):  # 20 Hz from t = 0.5 s to 5.5 s; the camera is off from 1.5 s to 3.5 s
+        t = 0.5 + 0.05 * k
+        clock.t = 100.0 + t
+        if not 1.5 < t < 3.5 - 1e-9:
+            made += si.add(rgb(t, value=7))
+        made += si.add(depth(t))
+    made += si.poll(math.inf)
+    times = np.array([kf.t_s for kf in made])
+    with_rgb = np.array([kf.rgb is not None for kf in made])
+    assert np.all(np.diff(times) > 0)
+    for kf in made:
+        _assert_pose(kf)
+        if kf.rgb is not None:
+            assert kf.rgb[0, 0, 0] == 7 and kf.rgb_mount is RGB_MOUNT
+    before, during, after = times <= 1.5 + 1e-9, (times > 1.5 + 1e-9) & (times < 3.5 - 1e-9), times >= 3.5 - 1e-9
+    assert with_rgb[before].all() and before.sum() == 21  # every frame while the camera ran
+    assert not with_rgb[during].any()
+    # Depth-only keyframes from at most stale_timeout_s + frame_wait_s after the last pairing on, then
+    # every frame: the map's geometry keeps growing without the camera.
+    first_grey = times[during].min()
+    assert first_grey <= 1.5 + 1.0 + 0.2 + 0.05 + 1e-9
+    np.testing.assert_allclose(times[during & (times >= first_grey)], np.arange(first_grey, 3.5 - 1e-9, 0.05), atol=1e-9)
+    assert with_rgb[after].all() and after.sum() == 41  # the camera is back: RGB keyframes again
+    c = si.counters()
+    assert c["keyframes_rgb"] == with_rgb.sum() and c["keyframes_depth_only"] == (~with_rgb).sum()
+    assert c["keyframes_rgb"] + c["keyframes_depth_only"] == c["selected"] == len(made)
+    assert c["dropped"]["unpaired"] == 101 - len(made)  # the frames in between, counted
+
+
+def test_a_stale_camera_beside_the_tof_is_reported_as_mapping_without_colour_a_stale_tof_as_no_growth():
+    from companion.perception import stale_report
+
+    both = build_sources(config_from_dict({"sensors": {"camera": {"source": "rtsp://10.0.0.2/stream"},
+                                                       "depth": {"stream": "tcp:127.0.0.1:5600"}}}).sensors)
+    text, fields = stale_report("camera", both)
+    assert text == "camera stream stopped: depth only, no colour" and len(text) <= 50  # one STATUSTEXT
+    assert fields["missing"] == "camera images" and "depth only" in fields["effect"]
+    assert stale_report("tof", both) == ("tof stream stopped: map not growing", {})
+    alone = build_sources(config_from_dict({"sensors": {"camera": {"source": 0}}}).sensors)
+    assert stale_report("camera", alone)[0] == "camera stream stopped: map not growing"  # no depth to map from
 
 
 def test_replay_through_the_intake_gives_the_recordings_keyframes(tmp_path):
@@ -311,6 +439,16 @@ def test_sensors_sources_are_built_from_the_config():
     assert any(line.startswith("sensors: camera 'rtsp://10.0.0.2/stream', depth tcp:127.0.0.1:5600")
                for line in cfg.summary())
     assert config_from_dict({"sensors": {"camera": {"source": 0}}}).sensors.camera.source == 0
+
+
+def test_a_depth_stream_alone_is_a_sensor_setup_and_its_summary_says_the_map_is_grey():
+    cfg = config_from_dict({"sensors": {"depth": {"stream": "tcp:127.0.0.1:5600"}}})
+    assert cfg.sensors.enabled
+    (tof,) = build_sources(cfg.sensors)
+    assert isinstance(tof, DepthStreamSource) and "depth" in tof.kinds
+    assert VideoCaptureSource.kinds == ("rgb",)
+    assert any(line.startswith("sensors: camera off (grey map unless depth carries RGB), depth tcp:127.0.0.1:5600")
+               for line in cfg.summary())
 
 
 @pytest.mark.parametrize("sensors,key,allowed", [
