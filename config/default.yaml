@@ -196,8 +196,9 @@ mapping:
   capacity: 1000000
   # Snapshots per second at most, in (0, 50]; each costs the daemon an index build (~0.1 s at 300K).
   publish_max_hz: 2.0
-  # Optimiser iterations per refinement call of the worker, 0..10000. Refinement runs only while no
-  # keyframe waits and a new keyframe is taken between calls, so small calls keep seeding prompt.
+  # Optimiser iterations per refinement call of the worker, 0..10000 (a new keyframe restarts the
+  # count of calls). Refinement runs only while no keyframe waits, and a keyframe that arrives is
+  # taken between two iterations, so the size of a call does not delay seeding.
   refine_iterations: 3
   # Torch threads of the worker, 1..64: on a 2-core computer keep 1, the other core is the daemon's.
   torch_threads: 1

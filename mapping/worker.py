@@ -21,7 +21,9 @@ work since the last publish, at most 1 / publish_max_hz of mapping, are lost).
 
 Queues: keyframes wait in a bounded deque in the parent (drop-oldest, counted), and are handed to the
 child through a multiprocessing queue of size 1, with put_nowait only, so `submit` and `poll` never
-block on the child. Each worker incarnation gets fresh queues: a process killed while using a
+block on the child. A feeder thread of the parent hands the next waiting keyframe over as soon as the
+child has taken the previous one (it retries every FEED_POLL_S while one waits, and sleeps otherwise),
+so a keyframe does not wait for the next submit or poll. Each worker incarnation gets fresh queues: a process killed while using a
 multiprocessing queue can leave it locked or holding a partial message, so the parent never reads a
 dead worker's keyframe queue, and the child's events are kept below PIPE_BUF (4096 bytes) so that
 every event is one atomic pipe write and the parent never sees half of one.
@@ -64,6 +66,8 @@ _EVENT_TRACE_MAX_BYTES = 400
 #: event carries at most (its keyframes seeded since the last publish: normally one).
 _STAGES_KEPT = 256
 _STAGES_PER_EVENT = 16
+#: How often the parent's feeder thread retries handing a waiting keyframe to a busy worker, s.
+FEED_POLL_S = 0.005
 
 
 @dataclass(frozen=True)
@@ -82,9 +86,12 @@ class WorkerConfig:
         published at once, whatever the rate: new surfaces first). Each one costs the
         daemon an EllipsoidSet and a filter index build (hundreds of ms at 300K Gaussians on 2 cores:
         `mapping.snapshot.bench`), so keep it low.
-    refine_iterations: optimiser iterations per refine call (refinement runs while no keyframe waits).
+    refine_iterations: optimiser iterations per refine call. Refinement runs while no keyframe waits,
+        and the worker takes a waiting keyframe between any two iterations (the mapper is called
+        one iteration at a time), so the size of a call never delays seeding.
     idle_refine_calls: refine calls after the newest keyframe before the worker idles (0: never
-        refine without new keyframes).
+        refine without new keyframes); a new keyframe starts a fresh count (the call it interrupted
+        is not finished).
     confidence_scale: semi-axes = exp(log_scales) x this (SPEC.md section 3); divided out again when a
         restarted worker is seeded from a snapshot.
     torch_threads: torch intra-op threads in the worker (also OMP/MKL_NUM_THREADS); 1 leaves the
@@ -169,6 +176,8 @@ class MappingWorker:
         self.reader = SnapshotReader(self.snapshot_name)
         self._pending: collections.deque = collections.deque()
         self._lock = threading.Lock()
+        self._feed_wake = threading.Event()
+        self._feeder: threading.Thread | None = None
         self._proc = None
         self._wire = self._commands = self._events = None
         self._incarnation = 0
@@ -212,6 +221,10 @@ class MappingWorker:
             self._proc, self._wire, self._commands, self._events = proc, wire, commands, events
         self._started_at = time.monotonic()
         self._restart_at = None
+        if self._feeder is None:
+            self._feeder = threading.Thread(target=self._feed, name="mapping-feeder", daemon=True)
+            self._feeder.start()
+        self._feed_wake.set()  # keyframes that waited for this worker
 
     @property
     def pid(self) -> int | None:
@@ -239,6 +252,8 @@ class MappingWorker:
             self._pending.append(keyframe)
             self._stage(getattr(keyframe, "t_s", None), "submitted")
             self._pump()
+            if self._pending:
+                self._feed_wake.set()
         return True
 
     def _pump(self) -> None:
@@ -256,6 +271,18 @@ class MappingWorker:
             kf = self._pending.popleft()
             self._c["sent"] += 1
             self._stage(getattr(kf, "t_s", None), "sent")
+
+    def _feed(self) -> None:
+        """The feeder thread: hands waiting keyframes over while the worker takes them (module
+        docstring). It never holds the lock while it waits, so submit stays non-blocking."""
+        while not self._stopped:
+            self._feed_wake.clear()
+            with self._lock:
+                self._pump()
+                waiting = bool(self._pending) and self._wire is not None and self.is_alive()
+            # A waiting keyframe: retry soon. None, or no worker to take it: sleep until submit()
+            # or start() wakes this thread.
+            self._feed_wake.wait(FEED_POLL_S if waiting else None)
 
     def _stage(self, t_s: float | None, stage: str, at_s: float | None = None) -> None:
         if t_s is None:
@@ -360,6 +387,9 @@ class MappingWorker:
                     self._proc.join()
         self._drain_events()
         self._stopped = True
+        self._feed_wake.set()
+        if self._feeder is not None:
+            self._feeder.join(1.0)
         if save_path is not None and not self.save_result(save_path):
             self._save_from_snapshot(str(save_path))
         self._discard_queues()
@@ -476,6 +506,7 @@ class _Child:
         self.map_time_s = 0.0
         self.keyframes = 0
         self.refine_calls_left = 0
+        self.iterations_left = 0  # of the refine call under way
         self.consecutive_errors = 0
         self.last_publish = -float("inf")
         self.unpublished: list[tuple[float, float, float]] = []  # (t_s, received, seeded) since the last publish
@@ -530,11 +561,19 @@ class _Child:
             self.map_time_s = max(self.map_time_s, float(kf.t_s))
             self.changed = True
             self.refine_calls_left = self.c.idle_refine_calls
+            self.iterations_left = self.c.refine_iterations
             self.publish(force=True)
 
     def refine_idle(self) -> None:
-        self.refine_calls_left -= 1
-        if self.call("refine", self.mapper.refine, self.c.refine_iterations):
+        """One optimiser iteration of the refine call under way. One at a time, so that the run
+        loop takes a waiting keyframe (and commands) between iterations: seeding waits at most one
+        iteration (45-80 ms on 2 cores at ~300K Gaussians), not the rest of a call."""
+        if self.iterations_left <= 0:
+            self.iterations_left = self.c.refine_iterations
+        self.iterations_left -= 1
+        if self.iterations_left == 0:
+            self.refine_calls_left -= 1
+        if self.call("refine", self.mapper.refine, 1):
             self.changed = True
 
     def publish(self, force: bool = False) -> None:

@@ -45,6 +45,49 @@ class RecordingMapper:
         return self.g
 
 
+def _splats(means) -> Gaussians:
+    n = len(means)
+    return Gaussians.from_geometry(means, np.tile([1.0, 0, 0, 0], (n, 1)), np.full((n, 3), 0.05), np.full(n, 0.8),
+                                   np.full((n, 3), 0.25))
+
+
+class SlowRefineMapper(RecordingMapper):
+    """RecordingMapper whose optimiser iterations take ITERATION_S each and are counted. The snapshot
+    shows the count: keyframe t_s's Gaussians carry in z how many iterations had run when it was
+    seeded, and a marker Gaussian at x = -1 carries the running count in y."""
+
+    ITERATION_S = 0.01
+
+    def __init__(self, config, prior):
+        super().__init__(config, prior)
+        self.iterations = 0
+
+    def add_keyframe(self, kf) -> int:
+        means = np.stack([np.full(PER_KEYFRAME, kf.t_s), np.arange(PER_KEYFRAME), np.full(PER_KEYFRAME, self.iterations)],
+                         axis=1)
+        self.g = Gaussians.concatenate([self.g, _splats(means)])
+        return PER_KEYFRAME
+
+    def refine(self, iterations: int) -> None:
+        for _ in range(iterations):
+            time.sleep(self.ITERATION_S)
+            self.iterations += 1
+
+    def gaussians(self) -> Gaussians:
+        return Gaussians.concatenate([self.g, _splats(np.array([[-1.0, self.iterations, 0.0]]))])
+
+
+def _refine_progress(w: MappingWorker) -> tuple[dict, int]:
+    """From the latest snapshot of a SlowRefineMapper: {keyframe t_s: iterations run when it was
+    seeded} and the iterations run when the snapshot was published."""
+    got = w.reader.read_copy()
+    if got is None:
+        return {}, 0
+    m = got[0].means
+    marker = m[m[:, 0] == -1.0]
+    return {float(x): int(z) for x, z in m[m[:, 0] != -1.0][:, [0, 2]]}, int(marker[0, 1]) if len(marker) else 0
+
+
 def _keyframe(t_s: float) -> Keyframe:
     mount = SensorMount(Intrinsics(4.0, 4.0, 1.5, 1.5, 4, 4))
     return Keyframe(t_s, np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros((4, 4, 3), np.uint8), mount,
@@ -132,6 +175,39 @@ def test_each_keyframe_keeps_the_time_of_every_stage_up_to_its_first_snapshot(wo
     order = ("submitted", "sent", "received", "seeded", "published")
     assert [rec[k] for k in order] == sorted(rec[k] for k in order)
     assert rec["published"] <= time.monotonic()
+
+
+def test_a_keyframe_that_arrives_during_a_long_refine_call_is_seeded_and_published_before_the_call_ends(worker):
+    # One refine call of 100000 iterations (1000 s): the keyframe must not wait for its end.
+    w = worker(mapper_factory=SlowRefineMapper, refine_iterations=100_000, idle_refine_calls=1)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_keyframe(1.0))
+    _until(w, lambda: _refine_progress(w)[1] >= 3, what="the refine call under way")
+    w.submit(_keyframe(2.0))
+    _until(w, lambda: 2.0 in _refine_progress(w)[0], what="the second keyframe seeded and published")
+    seeded_at, _ = _refine_progress(w)
+    assert seeded_at[1.0] == 0 and 3 <= seeded_at[2.0] < 100_000
+    # Refinement goes on after it (a fresh call), and stop() is taken between iterations too.
+    _until(w, lambda: _refine_progress(w)[1] > seeded_at[2.0], what="refinement after the keyframe")
+
+
+def test_a_keyframe_waiting_in_the_daemon_goes_to_the_worker_once_it_is_free_without_another_submit_or_poll(worker):
+    w = worker(queue_size=3)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    os.kill(w.pid, signal.SIGSTOP)  # busy: frame 1 stays in the worker's size-1 queue, 2 waits here
+    try:
+        assert _submit_in_thread(w, [_keyframe(1.0), _keyframe(2.0)]) == [True, True]
+        assert w.counters()["sent"] == 1 and w.counters()["queued"] == 1
+    finally:
+        os.kill(w.pid, signal.SIGCONT)
+    deadline = time.monotonic() + 60.0
+    while _snapshot_times(w) != [1.0, 2.0]:  # no poll(), no submit() from here on
+        assert time.monotonic() < deadline, f"frame 2 never left the daemon's queue: {w.counters()}"
+        time.sleep(0.01)
+    c = w.counters()
+    assert c["sent"] == 2 and c["queued"] == 0 and c["dropped"] == 0
 
 
 def test_submit_never_blocks_and_drops_the_oldest_while_the_worker_is_stalled(worker):
