@@ -26,9 +26,12 @@ interpolated and no closer RGB frame can still come, and is then used or dropped
 It waits for RGB only while RGB frames arrive (one within `stale_timeout_s`, or, before the first,
 since the first source was registered: a stream that sends each RGB frame after its depth frame
 pairs from its first frame on, and a depth-only sensor costs at most `frame_wait_s` per frame in its
-first `stale_timeout_s`). The RGB image is taken as it is, although it was exposed up to
-`pairing_tolerance_s` away from the depth image (at 2 m/s and 20 ms, colours land up to 4 cm off;
-the geometry is not affected).
+first `stale_timeout_s`), and only while a closer one can still come: RGB frames arrive in time
+order, so once one is as far past the depth frame as the nearest so far is from it (or the
+tolerance), none closer can. An RGB frame of the depth frame's instant, as a stream that stamps both
+images with one time sends, pairs at once. The RGB image is taken as it is, although it was exposed
+up to `pairing_tolerance_s` away from the depth image (at 2 m/s and 20 ms, colours land up to 4 cm
+off; the geometry is not affected).
 
 Staleness: `stale_sources(now)` names the sources that delivered nothing for `stale_timeout_s`.
 Without depth frames no keyframes come and the map stops growing; without RGB frames keyframes are
@@ -210,8 +213,8 @@ class SensorIntake:
             newest = max(newest, tr)
             if abs(tr - t) < best_dt:
                 best, best_dt = rgb, abs(tr - t)
-        if newest < t + cfg.pairing_tolerance_s and not final and self._rgb_arriving(now):
-            return "wait"  # a closer RGB frame may still come
+        if newest - t < min(best_dt, cfg.pairing_tolerance_s) and not final and self._rgb_arriving(now):
+            return "wait"  # a closer RGB frame may still come (a later one is past `newest`)
         partner = best if best is not None and best_dt <= cfg.pairing_tolerance_s else None
         if partner is not None:
             if math.isfinite(now):  # not the last call of a replay, poll(inf)

@@ -56,8 +56,8 @@ def intake(hist=None, timesync=None, **cfg):
 def test_depth_frame_takes_the_nearest_rgb_and_the_interpolated_pose():
     si = intake()
     assert si.add(rgb(0.49, value=1), now_s=0.0) == []
-    assert si.add(rgb(0.505, value=2), now_s=0.0) == []
-    assert si.add(depth(0.50), now_s=0.0) == []  # an RGB frame closer than 0.005 s may still come
+    assert si.add(rgb(0.497, value=2), now_s=0.0) == []
+    assert si.add(depth(0.50), now_s=0.0) == []  # an RGB frame closer than 0.003 s may still come
     kfs = si.add(rgb(0.55, value=3), now_s=0.01)  # now nothing closer can come
     assert len(kfs) == 1
     kf = kfs[0]
@@ -79,6 +79,20 @@ def test_each_keyframe_keeps_when_its_depth_frame_arrived_and_when_it_was_select
     si.add(depth(0.50), now_s=10.02)
     assert si.add(rgb(0.55), now_s=10.05) != []
     assert si.recent_keyframe_times() == [(0.50, 10.02, 10.05)]
+
+
+def test_an_rgb_frame_of_the_depth_frames_instant_pairs_at_once_without_waiting_for_the_next():
+    si = intake(pairing_tolerance_s=0.02, frame_wait_s=0.2)
+    si.add(rgb(0.30), now_s=10.0)
+    assert si.add(depth(0.50), now_s=10.0) == []  # its partner may still come
+    kfs = si.add(rgb(0.50, value=7), now_s=10.001)  # the same instant: nothing closer can come
+    assert len(kfs) == 1 and kfs[0].rgb[0, 0, 0] == 7
+    # Before one: the nearest waits only until a later frame is farther than it, not for the tolerance.
+    si.add(rgb(0.698, value=8), now_s=10.2)
+    assert si.add(depth(0.70), now_s=10.2) == []  # one at 0.700-0.702 would be nearer
+    kfs = si.add(rgb(0.703, value=9), now_s=10.201)
+    assert len(kfs) == 1 and kfs[0].t_s == 0.70 and kfs[0].rgb[0, 0, 0] == 8
+    assert si.counters()["pending"] == 0
 
 
 def _body_pose(t):
