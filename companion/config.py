@@ -466,6 +466,11 @@ class ControlConfig:
     brake_gain_per_s: float = _setting(2.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
     velocity_tracking_gain_per_s: float = _setting(2.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
     position_tracking_gain_per_s: float = _setting(1.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
+    # With online mapping: the pilot's speed held to what the map's lag allows (companion.speed_governor).
+    speed_governor: bool = _setting(True, boolean)
+    reveal_distance_m: float = _setting(2.0, number(0.0, 50.0, lo_open=True, unit="m"))
+    speed_governor_gain_per_s: float = _setting(2.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
+    min_speed_limit_mps: float = _setting(0.3, number(0.0, 10.0, lo_open=True, unit="m/s"))
 
 
 CONVERT_OR_REFUSE = ("convert", "refuse")

@@ -45,6 +45,13 @@ class Command:
     transition: Transition | None
     speed_limit_mps: float | None = None
 
+    @property
+    def changed(self) -> bool:
+        """The vehicle gets something other than the pilot's demand (filter, governor or braking)."""
+        if self.u_ned is None or self.u_des_ned is None:
+            return self.u_ned is not None and self.demand is not None
+        return not np.array_equal(self.u_ned, self.u_des_ned)
+
 
 class ControlCore:
     """governor, with map_lag_s(now_s) -> the online map's lag in s (NaN if unknown): the pilot's

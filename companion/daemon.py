@@ -47,6 +47,7 @@ from .router import Relay
 from .safety_state import SafetyStateMachine
 from .setpoints import Action, acceleration_setpoint, classify
 from .signing import LinkSigning, SigningClock, StreamTable, strip_signature
+from .speed_governor import SpeedGovernor
 from .state_intake import StateIntake
 from .tlog import TlogWriter
 
@@ -170,6 +171,11 @@ class Daemon:
         self.links_up = False  # set once every endpoint is bound / connecting
         self.tlog = TlogWriter(cfg.telemetry.tlog_path) if cfg.telemetry.tlog_path else None
         self.perception = Perception(cfg, self.update_map, clock)
+        if c.speed_governor and self.perception.enabled:
+            f = cfg.filter
+            self.core.governor = SpeedGovernor(c.reveal_distance_m, f.robot_radius_m + f.epsilon_m, f.accel_limit_mps2,
+                                               c.speed_governor_gain_per_s, c.min_speed_limit_mps)
+            self.core.map_lag_s = self.perception.map_lag_s
 
     def _make_signing(self, cfg: DaemonConfig) -> dict[str, LinkSigning]:
         """The LinkSigning of every endpoint with a key, sharing one clock and one stream table."""
@@ -255,7 +261,7 @@ class Daemon:
         self._target = (msg.target_system or self.cfg.vehicle.system_id,
                         msg.target_component or self.cfg.vehicle.autopilot_component_id)
         self.counters.setpoints_filtered += 1
-        self.counters.setpoints_modified += bool(cmd.result is not None and cmd.result.modified)
+        self.counters.setpoints_modified += cmd.changed
         self._apply(cmd)
         return True
 

@@ -276,7 +276,8 @@ def _report(out: Path, scene: str, daemon: Daemon, samples: list[Sample], map_si
     log = read_log(out / "truth.csv")
     clearance = log["clearance_m"]
     filtered = [s for s in samples if s.u_des is not None]
-    modified = [s for s in filtered if s.status != "unchanged"]
+    # Changed by the filter or by the speed governor (whose changes leave the filter's status alone).
+    modified = [s for s in filtered if s.status != "unchanged" or not np.array_equal(s.u, s.u_des)]
     du = [float(np.linalg.norm(s.u - s.u_des)) for s in filtered]
     c = daemon.counters
     return {
@@ -296,6 +297,7 @@ def _report(out: Path, scene: str, daemon: Daemon, samples: list[Sample], map_si
         "max_intervention_mps2": round(max(du, default=0.0), 3),
         "statuses": {st: sum(s.status == st for s in filtered) for st in sorted({s.status for s in filtered})},
         "safety_transitions": c.transitions,
+        "speed_governor_ticks": daemon.core.speed_limited,
         "filter": {k: v for k, v in vars(daemon.cfg.filter).items() if v is not None},
     }
 

@@ -16,6 +16,8 @@ filter through `OnlineMap`'s follower thread.
 from __future__ import annotations
 
 import asyncio
+import collections
+import math
 import time
 from typing import Callable
 
@@ -62,6 +64,9 @@ class Perception:
         self._timesync_interval_s = s.timesync_interval_s
         self._stale: set[str] = set()
         self.keyframes_submitted = 0
+        # Keyframes submitted and not yet in the filter's map: (time, vehicle clock; capture, monotonic).
+        self._in_flight: collections.deque = collections.deque(maxlen=1000)
+        self._lag_s = math.nan
 
     def on_vehicle_message(self, msg, now_s: float):
         """Feed vehicle telemetry; returns a TIMESYNC answer to send to the vehicle, or None."""
@@ -94,6 +99,28 @@ class Perception:
         async for kf in self.intake.keyframes(self.sources):
             self.online.submit(kf)
             self.keyframes_submitted += 1
+            self.note_submitted(kf.t_s)
+
+    def note_submitted(self, t_s: float) -> None:
+        """A keyframe of time t_s (vehicle clock) went to the mapping worker: on its way to the filter."""
+        self._in_flight.append((t_s, self.timesync.companion_time_s(t_s)))
+
+    def map_lag_s(self, now_s: float) -> float:
+        """How long what the sensors see takes to reach the filter, s (monotonic clock): the newest
+        keyframe the filter holds took, or the oldest keyframe still on its way has already taken,
+        whichever is longer. NaN while no keyframe has reached the filter, or with mapping off."""
+        if not self.enabled:
+            return math.nan
+        applied = self.online.applied
+        if applied:
+            applied_s, map_time_s, _ = applied[-1]
+            while self._in_flight and self._in_flight[0][0] <= map_time_s:
+                _, captured_s = self._in_flight.popleft()
+                if captured_s is not None:
+                    self._lag_s = applied_s - captured_s
+        if self._in_flight and self._in_flight[0][1] is not None and math.isfinite(self._lag_s):
+            return max(self._lag_s, now_s - self._in_flight[0][1])
+        return self._lag_s
         log.info("sensor_sources_ended", keyframes=self.keyframes_submitted)
 
     async def _watch(self, say) -> None:

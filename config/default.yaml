@@ -143,6 +143,22 @@ control:
   velocity_tracking_gain_per_s: 2.0
   # Position setpoints become a velocity demand k (p_sp - p), then tracked as above. 1/s, in (0, 100].
   position_tracking_gain_per_s: 1.0
+  # With online mapping (a sensors: source), hold the pilot's speed to what the map's lag L allows:
+  # a surface first seen reveal_distance_m ahead must reach the filter before the vehicle needs
+  # more than the acceleration limit to stop short of it, v L + v^2 / (2 a) <= D - (r + eps).
+  # L is the time from a keyframe's capture to the filter holding it (the last one's, or the age of
+  # the oldest one still on its way). A demand within the limit passes unchanged; above it, it is
+  # changed along the velocity only. The filter's guarantee does not depend on it. true / false.
+  speed_governor: true
+  # D: the nearest distance at which a surface can first come into view (the ToF's reliable range,
+  # or the edge of an occluder the vehicle flies round), m, in (0, 50].
+  reveal_distance_m: 2.0
+  # gamma of the speed barrier -2 v.u >= -gamma (v_lim^2 - |v|^2): how fast a speed above a falling
+  # limit is brought down to it, 1/s, in (0, 100].
+  speed_governor_gain_per_s: 2.0
+  # The limit never falls below this (the vehicle can always creep, e.g. before the first map or
+  # with the mapping worker down), m/s, in (0, 10].
+  min_speed_limit_mps: 0.3
 
 # What happens to each message that can move the vehicle while control.enabled is true.
 # convert: turned into an acceleration demand by the tracking law above, then filtered.

@@ -104,3 +104,43 @@ def test_the_control_core_filters_the_governed_demand_and_reports_the_pilots():
     cmd = core.tick(0.02)
     assert cmd.u_ned.tobytes() == np.array([3.0, 0.0, 0.0]).tobytes() and core.speed_limited == 1
     assert math.isclose(cmd.speed_limit_mps, GOV.limit_mps(0.0))
+
+
+class _Clock:
+    """Vehicle clock = monotonic + 100 s."""
+
+    def companion_time_s(self, t_s):
+        return t_s - 100.0
+
+
+class _Online:
+    def __init__(self):
+        self.applied = []  # (monotonic s applied, map time s (vehicle clock), Gaussians)
+
+
+def _perception():
+    from companion.perception import Perception
+
+    p = object.__new__(Perception)  # only the lag bookkeeping: no sensors, no worker
+    p.enabled, p.online, p.timesync = True, _Online(), _Clock()
+    p._in_flight, p._lag_s = __import__("collections").deque(maxlen=1000), math.nan
+    return p
+
+
+def test_the_map_lag_is_the_last_keyframes_way_to_the_filter_or_the_oldest_ones_still_on_it():
+    p = _perception()
+    assert math.isnan(p.map_lag_s(0.0))  # nothing mapped yet: unknown (the governor's floor)
+    p.note_submitted(110.0)  # captured at monotonic 10.0
+    assert math.isnan(p.map_lag_s(10.5))
+    p.online.applied.append((10.4, 110.0, 500))  # in the filter 0.4 s after capture
+    assert p.map_lag_s(10.5) == pytest.approx(0.4)
+    p.note_submitted(111.0)  # captured at 11.0, still on its way
+    assert p.map_lag_s(11.2) == pytest.approx(0.4)  # not overdue yet
+    assert p.map_lag_s(13.0) == pytest.approx(2.0)  # overdue: its age counts (a stalled worker)
+    p.note_submitted(112.0)
+    p.online.applied.append((13.5, 112.0, 900))  # a snapshot holding both (the older one was merged)
+    assert p.map_lag_s(13.6) == pytest.approx(1.5)  # the newest one's way: 12.0 -> 13.5
+    p.online.applied.append((14.0, 112.0, 950))  # a refinement-only snapshot changes nothing
+    assert p.map_lag_s(20.0) == pytest.approx(1.5)
+    p.enabled = False
+    assert math.isnan(p.map_lag_s(20.0))
