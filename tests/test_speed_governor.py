@@ -99,7 +99,7 @@ def test_the_control_core_filters_the_governed_demand_and_reports_the_pilots():
     assert cmd.u_des_ned.tolist() == [3.0, 0.0, 0.0]  # what the pilot asked for
     assert cmd.u_ned[0] < 0  # 2 m/s is over the ~0.55 m/s limit of a 3 s lag: slowing
     assert core.speed_limited == 1
-    lag["s"] = 0.0  # a fresh map: ~2.7 m/s allowed, the demand passes as sent
+    lag["s"] = 0.0  # a fresh map: ~4.1 m/s allowed, the demand passes as sent
     core.intake.update(odometry((0, 0, -1), (2.0, 0, 0)), 0.02)
     cmd = core.tick(0.02)
     assert cmd.u_ned.tobytes() == np.array([3.0, 0.0, 0.0]).tobytes() and core.speed_limited == 1
