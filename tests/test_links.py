@@ -15,6 +15,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 from companion.links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
 from companion.router import Relay
 
+from .fake_connections import hold_connects
+
 pytestmark = pytest.mark.timeout(60)
 
 LOCALHOST = "127.0.0.1"
@@ -322,20 +324,7 @@ def test_tcp_client_reconnects_with_backoff_and_relays_raw_frames():
 
 
 def test_a_tcp_connection_that_opens_as_the_link_is_closed_is_closed_too(monkeypatch):
-    class Writer:
-        closed = False
-
-        def close(self):
-            self.closed = True
-
-    writer = Writer()
-    opened: list[asyncio.Future] = []
-
-    async def connect(host, port):
-        opened.append(asyncio.get_running_loop().create_future())
-        return await opened[-1]
-
-    monkeypatch.setattr(asyncio, "open_connection", connect)
+    writer, opened = hold_connects(monkeypatch)
 
     async def main():
         ep = TcpClientEndpoint("tcp", LOCALHOST, 9)

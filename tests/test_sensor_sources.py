@@ -20,6 +20,8 @@ from mapping.tum import open_recording
 from sitl_tests.scenes import load_scene
 from sitl_tests.sensors import SensorRig, default_tof, record_flight
 
+from .fake_connections import FakeWriter, hold_connects
+
 pytestmark = pytest.mark.timeout(120)
 
 
@@ -242,13 +244,7 @@ def test_depth_stream_source_keeps_trying_while_nobody_listens():
 def test_a_depth_stream_cancelled_as_bytes_arrive_stops_and_closes_its_connection(monkeypatch):
     # On a busy stream a read completes every few loop iterations; the daemon's shutdown cancels the
     # source's task at any moment, so sooner or later together with a read. The task must still end.
-    class Writer:
-        closed = False
-
-        def close(self):
-            self.closed = True
-
-    writer = Writer()
+    writer = FakeWriter()
     streams = []
 
     async def connect(host, port):
@@ -284,20 +280,7 @@ def test_a_depth_stream_cancelled_as_bytes_arrive_stops_and_closes_its_connectio
 
 
 def test_a_depth_stream_connection_that_opens_as_the_source_is_cancelled_is_closed(monkeypatch):
-    class Writer:
-        closed = False
-
-        def close(self):
-            self.closed = True
-
-    writer = Writer()
-    opened: list[asyncio.Future] = []
-
-    async def connect(host, port):
-        opened.append(asyncio.get_running_loop().create_future())
-        return await opened[-1]
-
-    monkeypatch.setattr(asyncio, "open_connection", connect)
+    writer, opened = hold_connects(monkeypatch)
 
     async def main():
         src = DepthStreamSource("127.0.0.1", 9)

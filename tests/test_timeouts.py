@@ -10,6 +10,8 @@ import pytest
 
 from companion.timeouts import open_connection, wait_for
 
+from .fake_connections import hold_connects
+
 pytestmark = pytest.mark.timeout(30)
 
 
@@ -60,24 +62,8 @@ def test_the_result_and_the_error_of_the_awaitable_come_through():
     asyncio.run(main())
 
 
-class Writer:
-    """Stands in for the asyncio.StreamWriter of an opened connection."""
-
-    closed = False
-
-    def close(self):
-        self.closed = True
-
-
 def test_a_connection_that_opens_with_the_cancel_is_closed_before_the_cancel_reaches_the_caller(monkeypatch):
-    writer = Writer()
-    opened: list[asyncio.Future] = []
-
-    async def connect(host, port):
-        opened.append(asyncio.get_running_loop().create_future())
-        return await opened[0]
-
-    monkeypatch.setattr(asyncio, "open_connection", connect)
+    writer, opened = hold_connects(monkeypatch)
     closed_at_cancel = []
 
     async def main():
