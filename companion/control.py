@@ -46,6 +46,16 @@ class Command:
     speed_limit_mps: float | None = None
 
     @property
+    def intervention_mps2(self) -> float:
+        """|u - the pilot's demand|, m/s^2 (braking commands included); 0 when nothing is sent or
+        there is no demand."""
+        reference = self.u_des_ned if self.u_des_ned is not None else (
+            self.demand.accel_ned if self.demand is not None else None)
+        if self.u_ned is None or reference is None:
+            return 0.0
+        return float(np.linalg.norm(self.u_ned - reference))
+
+    @property
     def changed(self) -> bool:
         """The vehicle gets something other than the pilot's demand (filter, governor or braking)."""
         if self.u_ned is None or self.u_des_ned is None:
@@ -72,6 +82,7 @@ class ControlCore:
         self._setpoint_s = -math.inf
         self.refusals: dict[str, int] = {}
         self.speed_limited = 0  # ticks whose demand the speed governor changed
+        self.governor_errors = 0  # ticks the governor failed on (the vehicle brakes then)
 
     def on_setpoint(self, msg, now_s: float) -> tuple[Command | None, str]:
         """A SET_POSITION_TARGET_LOCAL_NED the policy sends to the filter. Returns the command to
@@ -99,11 +110,15 @@ class ControlCore:
                                                    self.gains.position_tracking_gain_per_s)
             if demand is not None:
                 u_des = demand.accel_ned
-                if self.governor is not None and self.map_lag_s is not None:
-                    v_lim = self.governor.limit_mps(self.map_lag_s(now_s))
-                    u_des, limited = self.governor.shape(vs.velocity_ned, u_des, v_lim)
-                    self.speed_limited += limited
-                result = self.filter.filter(vs.position_ned, vs.velocity_ned, u_des)
+                try:
+                    if self.governor is not None and self.map_lag_s is not None:
+                        v_lim = self.governor.limit_mps(self.map_lag_s(now_s))
+                        u_des, limited = self.governor.shape(vs.velocity_ned, u_des, v_lim)
+                        self.speed_limited += limited
+                except Exception:  # noqa: BLE001 - cannot decide the speed limit: brake (below)
+                    self.governor_errors += 1
+                else:
+                    result = self.filter.filter(vs.position_ned, vs.velocity_ned, u_des)
             # The filter braking for "cannot stop before the barrier" is a decision, not an error.
             error = result is None or (result.status.startswith("braking") and "cannot stop" not in result.status)
             inputs = SafetyInputs(inputs.filter_enabled, inputs.setpoint_age_s, inputs.odometry_age_s,

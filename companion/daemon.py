@@ -68,6 +68,7 @@ _REFUSAL_TEXT_PERIOD_S = 1.0
 COUNTERS_LOG_PERIOD_S = 10.0
 SHUTDOWN_TASKS_S = 10.0  # the daemon's tasks must end this soon after stop
 SHUTDOWN_MAPPING_S = 30.0  # stopping the mapping worker (it saves the map first) must end this soon
+TASK_RESTART_S = 0.1  # a daemon task that raised is restarted after this (logged and counted)
 
 
 def write_status(path: str, snapshot: dict) -> None:
@@ -132,6 +133,7 @@ class DaemonCounters:
     state_messages: int = 0
     transitions: int = 0
     shutdown_steps_failed: dict = field(default_factory=dict)  # per step name (Daemon.run)
+    task_failures: dict = field(default_factory=dict)  # per task name: raised and restarted (Daemon.run)
 
 
 class Daemon:
@@ -327,6 +329,22 @@ class Daemon:
         self._send_own(sp, VEHICLE)
         self.counters.commands_sent += 1
 
+    async def _supervised(self, name: str, loop) -> None:
+        """Run the coroutine function `loop`; if it raises, log it with its traceback, count it and start
+        it again after TASK_RESTART_S (a daemon task never dies silently; the safety tick's watchdog
+        ping stops meanwhile, so systemd restarts a daemon whose tick keeps failing)."""
+        while True:
+            try:
+                return await loop()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - logged, counted and restarted
+                failures = self.counters.task_failures
+                failures[name] = failures.get(name, 0) + 1
+                log.error("task_failed", task=name, error=f"{type(exc).__name__}: {exc}", failures=failures[name],
+                          exc_info=True)
+                await asyncio.sleep(TASK_RESTART_S)
+
     async def _safety_tick(self) -> None:
         period = 1.0 / self.cfg.control.safety_tick_hz
         deadline = self.clock()
@@ -373,7 +391,7 @@ class Daemon:
             cmd = self._last_command
             res = cmd.result if cmd is not None else None
             h_min = res.h_min if res is not None else float("nan")
-            du = float(np.linalg.norm(cmd.u_ned - cmd.u_des_ned)) if res is not None else 0.0
+            du = cmd.intervention_mps2 if cmd is not None else 0.0
             for m in telemetry.named_values(self._time_boot_ms(), h_min, du, self.safety_filter.map_size,
                                             self.clock() - self._map_time):
                 for name in self.gcs_names:
@@ -414,12 +432,13 @@ class Daemon:
         # frozen objects are never walked again.
         gc.collect()
         gc.freeze()
-        coros = [self._safety_tick(), self._heartbeat(), self._telemetry(), self._log_counters()]
+        loops = [("safety_tick", self._safety_tick), ("heartbeat", self._heartbeat), ("telemetry", self._telemetry),
+                 ("log_counters", self._log_counters)]
         if self.cfg.control.enabled and self.cfg.policy.global_setpoints == "convert":
-            coros.append(self._request_global_reference())
+            loops.append(("global_reference", self._request_global_reference))
         if self.perception.enabled:
-            coros.append(self.perception.run(self.say, lambda m: self._send_own(m, VEHICLE)))
-        tasks = [asyncio.create_task(coro, name=getattr(coro, "__name__", "task")) for coro in coros]
+            loops.append(("perception", lambda: self.perception.run(self.say, lambda m: self._send_own(m, VEHICLE))))
+        tasks = [asyncio.create_task(self._supervised(name, loop), name=name) for name, loop in loops]
         log.info("daemon_started", endpoints=list(self.relay.endpoints), map_size=self.safety_filter.map_size,
                  filter_enabled=self.cfg.control.enabled)
         for name, sg in self.signing.items():

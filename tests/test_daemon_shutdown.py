@@ -110,3 +110,32 @@ def test_every_shutdown_step_runs_when_an_earlier_one_fails_and_the_failure_is_l
     assert [(f["step"], f["error"], f["log_level"]) for f in failed] == [(failing, f"OSError: {failing} broke", "error")]
     assert lines[-1]["event"] == "daemon_stopped"
     assert lines[-1]["daemon"]["shutdown_steps_failed"] == {failing: 1}
+
+
+def test_a_daemon_task_that_raises_is_logged_counted_and_restarted(monkeypatch):
+    monkeypatch.setattr(daemon_module, "TASK_RESTART_S", 0.01)
+    daemon = Daemon(config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14977"},
+                                      "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14976"}]}), None)
+    calls = []
+
+    async def telemetry_that_fails_twice():
+        calls.append(1)
+        if len(calls) <= 2:
+            raise ValueError("bad telemetry value")
+        await asyncio.sleep(3600)
+
+    daemon._telemetry = telemetry_that_fails_twice
+
+    async def main():
+        stop = asyncio.Event()
+        run = asyncio.create_task(daemon.run(stop))
+        while len(calls) < 3:
+            await asyncio.sleep(0.01)
+        stop.set()
+        await run
+
+    with capture_logs() as logs:
+        asyncio.run(main())
+    failed = [e for e in logs if e["event"] == "task_failed"]
+    assert [e["task"] for e in failed] == ["telemetry", "telemetry"] and "bad telemetry value" in failed[0]["error"]
+    assert daemon.counters.task_failures == {"telemetry": 2} and len(calls) == 3

@@ -144,3 +144,17 @@ def test_the_map_lag_is_the_last_keyframes_way_to_the_filter_or_the_oldest_ones_
     assert p.map_lag_s(20.0) == pytest.approx(1.5)
     p.enabled = False
     assert math.isnan(p.map_lag_s(20.0))
+
+
+def test_a_failing_governor_makes_the_vehicle_brake_never_pass_the_demand():
+    def broken_lag(now_s):
+        raise RuntimeError("lag bookkeeping broke")
+
+    core = ControlCore(SafetyFilter(combine(wall(20.0, (-1, 1), (-2, 0))), FilterConfig()),
+                       SafetyStateMachine(0.5, 0.2, 1.5), StateIntake(), GAINS, governor=GOV, map_lag_s=broken_lag)
+    core.map_ready = True
+    core.intake.update(odometry((0, 0, -1), (2.0, 0, 0)), 0.0)
+    cmd, _ = core.on_setpoint(accel((3.0, 0.0, 0.0)), 0.0)
+    assert core.governor_errors == 1
+    assert cmd.state.sends_brake and cmd.u_ned[0] < 0  # braking against the 2 m/s, not the +3 m/s^2 asked
+    assert cmd.changed and cmd.intervention_mps2 == pytest.approx(np.linalg.norm(cmd.u_ned - [3.0, 0.0, 0.0]))
