@@ -25,3 +25,15 @@ def hold_connects(monkeypatch) -> tuple[FakeWriter, list[asyncio.Future]]:
 
     monkeypatch.setattr(asyncio, "open_connection", connect)
     return FakeWriter(), opened
+
+
+async def connect_as_cancelled(task: asyncio.Task, opened: list[asyncio.Future], writer: FakeWriter,
+                               timeout_s: float = 5.0) -> bool:
+    """Wait for `task`'s held connect, complete it and cancel `task` in the same loop iteration (the
+    race a shutdown meets); True if the task then ended within timeout_s."""
+    while not opened:
+        await asyncio.sleep(0)
+    opened[0].set_result((asyncio.StreamReader(), writer))  # the connect completes ...
+    task.cancel()  # ... in the same loop iteration as the cancel
+    done, _ = await asyncio.wait({task}, timeout=timeout_s)
+    return bool(done)

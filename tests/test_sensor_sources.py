@@ -20,7 +20,7 @@ from mapping.tum import open_recording
 from sitl_tests.scenes import load_scene
 from sitl_tests.sensors import SensorRig, default_tof, record_flight
 
-from .fake_connections import FakeWriter, hold_connects
+from .fake_connections import FakeWriter, connect_as_cancelled, hold_connects
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -290,12 +290,8 @@ def test_a_depth_stream_connection_that_opens_as_the_source_is_cancelled_is_clos
                 pass
 
         task = asyncio.create_task(consume())
-        while not opened:
-            await asyncio.sleep(0)
-        opened[0].set_result((asyncio.StreamReader(), writer))  # the connect completes ...
-        task.cancel()  # ... in the same loop iteration as the cancel
-        done, _ = await asyncio.wait({task}, timeout=5.0)
-        return bool(done), task, src.counters()
+        ended = await connect_as_cancelled(task, opened, writer)
+        return ended, task, src.counters()
 
     ended, task, c = run(main())
     assert ended and task.cancelled() and writer.closed and not c["connected"]

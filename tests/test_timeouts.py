@@ -10,7 +10,7 @@ import pytest
 
 from companion.timeouts import open_connection, wait_for
 
-from .fake_connections import hold_connects
+from .fake_connections import connect_as_cancelled, hold_connects
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -75,12 +75,8 @@ def test_a_connection_that_opens_with_the_cancel_is_closed_before_the_cancel_rea
                 raise
 
         task = asyncio.create_task(caller())
-        while not opened:
-            await asyncio.sleep(0)
-        opened[0].set_result((asyncio.StreamReader(), writer))  # the connect completes ...
-        task.cancel()  # ... in the same loop iteration as the cancel
-        done, _ = await asyncio.wait({task}, timeout=5.0)
-        return done, task
+        ended = await connect_as_cancelled(task, opened, writer)
+        return ended, task
 
     done, task = asyncio.run(main())
     assert done and task.cancelled() and closed_at_cancel == [True]
