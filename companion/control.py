@@ -83,6 +83,7 @@ class ControlCore:
         self.refusals: dict[str, int] = {}
         self.speed_limited = 0  # ticks whose demand the speed governor changed
         self.governor_errors = 0  # ticks the governor failed on (the vehicle brakes then)
+        self.last_governor_error = ""
 
     def on_setpoint(self, msg, now_s: float) -> tuple[Command | None, str]:
         """A SET_POSITION_TARGET_LOCAL_NED the policy sends to the filter. Returns the command to
@@ -115,8 +116,9 @@ class ControlCore:
                         v_lim = self.governor.limit_mps(self.map_lag_s(now_s))
                         u_des, limited = self.governor.shape(vs.velocity_ned, u_des, v_lim)
                         self.speed_limited += limited
-                except Exception:  # noqa: BLE001 - cannot decide the speed limit: brake (below)
+                except Exception as exc:  # noqa: BLE001 - cannot decide the speed limit: brake (below)
                     self.governor_errors += 1
+                    self.last_governor_error = f"{type(exc).__name__}: {exc}"[:200]
                 else:
                     result = self.filter.filter(vs.position_ned, vs.velocity_ned, u_des)
             # The filter braking for "cannot stop before the barrier" is a decision, not an error.

@@ -405,6 +405,8 @@ class Daemon:
             "relay": self.relay.counters.as_dict(),
             "daemon": vars(self.counters),
             "refusals": dict(self.core.refusals),
+            "speed_governor": {"enabled": self.core.governor is not None, "limited_ticks": self.core.speed_limited,
+                               "errors": self.core.governor_errors, "last_error": self.core.last_governor_error},
             "state_rejected": dict(self.intake.rejected),
             "global_reference": {"origin_known": self.global_ref.origin is not None,
                                  "home_known": self.global_ref.home_down_m is not None,

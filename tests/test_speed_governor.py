@@ -155,6 +155,6 @@ def test_a_failing_governor_makes_the_vehicle_brake_never_pass_the_demand():
     core.map_ready = True
     core.intake.update(odometry((0, 0, -1), (2.0, 0, 0)), 0.0)
     cmd, _ = core.on_setpoint(accel((3.0, 0.0, 0.0)), 0.0)
-    assert core.governor_errors == 1
+    assert core.governor_errors == 1 and "lag bookkeeping broke" in core.last_governor_error
     assert cmd.state.sends_brake and cmd.u_ned[0] < 0  # braking against the 2 m/s, not the +3 m/s^2 asked
     assert cmd.changed and cmd.intervention_mps2 == pytest.approx(np.linalg.norm(cmd.u_ned - [3.0, 0.0, 0.0]))
