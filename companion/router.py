@@ -31,10 +31,13 @@ from collections.abc import AsyncIterator, Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
+import structlog
+
 from companion.mavlink_frames import Frame, parse_frame
 from companion.signing import LinkSigning, relay_bytes
 
 log = logging.getLogger(__name__)
+events = structlog.get_logger("safer_splat")
 
 
 @dataclass
@@ -134,6 +137,17 @@ class RelayCounters:
         return asdict(self)
 
 
+class RelayCloseError(RuntimeError):
+    """Some endpoints failed to close (every endpoint was still closed or tried); `failures` maps
+    each failing endpoint's name to its exception."""
+
+    def __init__(self, failures: dict[str, Exception]) -> None:
+        self.failures = dict(failures)
+        detail = ", ".join(f"{name} ({type(exc).__name__}: {exc})" for name, exc in self.failures.items())
+        noun = "endpoint" if len(self.failures) == 1 else "endpoints"
+        super().__init__(f"{len(self.failures)} {noun} failed to close: {detail}")
+
+
 class Relay:
     """Forwards every frame received on any endpoint, unchanged, to `destinations(...)`.
 
@@ -175,6 +189,9 @@ class Relay:
             self._tasks.append(asyncio.create_task(self._pump(ep), name=f"relay:{ep.name}"))
 
     async def close(self) -> None:
+        """Stop the pumps and close every endpoint. An endpoint whose close raises is logged
+        (endpoint_close_failed) and the others are still closed; then RelayCloseError names them all
+        (the daemon's shutdown step logs and counts it as one failed step)."""
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
@@ -183,8 +200,16 @@ class Relay:
             except asyncio.CancelledError:
                 pass
         self._tasks.clear()
+        failures: dict[str, Exception] = {}
         for ep in self.endpoints.values():
-            await ep.close()
+            try:
+                await ep.close()
+            except Exception as exc:  # noqa: BLE001 - the other links must still be closed
+                failures[ep.name] = exc
+                events.error("endpoint_close_failed", endpoint=ep.name, error=f"{type(exc).__name__}: {exc}",
+                             exc_info=exc)
+        if failures:
+            raise RelayCloseError(failures) from next(iter(failures.values()))
 
     async def _pump(self, ep: Endpoint) -> None:
         async for frame in ep.frames():

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import asyncio
 import random
 import struct
 
 import pytest
+from structlog.testing import capture_logs
 from pymavlink.dialects.v10 import ardupilotmega as mav1
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.mavlink_frames import FrameSplitter, parse_frame, target_offsets
-from companion.router import Relay, RouteTable, destinations
+from companion.router import Relay, RelayCloseError, RouteTable, destinations
 
 GCS1, GCS2, VEHICLE = "gcs1", "gcs2", "vehicle"
 ALL = [GCS1, GCS2, VEHICLE]
@@ -392,6 +394,37 @@ def test_link_that_refuses_is_counted():
     links[GCS2].accept = False
     relay.handle(VEHICLE, parse_frame(heartbeat(encoder(1, 1))))
     assert relay.counters.forwarded == 1 and relay.counters.tx_refused == 1
+
+
+class ClosingLink(FakeLink):
+    def __init__(self, name: str, fails: bool = False) -> None:
+        super().__init__(name)
+        self.fails = fails
+        self.closed = False
+
+    async def close(self) -> None:
+        self.closed = True
+        if self.fails:
+            raise OSError(f"{self.name} socket broke")
+
+
+def test_close_closes_every_endpoint_when_some_raise_and_reports_each_failure():
+    links = [ClosingLink(GCS1, fails=True), ClosingLink(GCS2), ClosingLink(VEHICLE, fails=True)]
+    relay = Relay(links)
+    with capture_logs() as lines, pytest.raises(RelayCloseError) as raised:
+        asyncio.run(relay.close())
+    assert all(link.closed for link in links)
+    failed = [(e["endpoint"], e["error"], e["log_level"]) for e in lines if e["event"] == "endpoint_close_failed"]
+    assert failed == [(GCS1, "OSError: gcs1 socket broke", "error"), (VEHICLE, "OSError: vehicle socket broke", "error")]
+    assert list(raised.value.failures) == [GCS1, VEHICLE]
+    assert str(raised.value) == ("2 endpoints failed to close: gcs1 (OSError: gcs1 socket broke), "
+                                 "vehicle (OSError: vehicle socket broke)")
+
+
+def test_close_with_no_failing_endpoint_raises_nothing():
+    links = [ClosingLink(n) for n in ALL]
+    asyncio.run(Relay(links).close())
+    assert all(link.closed for link in links)
 
 
 def test_duplicate_endpoint_names_are_refused():
