@@ -701,6 +701,11 @@ class SensorsConfig:
         """Any source configured (else the map is only what it starts from)."""
         return self.replay_dir is not None or self.camera.source is not None or self.depth.stream is not None
 
+    @property
+    def has_depth(self) -> bool:
+        """A depth source configured (a replay carries depth): keyframes, so the map's growth, need one."""
+        return self.replay_dir is not None or self.depth.stream is not None
+
     def describe(self) -> str:
         if self.replay_dir is not None:
             return f"replay {self.replay_dir} at {self.replay_rate:g}x"
@@ -710,6 +715,8 @@ class SensorsConfig:
         # carries RGB frames, as the simulator's does
         cam = repr(self.camera.source) if self.camera.source is not None else "off (grey map unless depth carries RGB)"
         tof = "off" if self.depth.stream is None else str(self.depth.stream)
+        if not self.has_depth:  # a camera alone: every keyframe needs depth
+            tof += " (no depth source: the camera alone cannot map, the map does not grow)"
         return f"camera {cam}, depth {tof}, pairing {self.pairing_tolerance_s:g} s, stale after {self.stale_timeout_s:g} s"
 
 

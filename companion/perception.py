@@ -10,7 +10,8 @@ keyframe selector, submitted to the worker without waiting); a watch at 2 Hz (wo
 restarts, sources that went stale or came back: each a STATUSTEXT once; a stale depth source stops
 the map from growing, a stale camera only takes its colour: keyframes are then made from depth
 alone, `stale_report`); TIMESYNC requests to the vehicle for the clock offset. The map reaches the
-filter through `OnlineMap`'s follower thread.
+filter through `OnlineMap`'s follower thread. A set-up with no depth source at all (a camera alone)
+makes no keyframes: it is reported once at start, log and STATUSTEXT (`no_depth_report`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,17 @@ def stale_report(name: str, sources) -> tuple[str, dict]:
         return (f"{name} stream stopped: depth only, no colour",
                 {"missing": "camera images", "effect": "keyframes from depth only: the geometry grows, without colour"})
     return f"{name} stream stopped: map not growing", {}
+
+
+def no_depth_report(sources) -> tuple[str, dict] | None:
+    """The STATUSTEXT and the sensor_no_depth log fields when no source gives depth (a camera alone:
+    `FrameSource.kinds`), else None. Every keyframe needs depth (`companion.sensor_intake`), so such a
+    set-up makes none: the map stays what it started from (a prior map, or empty)."""
+    if any("depth" in s.kinds for s in sources):
+        return None
+    return ("no depth source: camera alone, map not growing",
+            {"sources": [s.name for s in sources],
+             "effect": "no keyframes: the camera alone cannot map, the map will not grow (configure sensors.depth)"})
 
 
 class Perception:
@@ -86,6 +98,11 @@ class Perception:
         log.info("online_mapping_started", sources=[s.name for s in self.sources],
                  snapshot=self.online.worker.snapshot_name)
         say("online mapping started", "info")
+        no_depth = no_depth_report(self.sources)
+        if no_depth is not None:
+            text, fields = no_depth
+            log.warning("sensor_no_depth", **fields)
+            say(text, "warning")
         tasks = [asyncio.create_task(self._keyframes()), asyncio.create_task(self._watch(say)),
                  asyncio.create_task(self._timesync(send_to_vehicle))]
         try:

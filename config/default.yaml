@@ -280,7 +280,8 @@ sensors:
   # The ToF depth camera, through the sensor frame stream (README, "Sensor frame stream"): the
   # simulator's sensor server or a bridge for a real ToF camera. It may carry RGB frames too.
   depth:
-    # tcp:HOST:PORT of the sender (the daemon connects and reconnects), or null (no depth).
+    # tcp:HOST:PORT of the sender (the daemon connects and reconnects), or null (no depth: keyframes
+    # need depth, so a camera alone makes none and the map does not grow; the daemon warns at start).
     stream: null
     # Wait before reconnecting after the stream failed or ended, s, in [0.01, 60].
     reconnect_s: 1.0

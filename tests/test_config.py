@@ -385,6 +385,16 @@ def test_check_config_prints_ok_and_a_summary(capsys):
     assert out.startswith("ok") and "serial:/dev/ttyACM0:921600" in out and "safety tick 50 Hz" in out
 
 
+def test_a_camera_without_a_depth_source_is_valid_but_check_config_says_the_map_cannot_grow(tmp_path, capsys):
+    p = tmp_path / "c.yaml"
+    p.write_text("map:\n  source: none\nsensors:\n  camera:\n    source: 0\n")
+    assert main(["check-config", str(p)]) == 0  # a prior map with a camera is a set-up of its own: no error
+    out = capsys.readouterr().out
+    assert "depth off (no depth source: the camera alone cannot map, the map does not grow)" in out
+    with_tof = config_from_dict({"sensors": {"camera": {"source": 0}, "depth": {"stream": "tcp:127.0.0.1:5600"}}})
+    assert with_tof.sensors.has_depth and "cannot map" not in with_tof.sensors.describe()
+
+
 def test_check_config_reports_a_bad_value_and_exits_2(tmp_path, capsys):
     p = tmp_path / "c.yaml"
     p.write_text("control:\n  safety_tick_hz: 20\n")

@@ -340,6 +340,70 @@ def test_a_stale_camera_beside_the_tof_is_reported_as_mapping_without_colour_a_s
     assert stale_report("camera", alone)[0] == "camera stream stopped: map not growing"  # no depth to map from
 
 
+class _IdleOnlineMap:
+    """Stands in for the mapping worker: nothing is started, nothing ever happens."""
+
+    class worker:
+        snapshot_name = "test"
+
+    @classmethod
+    def from_settings(cls, on_map, **settings):
+        return cls()
+
+    def start(self) -> None: ...
+
+    def poll(self) -> list:
+        return []
+
+    def stop(self, save_path=None) -> None: ...
+
+
+def _start_perception(monkeypatch, sensors: dict) -> tuple[list, list]:
+    """Perception.run for a moment on `sensors` with an idle worker and no frames: (log lines, STATUSTEXTs)."""
+    import companion.perception as perception_module
+    from structlog.testing import capture_logs
+
+    monkeypatch.setattr(perception_module, "OnlineMap", _IdleOnlineMap)
+    p = perception_module.Perception(config_from_dict({"map": {"source": "none"}, "sensors": sensors}),
+                                     on_map=lambda m: None)
+    assert p.enabled
+
+    async def no_keyframes(sources):
+        await asyncio.sleep(3600)
+        yield
+
+    monkeypatch.setattr(p.intake, "keyframes", no_keyframes)
+    monkeypatch.setattr(p.intake, "stale_sources", lambda *a: [])
+    said = []
+
+    async def main():
+        task = asyncio.create_task(p.run(lambda text, severity: said.append((text, severity)), lambda msg: None))
+        await asyncio.sleep(0.05)
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    with capture_logs() as lines:
+        asyncio.run(main())
+    return lines, said
+
+
+def test_a_camera_without_a_depth_source_is_reported_at_start_as_a_map_that_cannot_grow(monkeypatch):
+    lines, said = _start_perception(monkeypatch, {"camera": {"source": 0}})
+    warned = [e for e in lines if e["event"] == "sensor_no_depth"]
+    assert len(warned) == 1 and warned[0]["log_level"] == "warning" and warned[0]["sources"] == ["camera"]
+    assert "cannot map" in warned[0]["effect"] and "will not grow" in warned[0]["effect"]
+    text = "no depth source: camera alone, map not growing"
+    assert said == [("online mapping started", "info"), (text, "warning")] and len(text) <= 50  # one STATUSTEXT
+
+
+def test_a_depth_source_with_or_without_a_camera_gives_no_such_warning(monkeypatch):
+    for sensors in ({"depth": {"stream": "tcp:127.0.0.1:5600"}},
+                    {"camera": {"source": 0}, "depth": {"stream": "tcp:127.0.0.1:5600"}}):
+        lines, said = _start_perception(monkeypatch, sensors)
+        assert not [e for e in lines if e["event"] == "sensor_no_depth"]
+        assert said == [("online mapping started", "info")]
+
+
 def test_replay_through_the_intake_gives_the_recordings_keyframes(tmp_path):
     rig = SensorRig(load_scene("wall"), tof=default_tof(noise_std_m=0.0))
     times = [0.0, 0.1, 0.2, 0.3, 0.4]
