@@ -155,9 +155,17 @@ def _stats(values, scale: float = 1.0) -> dict:
             "max": float(a.max())}
 
 
-def _run_mode(mode: str, seconds: float, seed: int, out_dir: str, prior_ply: str | None, queue) -> None:
+def _run_mode(mode: str, seconds: float, seed: int, out_dir: str, prior_ply: str | None, queue,
+              measure=None) -> None:
+    # This process reports through `queue` only. Whatever it or a process it starts writes to stdout
+    # (the mapping worker's own process logs through structlog's default, stdout, e.g. its
+    # rasterizer_backend line) goes to stderr, so the parent's stdout holds the report alone: with
+    # --json, exactly one JSON document.
+    if sys.stdout is not None:
+        sys.stdout.flush()
+    os.dup2(2, 1)
     try:
-        queue.put(_measure(mode, seconds, seed, Path(out_dir), prior_ply))
+        queue.put((measure or _measure)(mode, seconds, seed, Path(out_dir), prior_ply))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which exits non-zero
         queue.put({"mode": mode, "error": f"{type(exc).__name__}: {exc}"})
         raise
@@ -263,8 +271,10 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
     return report
 
 
-def run(seconds: float, as_json: bool, seed: int = 0, modes=MODES) -> dict:
-    """Fly `modes` (a subset of MODES, in that order; prior_ply needs online) and print the report."""
+def run(seconds: float, as_json: bool, seed: int = 0, modes=MODES, measure=None) -> dict:
+    """Fly `modes` (a subset of MODES, in that order; prior_ply needs online) and print the report
+    on stdout, alone (progress goes to stderr). `measure`: a module-level stand-in for `_measure`,
+    run in each mode's process (tests)."""
     modes = [m for m in MODES if m in modes]
     if "prior_ply" in modes and "online" not in modes:
         raise ValueError("bench pipeline: prior_ply flies the map the online run saved; it needs online")
@@ -277,7 +287,7 @@ def run(seconds: float, as_json: bool, seed: int = 0, modes=MODES) -> dict:
             out = Path(tmp) / mode
             out.mkdir()
             queue = ctx.Queue()
-            proc = ctx.Process(target=_run_mode, args=(mode, seconds, seed, str(out), prior_ply, queue),
+            proc = ctx.Process(target=_run_mode, args=(mode, seconds, seed, str(out), prior_ply, queue, measure),
                                name=f"bench-pipeline-{mode}")
             proc.start()
             result = queue.get()

@@ -5,6 +5,7 @@ Functional only: no assertion on any time figure (benchmarks print those; tests 
 
 from __future__ import annotations
 
+import json
 import time
 from types import SimpleNamespace
 
@@ -125,3 +126,34 @@ def test_keyframe_stages_follow_each_keyframe_to_the_first_applied_snapshot_that
     for name, _, _ in STAGES:  # the stages add up to the total
         assert len(got[name]) == 2
     assert [sum(got[name][i] for name, _, _ in STAGES) for i in range(2)] == pytest.approx(got["total"])
+
+
+def _measure_that_writes_to_stdout(mode, seconds, seed, out, prior_ply):
+    """Stands in for a flight: writes to stdout as the mapping worker's process does (its structlog is
+    not configured: `rasterizer_backend` on stdout), itself and from a process of its own."""
+    import multiprocessing as mp
+    import os
+
+    print("a stray line from the mode's process", flush=True)
+    os.write(1, b"raw bytes on file descriptor 1\n")
+    child = mp.get_context("spawn").Process(target=_log_like_an_unconfigured_worker)
+    child.start()
+    child.join()
+    return {"mode": mode, "seconds": seconds}
+
+
+def _log_like_an_unconfigured_worker():
+    import structlog
+
+    structlog.get_logger().info("rasterizer_backend", backend="cpu", reason="cuda not available")
+
+
+def test_json_output_is_exactly_one_json_document_whatever_the_flights_processes_print(capfd):
+    from companion.bench_pipeline import run
+
+    report = run(0.1, as_json=True, modes=("prior_scene",), measure=_measure_that_writes_to_stdout)
+    out, err = capfd.readouterr()  # file descriptor 1 of this process and of every process it started
+    assert json.loads(out) == report and out.count("\n") == 1
+    assert report["modes"] == [{"mode": "prior_scene", "seconds": 0.1}]
+    assert "a stray line" in err and "raw bytes" in err and "rasterizer_backend" in err  # not lost: on stderr
+    assert "bench pipeline: prior_scene" in err  # the progress line
