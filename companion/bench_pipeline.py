@@ -16,7 +16,8 @@ the real `Daemon`) on the `room` scene, three times, each in a fresh spawned pro
 The pilot (a raw pymavlink GCS, 20 Hz acceleration setpoints, as in the end-to-end tests) waits for
 the first map, switches to offboard and pushes at the far wall (+x, 2 m/s^2) with a lateral
 sinusoid (1.5 m/s^2 at 0.25 Hz), so the filter holds the vehicle off the wall and slides it along for
-most of `--seconds`; then it backs off before it stops. Measured during those seconds, in the
+most of `--seconds`; then it retreats at a walking pace (`sitl_tests.online_loopback.back_off`: what
+is behind it may never have been seen) before it stops. Measured during those seconds, in the
 daemon process, with no change to the daemon: its `SafetyFilter.filter`, `ControlCore.tick` and
 `ControlCore.on_setpoint` are wrapped on the instance (one `time.perf_counter` pair per call):
 
@@ -63,7 +64,6 @@ SETPOINT_HZ = 20.0
 PUSH_MPS2 = 2.0
 LATERAL_MPS2 = 1.5
 LATERAL_HZ = 0.25
-BACK_OFF_MPS2 = -1.0
 BACK_OFF_S = 1.5
 FIRST_MAP_GAUSSIANS = 1000
 MODES = ("online", "prior_ply", "prior_scene")
@@ -177,7 +177,7 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
     from companion.setpoints import ACCEL_ONLY_MASK
     from pymavlink.dialects.v20 import common as mavlink
     from sitl_tests.ground_truth import read_log
-    from sitl_tests.online_loopback import online_loopback, stop_sensor_server, wait_for_map
+    from sitl_tests.online_loopback import back_off, online_loopback, stop_sensor_server, wait_for_map
     from sitl_tests.vehicle_testing import RawClient, wait_until
 
     configure_logging("error", stream=sys.stderr)  # keep the figures' stdout clean
@@ -208,9 +208,7 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
             probe.close()
             mapping_after = daemon.perception.counters().get("mapping", {})
             map_size = daemon.safety_filter.map_size
-            client.stream(lambda: client.setpoint(ACCEL_ONLY_MASK, acc=(BACK_OFF_MPS2, 0.0, 0.0)),
-                          rate_hz=SETPOINT_HZ)
-            time.sleep(BACK_OFF_S)
+            back_off(client, vehicle, (-1.0, 0.0, 0.0), seconds=BACK_OFF_S)
             modified, filtered = daemon.counters.setpoints_modified, daemon.counters.setpoints_filtered
         finally:
             client.stop_stream()

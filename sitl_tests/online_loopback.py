@@ -15,6 +15,8 @@ import time
 import weakref
 from contextlib import contextmanager
 
+import numpy as np
+
 from companion.config import config_from_dict
 from companion.daemon import Daemon
 
@@ -134,12 +136,30 @@ def fly_for(vehicle, seconds: float) -> None:
     wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=20 * seconds + 30, what="vehicle time")
 
 
-def back_off(client, vehicle, accel_mps2=(-2.0, 0.0, 0.0), seconds: float = 1.5) -> None:
-    """The pilot flies back from the obstacle before it stops streaming. When the stream stops, the daemon
-    brakes and hands over to PX4's offboard-loss failsafe (hold), which is outside the companion's
-    authority (SPEC.md section 6): the vehicle must not be left holding a few cm from a wall, where the
-    simulator's hold (no position control, process noise) alone would drift it in."""
+def back_off(client, vehicle, away, seconds: float = 1.5, speed_mps: float = 0.3, gain_per_s: float = 2.0,
+             max_accel_mps2: float = 2.0) -> None:
+    """The pilot flies back from the obstacle at a walking pace before it stops streaming: acceleration
+    setpoints that bring the vehicle's velocity to `speed_mps` along `away` (a direction, any length),
+    u = gain (v_back - v) clipped to `max_accel_mps2`, for `seconds` of vehicle time. The pilot watches
+    the vehicle (ground truth), as a person on the field would.
+
+    Why: when the stream stops, the daemon brakes and hands over to PX4's offboard-loss failsafe (hold),
+    which is outside the companion's authority (SPEC.md section 6), so the vehicle must not be left
+    holding a few cm from a wall, where the simulator's hold (no position control, process noise) alone
+    would drift it in. Why slowly: the camera looks ahead, so what is behind the vehicle may never have
+    been seen, and the filter cannot keep it out of what it has not seen (README, unseen space); a
+    retreat of a few tens of cm stays in space the vehicle has just flown through."""
     from companion.setpoints import ACCEL_ONLY_MASK
 
-    client.stream(lambda: client.setpoint(ACCEL_ONLY_MASK, acc=accel_mps2), rate_hz=20)
+    d = np.asarray(away, dtype=float)
+    v_back = speed_mps * d / np.linalg.norm(d)
+
+    def one():
+        a = gain_per_s * (v_back - vehicle.truth().v_ned)
+        n = float(np.linalg.norm(a))
+        if n > max_accel_mps2:
+            a *= max_accel_mps2 / n
+        client.setpoint(ACCEL_ONLY_MASK, acc=tuple(float(x) for x in a))
+
+    client.stream(one, rate_hz=20)
     fly_for(vehicle, seconds)

@@ -26,7 +26,7 @@ from sitl_tests.vehicle_testing import RawClient, wait_until
 pytestmark = pytest.mark.timeout(300)
 
 PUSH_MPS2 = (3.0, 0.0, 0.0)  # straight at the wall face (x = 3 m, the vehicle starts at x = 0)
-BACK_OFF_MPS2 = (-1.0, 0.0, 0.0)  # away from the wall before the stream stops (see back_off)
+BACK_OFF = (-1.0, 0.0, 0.0)  # away from the wall before the stream stops (see back_off)
 
 
 class MapSizeSampler:
@@ -85,7 +85,7 @@ def test_mapping_worker_killed_mid_flight_filter_keeps_last_map_worker_restarts_
                 wait_until(lambda: any("restarted" in t for t in statustexts(client)), timeout_s=20,
                            what="STATUSTEXT about the restart")
                 fly_for(vehicle, 3.0)  # still pushing against the wall
-            back_off(client, vehicle, BACK_OFF_MPS2)
+            back_off(client, vehicle, BACK_OFF)
             counters = daemon.perception.counters()["mapping"]
             modified = daemon.counters.setpoints_modified
         finally:
@@ -132,7 +132,7 @@ def test_sensor_stream_stops_mid_flight_map_stops_growing_filter_still_protects(
             with MapSizeSampler(daemon) as sampler:
                 fly_for(vehicle, 5.0)  # still pushing at the wall, against what is mapped
             size_end = daemon.safety_filter.map_size
-            back_off(client, vehicle, BACK_OFF_MPS2)
+            back_off(client, vehicle, BACK_OFF)
             keyframes_end = perception.keyframes_submitted
             stale = perception.counters()["stale"]
             modified = daemon.counters.setpoints_modified

@@ -29,8 +29,7 @@ def test_with_an_online_map_from_empty_a_pilot_pushing_at_obstacles_never_collid
             t_end = vehicle.truth().t_s + 8.0
             wait_until(lambda: vehicle.truth().t_s >= t_end, timeout_s=90)
             assert daemon.counters.setpoints_modified > 20
-            away = -2.0 * np.asarray(push) / np.linalg.norm(push)
-            back_off(client, vehicle, tuple(away))  # then the stream stops: PX4's hold is not the companion's
+            back_off(client, vehicle, -np.asarray(push))  # then the stream stops: PX4's hold is not the companion's
             counters = daemon.perception.counters()
         finally:
             client.stop_stream()
