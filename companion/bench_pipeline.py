@@ -158,9 +158,9 @@ def _stats(values, scale: float = 1.0) -> dict:
 def _run_mode(mode: str, seconds: float, seed: int, out_dir: str, prior_ply: str | None, queue,
               measure=None) -> None:
     # This process reports through `queue` only. Whatever it or a process it starts writes to stdout
-    # (the mapping worker's own process logs through structlog's default, stdout, e.g. its
-    # rasterizer_backend line) goes to stderr, so the parent's stdout holds the report alone: with
-    # --json, exactly one JSON document.
+    # goes to stderr, so the parent's stdout holds the report alone: with --json, exactly one JSON
+    # document. (The mapping worker's structlog lines follow `_measure`'s configure_logging to stderr
+    # by themselves, `worker_log_setup`; this catches what anything else prints to fd 1.)
     if sys.stdout is not None:
         sys.stdout.flush()
     os.dup2(2, 1)

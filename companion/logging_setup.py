@@ -11,10 +11,15 @@ Non-finite floats (h_min is +inf in free space) become the strings "inf", "-inf"
 line is strict JSON; numpy scalars and arrays become numbers and lists. Messages of the standard
 `logging` module (asyncio's "Task exception was never retrieved", libraries) go through the same
 renderer, so stdout holds nothing but JSON lines.
+
+The mapping worker is a spawned process with no logging configuration of its own: the daemon hands it
+`worker_log_setup(level)` (mapping.worker.WorkerConfig.log_setup), so its lines are JSON too, on the
+same stream as this process's.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -24,6 +29,9 @@ from typing import Any, TextIO
 import structlog
 
 LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
+#: Where this process's last configure_logging call sent the lines: "stderr" for sys.stderr (the bench
+#: commands keep stdout for their figures), else "stdout" (a spawned process has no other stream to share).
+_stream_name = "stdout"
 
 
 def _finite(value: Any) -> Any:
@@ -78,6 +86,8 @@ def configure_logging(level: str = "info", stream: TextIO | None = None) -> None
     if level not in LEVELS:
         raise ValueError(f"log level {level!r} is invalid: must be one of {', '.join(LEVELS)}")
     levelno = LEVELS[level]
+    global _stream_name
+    _stream_name = "stderr" if stream is not None and stream is sys.stderr else "stdout"
     stream = _NeverRaising(sys.stdout if stream is None else stream)
     shared = [
         structlog.contextvars.merge_contextvars,
@@ -106,3 +116,16 @@ def configure_logging(level: str = "info", stream: TextIO | None = None) -> None
         root.removeHandler(old)
     root.addHandler(handler)
     root.setLevel(levelno)
+
+
+def _configure_named(level: str, stream_name: str) -> None:
+    configure_logging(level, sys.stderr if stream_name == "stderr" else None)
+
+
+def worker_log_setup(level: str) -> functools.partial:
+    """A picklable callable for a spawned process (mapping.worker.WorkerConfig.log_setup) that
+    configures its logging like this process's: JSON lines at `level`, on that process's stderr if
+    this process's last configure_logging call sent its lines to sys.stderr, else on its stdout."""
+    if level not in LEVELS:
+        raise ValueError(f"log level {level!r} is invalid: must be one of {', '.join(LEVELS)}")
+    return functools.partial(_configure_named, level, _stream_name)

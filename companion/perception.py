@@ -24,6 +24,7 @@ from typing import Callable
 
 import structlog
 
+from .logging_setup import worker_log_setup
 from .online_map import OnlineMap, keyframe_stages
 from .sensor_intake import build_pose_history, build_sensor_intake, build_sources, build_timesync
 
@@ -70,7 +71,7 @@ class Perception:
             self.online = OnlineMap.from_settings(
                 on_map, capacity=m.capacity, publish_max_hz=m.publish_max_hz, refine_iterations=m.refine_iterations,
                 torch_threads=m.torch_threads, nice=m.nice, confidence_scale=cfg.map.confidence_scale,
-                prior_ply_path=prior)
+                prior_ply_path=prior, log_setup=worker_log_setup(cfg.logging.level))
         self.replaying = replay is not None
         self.save_path = m.save_path
         self._timesync_interval_s = s.timesync_interval_s

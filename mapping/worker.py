@@ -30,7 +30,8 @@ every event is one atomic pipe write and the parent never sees half of one.
 
 Logs (structlog, from the parent, so they are in the daemon's JSON format): mapping_worker_started,
 mapping_worker_died (exitcode), mapping_worker_restarting, mapping_error, snapshot_capacity_exceeded,
-map_saved, map_save_failed, mapping_worker_stopped.
+map_saved, map_save_failed, mapping_worker_stopped. What mapping code logs inside the worker process
+itself (rasterizer_backend) goes where WorkerConfig.log_setup configured it there.
 """
 
 from __future__ import annotations
@@ -106,6 +107,15 @@ class WorkerConfig:
     stable_after_s: see restart_backoff_s, s.
     prior_ply_path: a 3DGS PLY loaded as the prior map by a worker that has no snapshot to seed from.
     idle_wait_s: how long an idle worker waits for a keyframe before checking commands again, s.
+    log_setup: None, or a picklable top-level callable (e.g. functools.partial of a module-level
+        function) that the worker process calls with no arguments before anything else can log
+        (after setting the thread variables above, before the mapper is imported): the spawned
+        process starts with no logging configuration of its own, so without it what mapping code logs
+        there (e.g. `mapping.rasterize`'s rasterizer_backend) is structlog's default console format on
+        the inherited stdout. The daemon passes `companion.logging_setup.worker_log_setup(level)`
+        (its JSON lines, its stream); this package never imports companion. If it raises, the worker
+        reports mapping_worker_fatal (where="log_setup") and exits with EXIT_FATAL, like a mapper that
+        cannot start, and is restarted with backoff.
     """
 
     mapper_factory: Any = "mapping.mapper:Mapper"
@@ -126,6 +136,7 @@ class WorkerConfig:
     stable_after_s: float = 30.0
     prior_ply_path: str | None = None
     idle_wait_s: float = 0.05
+    log_setup: Any = None
 
     def __post_init__(self):
         def need(ok: bool, name: str, allowed: str):
@@ -134,6 +145,7 @@ class WorkerConfig:
 
         need(isinstance(self.mapper_factory, str) and ":" in self.mapper_factory or callable(self.mapper_factory),
              "mapper_factory", "'module:callable' or a top-level callable")
+        need(self.log_setup is None or callable(self.log_setup), "log_setup", "None or a top-level callable")
         need(self.capacity >= 1, "capacity", ">= 1")
         need(self.n_slots >= 2, "n_slots", ">= 2")
         need(self.queue_size >= 1, "queue_size", ">= 1")
@@ -683,11 +695,15 @@ def _child_main(config: WorkerConfig, snapshot_name: str, wire, commands, events
         except OSError:
             pass
     child = None
+    where = "log_setup"
     try:
+        if config.log_setup is not None:
+            config.log_setup()  # before anything here logs (WorkerConfig.log_setup)
+        where = "startup"
         child = _Child(config, snapshot_name, wire, commands, events, incarnation)
         child.build_mapper(snapshot_name)
     except Exception as exc:  # noqa: BLE001 - reported, then a nonzero exit makes the parent retry
-        events.put(_event("fatal", error=f"{type(exc).__name__}: {exc}", trace=_trace()))
+        events.put(_event("fatal", where=where, error=f"{type(exc).__name__}: {exc}", trace=_trace()))
         _exit(events, EXIT_FATAL)
     try:
         code = child.run()

@@ -129,8 +129,9 @@ def test_keyframe_stages_follow_each_keyframe_to_the_first_applied_snapshot_that
 
 
 def _measure_that_writes_to_stdout(mode, seconds, seed, out, prior_ply):
-    """Stands in for a flight: writes to stdout as the mapping worker's process does (its structlog is
-    not configured: `rasterizer_backend` on stdout), itself and from a process of its own."""
+    """Stands in for a flight: writes to stdout as any of its processes might (a library's print, a
+    process whose structlog is not configured: `rasterizer_backend` on stdout), itself and from a
+    process of its own."""
     import multiprocessing as mp
     import os
 

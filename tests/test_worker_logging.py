@@ -1,0 +1,138 @@
+"""The mapping worker's own log lines: JSON like the daemon's, on the daemon's stream (SPEC.md section 3)."""
+
+import functools
+import io
+import json
+import logging
+import sys
+import time
+
+import pytest
+import structlog
+from structlog.testing import capture_logs
+
+from companion.logging_setup import configure_logging, worker_log_setup
+from mapping.gaussians import Gaussians
+from mapping.worker import EXIT_FATAL, MappingWorker, WorkerConfig
+
+
+class LoggingMapper:
+    """A mapper that logs on construction through structlog, as mapping code does in the worker
+    (mapping.rasterize's rasterizer_backend): one info line and one debug line."""
+
+    def __init__(self, config, prior):
+        log = structlog.get_logger().bind(part="test_mapper")
+        log.info("test_mapper_built", gaussians=0, h_min=float("inf"))
+        log.debug("test_mapper_debug")
+        self.g = Gaussians.empty()
+
+    def add_keyframe(self, kf) -> int:
+        return 0
+
+    def refine(self, iterations: int) -> None:
+        pass
+
+    def gaussians(self) -> Gaussians:
+        return self.g
+
+
+@pytest.fixture(autouse=True)
+def reset_logging(monkeypatch):
+    import companion.logging_setup
+
+    monkeypatch.setattr(companion.logging_setup, "_stream_name", companion.logging_setup._stream_name)
+    yield
+    structlog.reset_defaults()
+    root = logging.getLogger()
+    for h in [h for h in root.handlers if getattr(h, "_safer_splat", False)]:
+        root.removeHandler(h)
+
+
+def _run_worker(log_setup, timeout_s: float = 30.0) -> MappingWorker:
+    """Start a worker with LoggingMapper, wait until it has built the mapper, stop it."""
+    w = MappingWorker(WorkerConfig(mapper_factory=LoggingMapper, capacity=100, nice=0, idle_refine_calls=0,
+                                   idle_wait_s=0.01, log_setup=log_setup))
+    try:
+        w.start()
+        deadline = time.monotonic() + timeout_s
+        while not w.ready and w.is_alive() and time.monotonic() < deadline:
+            w.poll()
+            time.sleep(0.01)
+        assert w.ready, w.counters()
+    finally:
+        w.stop()
+    return w
+
+
+def _json_lines(text: str) -> list[dict]:
+    recs = []
+    for line in text.splitlines():
+        if line.strip():
+            rec = json.loads(line)  # every line is one JSON object: nothing else on the stream
+            assert isinstance(rec, dict) and "event" in rec, line
+            recs.append(rec)
+    return recs
+
+
+def test_the_workers_log_lines_are_json_on_stdout_at_the_daemons_level(capfd):
+    configure_logging("info", io.StringIO())  # the parent's own lines elsewhere: stdout is the worker's
+    _run_worker(worker_log_setup("info"))
+    out, _ = capfd.readouterr()
+    recs = _json_lines(out)
+    built = [r for r in recs if r["event"] == "test_mapper_built"]
+    assert len(built) == 1 and built[0]["level"] == "info" and built[0]["part"] == "test_mapper"
+    assert built[0]["h_min"] == "inf" and built[0]["timestamp"].endswith("Z")  # the daemon's renderer
+    assert not [r for r in recs if r["event"] == "test_mapper_debug"]  # below the level
+
+
+def test_a_process_logging_to_stderr_gets_a_worker_logging_to_stderr(capfd):
+    configure_logging("info", sys.stderr)  # as the bench commands do, to keep stdout for their figures
+    _run_worker(worker_log_setup("info"))
+    out, err = capfd.readouterr()
+    assert out.strip() == ""
+    events = [r["event"] for r in _json_lines(err)]
+    assert "test_mapper_built" in events and "mapping_worker_started" in events
+
+
+def test_a_failing_log_setup_is_reported_as_fatal_not_a_silent_death():
+    w = MappingWorker(WorkerConfig(mapper_factory=LoggingMapper, capacity=100, nice=0,
+                                   log_setup=functools.partial(configure_logging, "verbose")))
+    with capture_logs() as logs:
+        try:
+            w.start()
+            deadline = time.monotonic() + 30.0
+            while w.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.01)
+        finally:
+            w.stop()
+    assert w.last_exitcode == EXIT_FATAL and "log level 'verbose' is invalid" in w.last_error
+    fatal = [e for e in logs if e["event"] == "mapping_worker_fatal"]
+    assert len(fatal) == 1 and fatal[0]["where"] == "log_setup" and fatal[0]["log_level"] == "error"
+
+
+def test_log_setup_must_be_callable():
+    with pytest.raises(ValueError, match="log_setup"):
+        WorkerConfig(log_setup="info")
+
+
+def test_the_daemons_worker_gets_its_configured_log_level(monkeypatch):
+    import companion.perception as perception_module
+    from companion.config import config_from_dict
+
+    settings = {}
+
+    class CapturingOnlineMap:
+        @classmethod
+        def from_settings(cls, on_map, **kw):
+            settings.update(kw)
+            return cls()
+
+    monkeypatch.setattr(perception_module, "OnlineMap", CapturingOnlineMap)
+    configure_logging("warning", io.StringIO())  # as `safer-splat run` does before making the daemon
+    cfg = config_from_dict({"map": {"source": "none"}, "sensors": {"depth": {"stream": "tcp:127.0.0.1:5600"}},
+                            "logging": {"level": "debug"}})
+    perception_module.Perception(cfg, on_map=lambda m: None)
+    setup = settings["log_setup"]
+    assert setup.args == worker_log_setup("debug").args == ("debug", "stdout")
+    setup()  # what the worker runs: the daemon's JSON logging at the configured level
+    assert structlog.get_config()["wrapper_class"] is structlog.make_filtering_bound_logger(logging.DEBUG)
