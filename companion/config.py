@@ -535,6 +535,7 @@ class MappingConfig:
     capacity: int = _setting(1_000_000, integer(1000, 20_000_000))
     publish_max_hz: float = _setting(2.0, number(0.0, 50.0, lo_open=True, unit="Hz"))
     refine_iterations: int = _setting(3, integer(0, 10_000))
+    refine_keyframe_poses: bool = _setting(False, boolean)
     torch_threads: int = _setting(1, integer(1, 64))
     nice: int = _setting(10, integer(0, 19))
     save_path: str | None = _setting(None, optional_path)

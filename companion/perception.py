@@ -24,6 +24,9 @@ from typing import Callable
 
 import structlog
 
+from mapping.mapper import MapperConfig
+from mapping.refine import RefineConfig
+
 from .logging_setup import worker_log_setup
 from .online_map import OnlineMap, keyframe_stages
 from .sensor_intake import build_pose_history, build_sensor_intake, build_sources, build_timesync
@@ -71,7 +74,8 @@ class Perception:
             self.online = OnlineMap.from_settings(
                 on_map, capacity=m.capacity, publish_max_hz=m.publish_max_hz, refine_iterations=m.refine_iterations,
                 torch_threads=m.torch_threads, nice=m.nice, confidence_scale=cfg.map.confidence_scale,
-                prior_ply_path=prior, log_setup=worker_log_setup(cfg.logging.level))
+                prior_ply_path=prior, log_setup=worker_log_setup(cfg.logging.level),
+                mapper_config=MapperConfig(refine=RefineConfig(refine_poses=m.refine_keyframe_poses)))
         self.replaying = replay is not None
         self.save_path = m.save_path
         self._timesync_interval_s = s.timesync_interval_s

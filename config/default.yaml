@@ -216,6 +216,12 @@ mapping:
   # count of calls). Refinement runs only while no keyframe waits, and a keyframe that arrives is
   # taken between two iterations, so the size of a call does not delay seeding.
   refine_iterations: 3
+  # Also refine each keyframe's camera pose with the map (the paper's SplatBridge does), within 5 cm
+  # and 2 deg of the odometry pose and pulled back towards it. The filter flies in the odometry
+  # frame either way. Measured (python -m sitl_tests.pose_refinement) on the room survey with
+  # keyframe poses 2 cm / 1 deg off: held-out PSNR +1.4 dB after 600 iterations over 12 keyframes
+  # (~50 per keyframe), no gain at ~12 per keyframe (about what a keyframe gets in flight): off.
+  refine_keyframe_poses: false
   # Torch threads of the worker, 1..64: on a 2-core computer keep 1, the other core is the daemon's.
   torch_threads: 1
   # Niceness added to the worker process, 0..19, so the control loop wins the CPU.

@@ -16,6 +16,13 @@ The screen-space gradient is the gradient w.r.t. the 3D mean across the view, sc
 z / f (a 1 px shift of the projected mean moves the mean by z / f metres across the view): the
 quantity 3DGS thresholds, obtained without a hook inside the rasterizer.
 
+With `refine_poses`, each view's camera pose is refined too (`mapping.view_pose`: a rigid correction
+per view, clamped near the odometry pose and pulled back towards it by `pose_prior`), as SplatBridge
+refines its keyframe poses. Off by default: it needs tens of iterations per view to help (room
+survey, poses 2 cm / 1 deg off, 600 iterations over 12 views: held-out PSNR 22.3 -> 23.7 dB, mean
+pose error 2.8 -> 2.2 cm and 1.3 -> 0.9 deg; at 150 iterations no gain), and the filter flies in the
+odometry frame whatever the map's views settle on.
+
 Usage:
     refiner = Refiner(gaussians, RefineConfig())
     view = TrainingView.from_keyframe(keyframe, render_scale=0.5)
@@ -27,7 +34,7 @@ Usage:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -36,6 +43,7 @@ from mapping.camera import Camera, Keyframe
 from mapping.gaussians import SH_C0, Gaussians
 from mapping.losses import view_loss
 from mapping.rasterize import rasterize
+from mapping.view_pose import PoseCorrection, quat_to_matrix
 
 PARAMS = ("means", "log_scales", "quats_wxyz", "opacity_logits", "f_dc")
 
@@ -56,6 +64,12 @@ class RefineConfig:
     prune_opacity: Gaussians below this opacity are removed.
     prune_scale_m: Gaussians with a semi-axis above this are removed.
     max_gaussians: growth stops at this many Gaussians.
+    refine_poses: also refine each training view's camera pose (`mapping.view_pose`).
+    lr_pose: step size of the pose corrections (m, and rad for small angles, per step).
+    max_pose_correction_m, max_pose_correction_rad: the most a pose correction may move a view's
+        camera (translation, rotation about its optical centre).
+    pose_prior: weight of the pull of each correction back to the odometry pose, added to the view's
+        loss as pose_prior ((|t| / max_m)^2 + (angle / max_rad)^2) (0: none; the clamp still holds).
     background: RGB composited behind the map.
     backend: rasterizer backend ("auto", "cpu", "gsplat").
     seed: random seed for splits and view sampling.
@@ -74,16 +88,24 @@ class RefineConfig:
     prune_opacity: float = 0.005
     prune_scale_m: float = 0.5
     max_gaussians: int = 500_000
+    refine_poses: bool = False
+    lr_pose: float = 2e-3
+    max_pose_correction_m: float = 0.05
+    max_pose_correction_rad: float = math.radians(2.0)
+    pose_prior: float = 0.02
     background: tuple[float, float, float] = (0.5, 0.5, 0.5)
     backend: str = "auto"
     seed: int = 0
 
     def __post_init__(self):
         for name in ("lr_means_m", "lr_log_scales", "lr_quats", "lr_opacity", "lr_colour", "grow_grad2d",
-                     "grow_scale_m", "prune_scale_m"):
+                     "grow_scale_m", "prune_scale_m", "lr_pose", "max_pose_correction_m",
+                     "max_pose_correction_rad"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"RefineConfig.{name}={v!r} is invalid: must be a finite number > 0")
+        if not (isinstance(self.pose_prior, (int, float)) and math.isfinite(self.pose_prior) and self.pose_prior >= 0):
+            raise ValueError(f"RefineConfig.pose_prior={self.pose_prior!r} is invalid: must be a finite number >= 0")
         for name in ("ssim_weight", "prune_opacity"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v < 1):
@@ -94,6 +116,8 @@ class RefineConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"RefineConfig.{name}={v!r} is invalid: must be an int >= 0")
+        if not isinstance(self.refine_poses, bool):
+            raise ValueError(f"RefineConfig.refine_poses={self.refine_poses!r} is invalid: must be true or false")
 
 
 @dataclass(frozen=True)
@@ -101,12 +125,15 @@ class TrainingView:
     """One keyframe prepared for training: the RGB camera at render resolution, the target image
     (H,W,3) in [0,1], and the ToF depth reprojected into that camera (H,W) m, 0 where unknown
     (nearest ToF point per pixel). A depth-only keyframe gives the ToF camera at render resolution
-    and rgb None (trained on the depth term only)."""
+    and rgb None (trained on the depth term only). `pose`: the view's pose correction, trained
+    when the refiner refines poses; `pose.corrected_camera(camera)` is the camera it describes.
+    The depth target moves with it: RGB and ToF cameras are rigid on the body."""
 
     camera: Camera
     rgb: torch.Tensor | None
     depth_m: torch.Tensor
     t_s: float
+    pose: PoseCorrection = field(default_factory=PoseCorrection)
 
     @property
     def has_rgb(self) -> bool:
@@ -214,17 +241,25 @@ class Refiner:
                          np.zeros((len(self), 0)))
 
     # --- training -------------------------------------------------------------------------------
-    def render(self, camera: Camera):
+    def render(self, camera: Camera, pose: PoseCorrection | None = None):
+        """The map seen by `camera`, or by the camera `pose` corrects (differentiable in both)."""
         p = self.params
+        means, quats = p["means"], p["quats_wxyz"]
+        if pose is not None:
+            means, quats = pose.move_map(means, quats, camera.centre_ned)
         colours = torch.clamp(0.5 + SH_C0 * p["f_dc"], 0.0, 1.0)
-        return rasterize(p["means"], p["quats_wxyz"], p["log_scales"], p["opacity_logits"], colours, camera,
+        return rasterize(means, quats, p["log_scales"], p["opacity_logits"], colours, camera,
                          torch.tensor(self.config.background, dtype=torch.float32), self.config.backend)
 
     def loss(self, view: TrainingView) -> torch.Tensor:
-        """`mapping.losses.view_loss` of the current map in the view (depth term only without rgb)."""
+        """`mapping.losses.view_loss` of the current map in the view (depth term only without rgb),
+        through the view's corrected camera when poses are refined."""
         c = self.config
-        r = self.render(view.camera)
-        return view_loss(r.rgb, r.depth, r.alpha, view.rgb, view.depth_m, c.ssim_weight, c.depth_weight)
+        r = self.render(view.camera, view.pose if c.refine_poses else None)
+        loss = view_loss(r.rgb, r.depth, r.alpha, view.rgb, view.depth_m, c.ssim_weight, c.depth_weight)
+        if c.refine_poses and c.pose_prior > 0:
+            loss = loss + c.pose_prior * view.pose.size2(c.max_pose_correction_m, c.max_pose_correction_rad)
+        return loss
 
     def step(self, view: TrainingView) -> float:
         """One Adam iteration on one view; density control when due. Returns the loss. A depth-only
@@ -233,6 +268,7 @@ class Refiner:
         if len(self) == 0 or (view.rgb is None and self.config.depth_weight == 0):
             return 0.0
         self.optimizer.zero_grad(set_to_none=True)
+        view.pose.zero_grad()
         loss = self.loss(view)
         loss.backward()
         if view.rgb is None:
@@ -241,8 +277,10 @@ class Refiner:
             self.params["f_dc"].grad = None
         self._accumulate_screen_gradients(view.camera)
         self.optimizer.step()
-        self.iterations += 1
         c = self.config
+        if c.refine_poses:
+            view.pose.step(c.lr_pose, c.max_pose_correction_m, c.max_pose_correction_rad)
+        self.iterations += 1
         if c.densify_every and self.iterations % c.densify_every == 0:
             self.densify_and_prune()
         return float(loss.detach())
@@ -283,7 +321,7 @@ class Refiner:
             extra = {n: p[n].detach()[clone] for n in PARAMS}
             if split.numel():
                 q = p["quats_wxyz"][split]
-                rot = _quat_to_matrix(q / q.norm(dim=1, keepdim=True))
+                rot = quat_to_matrix(q / q.norm(dim=1, keepdim=True))
                 samples = []
                 for _ in range(2):
                     noise = torch.from_numpy(self._rng.normal(size=(split.numel(), 3))).float()
@@ -297,12 +335,3 @@ class Refiner:
             self._seen.zero_()
         return {"cloned": int(clone.numel()), "split": int(split.numel()), "pruned": int(prune.sum())}
 
-
-def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices (K,3,3) of unit quaternions (K,4) w,x,y,z."""
-    w, x, y, z = q.unbind(1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=1).reshape(-1, 3, 3)

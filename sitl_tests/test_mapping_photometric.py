@@ -51,3 +51,15 @@ def test_refinement_keeps_the_geometry_complete_and_free_of_floaters(room_run):
     print(f"seeded: {q_seeded}\nrefined: {q_refined}")
     assert q_refined.completeness >= 0.99
     assert q_refined.floaters <= 0.01
+
+
+def test_the_pose_refinement_comparison_runs_and_only_its_second_run_corrects_poses():
+    # `python -m sitl_tests.pose_refinement` measures the figures (README); here only that it works
+    from sitl_tests.pose_refinement import compare
+
+    off, on = compare(iterations=8, stride=12)
+    assert not off["refine_poses"] and on["refine_poses"]
+    assert off["correction_cm"] == 0.0 and off["correction_deg"] == 0.0
+    assert on["correction_cm"] > 0.0 and on["correction_deg"] > 0.0
+    assert off["psnr_seeded_db"] == on["psnr_seeded_db"]  # the same misplaced keyframes, seeded alike
+    assert 0.5 < off["pose_error_cm"] < 10.0  # the keyframes were filed off their true poses

@@ -404,6 +404,25 @@ def test_a_depth_source_with_or_without_a_camera_gives_no_such_warning(monkeypat
         assert said == [("online mapping started", "info")]
 
 
+@pytest.mark.parametrize("refine_poses", [False, True])
+def test_the_workers_mapper_refines_keyframe_poses_as_configured(monkeypatch, refine_poses):
+    import companion.perception as perception_module
+
+    settings = {}
+
+    class CapturingOnlineMap:
+        @classmethod
+        def from_settings(cls, on_map, **kw):
+            settings.update(kw)
+            return cls()
+
+    monkeypatch.setattr(perception_module, "OnlineMap", CapturingOnlineMap)
+    cfg = config_from_dict({"map": {"source": "none"}, "sensors": {"depth": {"stream": "tcp:127.0.0.1:5600"}},
+                            "mapping": {"refine_keyframe_poses": refine_poses}})
+    perception_module.Perception(cfg, on_map=lambda m: None)
+    assert settings["mapper_config"].refine.refine_poses is refine_poses
+
+
 def test_replay_through_the_intake_gives_the_recordings_keyframes(tmp_path):
     rig = SensorRig(load_scene("wall"), tof=default_tof(noise_std_m=0.0))
     times = [0.0, 0.1, 0.2, 0.3, 0.4]
