@@ -22,6 +22,7 @@ from mapping.tum import open_recording
 from sitl_tests.flights import tilted_mount_rotation
 from sitl_tests.scenes import load_scene
 from sitl_tests.sensors import SensorRig, default_tof, record_flight
+from tests.perception_settings import online_map_settings
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -406,20 +407,9 @@ def test_a_depth_source_with_or_without_a_camera_gives_no_such_warning(monkeypat
 
 @pytest.mark.parametrize("refine_poses", [False, True])
 def test_the_workers_mapper_refines_keyframe_poses_as_configured(monkeypatch, refine_poses):
-    import companion.perception as perception_module
-
-    settings = {}
-
-    class CapturingOnlineMap:
-        @classmethod
-        def from_settings(cls, on_map, **kw):
-            settings.update(kw)
-            return cls()
-
-    monkeypatch.setattr(perception_module, "OnlineMap", CapturingOnlineMap)
-    cfg = config_from_dict({"map": {"source": "none"}, "sensors": {"depth": {"stream": "tcp:127.0.0.1:5600"}},
-                            "mapping": {"refine_keyframe_poses": refine_poses}})
-    perception_module.Perception(cfg, on_map=lambda m: None)
+    settings = online_map_settings(monkeypatch, {"map": {"source": "none"},
+                                                 "sensors": {"depth": {"stream": "tcp:127.0.0.1:5600"}},
+                                                 "mapping": {"refine_keyframe_poses": refine_poses}})
     assert settings["mapper_config"].refine.refine_poses is refine_poses
 
 

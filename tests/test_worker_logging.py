@@ -14,6 +14,7 @@ from structlog.testing import capture_logs
 from companion.logging_setup import configure_logging, worker_log_setup
 from mapping.gaussians import Gaussians
 from mapping.worker import EXIT_FATAL, MappingWorker, WorkerConfig
+from tests.perception_settings import online_map_settings
 
 
 class LoggingMapper:
@@ -116,22 +117,9 @@ def test_log_setup_must_be_callable():
 
 
 def test_the_daemons_worker_gets_its_configured_log_level(monkeypatch):
-    import companion.perception as perception_module
-    from companion.config import config_from_dict
-
-    settings = {}
-
-    class CapturingOnlineMap:
-        @classmethod
-        def from_settings(cls, on_map, **kw):
-            settings.update(kw)
-            return cls()
-
-    monkeypatch.setattr(perception_module, "OnlineMap", CapturingOnlineMap)
     configure_logging("warning", io.StringIO())  # as `safer-splat run` does before making the daemon
-    cfg = config_from_dict({"map": {"source": "none"}, "sensors": {"depth": {"stream": "tcp:127.0.0.1:5600"}},
-                            "logging": {"level": "debug"}})
-    perception_module.Perception(cfg, on_map=lambda m: None)
+    settings = online_map_settings(monkeypatch, {"map": {"source": "none"}, "logging": {"level": "debug"},
+                                                 "sensors": {"depth": {"stream": "tcp:127.0.0.1:5600"}}})
     setup = settings["log_setup"]
     assert setup.args == worker_log_setup("debug").args == ("debug", "stdout")
     setup()  # what the worker runs: the daemon's JSON logging at the configured level
