@@ -55,8 +55,8 @@ import numpy as np
 import torch
 
 from mapping.camera import Camera
-from mapping.rasterize import (ALPHA_MAX, ALPHA_MIN, CUTOFF_M, EPS2D_PX2, FOV_MARGIN, NEAR_PLANE_M,
-                               T_STOP, Render)
+from mapping.rasterize import (ALPHA_MAX, ALPHA_MIN, CUTOFF_M, EPS2D_PX2, NEAR_PLANE_M,
+                               T_STOP, Render, fov_clamp)
 
 TILE_PX = 16
 MAX_THREADS = 2
@@ -321,10 +321,9 @@ def project(means, quats_wxyz, log_scales, opacity_logits, camera: Camera) -> Pr
     tx, ty, tz = t_cam.unbind(1)
     # camera-frame R S: Sigma_cam = M M^T
     M = (W @ _rotations(quats_wxyz[index])) * torch.exp(log_scales[index])[:, None, :]
-    lim_x = ((k.cx + FOV_MARGIN * 0.5 * k.width) / k.fx, (k.width - k.cx + FOV_MARGIN * 0.5 * k.width) / k.fx)
-    lim_y = ((k.cy + FOV_MARGIN * 0.5 * k.height) / k.fy, (k.height - k.cy + FOV_MARGIN * 0.5 * k.height) / k.fy)
-    x_over_z = torch.clamp(tx / tz, -lim_x[0], lim_x[1])
-    y_over_z = torch.clamp(ty / tz, -lim_y[0], lim_y[1])
+    left, right, top, bottom = fov_clamp(k)
+    x_over_z = torch.clamp(tx / tz, -left, right)
+    y_over_z = torch.clamp(ty / tz, -top, bottom)
     JM0 = (k.fx / tz)[:, None] * (M[:, 0, :] - x_over_z[:, None] * M[:, 2, :])
     JM1 = (k.fy / tz)[:, None] * (M[:, 1, :] - y_over_z[:, None] * M[:, 2, :])
     cxx = (JM0 * JM0).sum(1) + EPS2D_PX2

@@ -7,8 +7,10 @@ Conventions bridged here:
 - gsplat puts pixel centres at (u + 0.5, v + 0.5), ours (`mapping.camera`) are at integers, so K
   carries cx + 0.5, cy + 0.5.
 - gsplat takes activated scales and opacities; it normalises the quaternions (w, x, y, z) itself.
-- Untested on a GPU so far: no CUDA machine was available when it was written; the keyword
-  arguments follow gsplat 1.x's `rasterization` (render_mode, backgrounds, rasterize_mode).
+- Not yet run on a GPU. The keyword arguments follow gsplat 1.5's `rasterization` (render_mode,
+  backgrounds, rasterize_mode), read from its source; the camera bridge and the projection
+  conventions are tested on the CPU against gsplat's pure-torch implementation of its projection
+  (`gsplat.cuda._torch_impl`); the CUDA path itself only where a GPU is present.
 - render_mode "RGB+D" gives the accumulated camera z as a fourth channel (the background is
   extended with a zero for it), the same depth as the other backends; alphas are returned apart.
 

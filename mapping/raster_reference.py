@@ -11,8 +11,8 @@ from __future__ import annotations
 import torch
 
 from mapping.camera import Camera
-from mapping.rasterize import (ALPHA_MAX, ALPHA_MIN, CUTOFF_M, EPS2D_PX2, FOV_MARGIN, NEAR_PLANE_M,
-                               T_STOP, Render)
+from mapping.rasterize import (ALPHA_MAX, ALPHA_MIN, CUTOFF_M, EPS2D_PX2, NEAR_PLANE_M,
+                               T_STOP, Render, fov_clamp)
 
 
 def _rotation(q_wxyz: torch.Tensor) -> torch.Tensor:
@@ -33,8 +33,7 @@ def render_reference(means: torch.Tensor, quats_wxyz: torch.Tensor, log_scales: 
     dtype, device = means.dtype, means.device
     W = torch.as_tensor(camera.R_world_to_cam, dtype=dtype, device=device)
     w = torch.as_tensor(camera.t_world_to_cam, dtype=dtype, device=device)
-    lim_x = ((k.cx + FOV_MARGIN * 0.5 * k.width) / k.fx, (k.width - k.cx + FOV_MARGIN * 0.5 * k.width) / k.fx)
-    lim_y = ((k.cy + FOV_MARGIN * 0.5 * k.height) / k.fy, (k.height - k.cy + FOV_MARGIN * 0.5 * k.height) / k.fy)
+    left, right, top, bottom = fov_clamp(k)
 
     v_px, u_px = torch.meshgrid(torch.arange(k.height, dtype=dtype, device=device),
                                 torch.arange(k.width, dtype=dtype, device=device), indexing="ij")
@@ -53,8 +52,8 @@ def render_reference(means: torch.Tensor, quats_wxyz: torch.Tensor, log_scales: 
         R = _rotation(quats_wxyz[i])
         S = torch.diag(torch.exp(log_scales[i]))
         sigma_cam = W @ R @ S @ S.T @ R.T @ W.T
-        txc = tz * torch.clamp(tx / tz, -lim_x[0], lim_x[1])
-        tyc = tz * torch.clamp(ty / tz, -lim_y[0], lim_y[1])
+        txc = tz * torch.clamp(tx / tz, -left, right)
+        tyc = tz * torch.clamp(ty / tz, -top, bottom)
         zero = torch.zeros((), dtype=dtype, device=device)
         J = torch.stack([torch.stack([k.fx / tz, zero, -k.fx * txc / tz ** 2]),
                          torch.stack([zero, k.fy / tz, -k.fy * tyc / tz ** 2])])

@@ -6,8 +6,9 @@ gsplat implements it), shared by every backend:
 - Sigma = R S S^T R^T, R from the normalised quaternion (w, x, y, z), S = diag(exp(log_scales)).
 - Camera-frame mean t = W mu + w (``Camera.R_world_to_cam``, ``t_world_to_cam``), OpenCV axes.
 - J = [[fx/tz, 0, -fx tx/tz^2], [0, fy/tz, -fy ty/tz^2]], where, as in 3DGS and gsplat, tx/tz and
-  ty/tz are clamped to the field of view widened by 0.3 tan(half-fov) on each side (only J sees the
-  clamp; the projected mean does not). Sigma2D = J W Sigma W^T J^T + 0.3 I (the 3DGS dilation),
+  ty/tz are clamped to the field of view widened by 0.3 tan(half-fov) on each side (`fov_clamp`: the
+  image's edges, half a pixel beyond the outer pixel centres; only J sees the clamp, the projected
+  mean does not). Sigma2D = J W Sigma W^T J^T + 0.3 I (the 3DGS dilation),
   conic = Sigma2D^-1, projected mean (fx tx/tz + cx, fy ty/tz + cy).
 - Pixel (u, v) has its centre at integer coordinates (``mapping.camera``); d = (u, v) - mean2d,
   m = d^T conic d. A Gaussian touches a pixel only where m <= 9 (inside its 3-sigma ellipse, the same
@@ -63,6 +64,16 @@ class Render:
     depth: torch.Tensor
     alpha: torch.Tensor
     backend: str
+
+
+def fov_clamp(k) -> tuple[float, float, float, float]:
+    """J's limits on tx/tz and ty/tz for intrinsics `k`: (left, right, top, bottom), each >= 0, the
+    clamp being [-left, right] x [-top, bottom]. The image spans u in [-0.5, width - 0.5] (pixel
+    centres at integers), widened by FOV_MARGIN tan(half-fov) = FOV_MARGIN width / (2 fx) on each side:
+    gsplat's limits, whose pixel centres sit at +0.5."""
+    wx, wy = FOV_MARGIN * 0.5 * k.width / k.fx, FOV_MARGIN * 0.5 * k.height / k.fy
+    return ((k.cx + 0.5) / k.fx + wx, (k.width - 0.5 - k.cx) / k.fx + wx,
+            (k.cy + 0.5) / k.fy + wy, (k.height - 0.5 - k.cy) / k.fy + wy)
 
 
 def expected_depth(render: Render, eps: float = 1e-4) -> torch.Tensor:

@@ -14,7 +14,7 @@ import torch
 from mapping.camera import R_FORWARD_CAMERA, Camera, Intrinsics, SensorMount
 from mapping.raster_cpu import bench, project, render_cpu
 from mapping.raster_reference import render_reference
-from mapping.rasterize import Render, auto_backend, expected_depth, rasterize
+from mapping.rasterize import EPS2D_PX2, NEAR_PLANE_M, Render, auto_backend, expected_depth, fov_clamp, rasterize
 
 F64 = torch.float64
 
@@ -349,6 +349,42 @@ def test_gsplat_camera_shifts_the_principal_point_to_its_pixel_centres():
     np.testing.assert_allclose(x_cam.numpy(), camera.world_to_cam(x), atol=1e-12)
     # gsplat's pixel (u, v) spans [u, u+1): the centre of our integer pixel u is at u + 0.5 there
     np.testing.assert_allclose(K.numpy(), [[30.0, 0.0, 20.0], [0.0, 31.0, 15.0], [0.0, 0.0, 1.0]])
+
+
+def test_the_gsplat_bridge_projects_as_gsplats_own_reference_does():
+    # gsplat's pure-torch implementation of its projection runs on a CPU: fed our
+    # quaternions and scales through its own covariance function and our camera through gsplat_camera,
+    # it must give our projection shifted by its +0.5 pixel centres. Gaussians reach well outside the
+    # view, so J's field-of-view clamp is exercised.
+    torch_impl = pytest.importorskip("gsplat.cuda._torch_impl")
+    from mapping.raster_gsplat import gsplat_camera
+
+    s = math.sqrt(0.5)
+    camera = Camera.from_body_pose(SensorMount(Intrinsics(30.0, 33.0, 17.25, 15.5, 40, 30)),
+                                   np.array([1.0, 2.0, -3.0]), np.array([s, 0.1, 0.0, s]))
+    g = torch.Generator().manual_seed(5)
+    n, k = 400, camera.intrinsics
+    z = 0.5 + 4.0 * torch.rand(n, generator=g, dtype=F64)
+    u = (torch.rand(n, generator=g, dtype=F64) * 2.6 - 0.8) * k.width
+    v = (torch.rand(n, generator=g, dtype=F64) * 2.6 - 0.8) * k.height
+    cam = torch.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], 1)
+    means = (cam - torch.as_tensor(camera.t_world_to_cam)) @ torch.as_tensor(camera.R_world_to_cam)
+    quats = torch.randn(n, 4, generator=g, dtype=F64)
+    log_scales = torch.log(0.01 + 0.3 * torch.rand(n, 3, generator=g, dtype=F64))
+    ours = project(means, quats, log_scales, torch.zeros(n, dtype=F64), camera)
+
+    covars, _ = torch_impl._quat_scale_to_covar_preci(quats, torch.exp(log_scales), True, False, triu=False)
+    viewmat, K = gsplat_camera(camera, F64)
+    radii, means2d, depths, conics, _ = torch_impl._fully_fused_projection(
+        means, covars, viewmat[None], K[None], k.width, k.height, eps2d=EPS2D_PX2, near_plane=NEAR_PLANE_M)
+    i = ours.index
+    assert len(i) > 100 and bool((radii[0, i] > 0).all())  # gsplat keeps every Gaussian we draw
+    left, right, top, bottom = fov_clamp(k)
+    x, y = cam[i, 0] / cam[i, 2], cam[i, 1] / cam[i, 2]
+    assert int(((x < -left) | (x > right) | (y < -top) | (y > bottom)).sum()) >= 5  # drawn from beyond the clamp
+    torch.testing.assert_close(means2d[0, i], ours.mean2d + 0.5, atol=1e-9, rtol=0)
+    torch.testing.assert_close(depths[0, i], ours.depth, atol=1e-12, rtol=0)
+    torch.testing.assert_close(conics[0, i], ours.conic, atol=1e-9, rtol=1e-9)
 
 
 def _gsplat_usable() -> bool:
