@@ -114,8 +114,8 @@ class WorkerConfig:
         there (e.g. `mapping.rasterize`'s rasterizer_backend) is structlog's default console format on
         the inherited stdout. The daemon passes `companion.logging_setup.worker_log_setup(level)`
         (its JSON lines, its stream); this package never imports companion. If it raises, the worker
-        reports mapping_worker_fatal (where="log_setup") and exits with EXIT_FATAL, like a mapper that
-        cannot start, and is restarted with backoff.
+        reports it (mapping_error, where="log_setup", counted in log_setup_errors) and maps on with
+        structlog's default output: a logging problem is no reason to stop the map growing.
     """
 
     mapper_factory: Any = "mapping.mapper:Mapper"
@@ -200,7 +200,7 @@ class MappingWorker:
         self._ready = False
         self._save_results: dict[str, bool] = {}
         self._c = dict(submitted=0, dropped=0, sent=0, restarts=0, snapshots_published=0, mapper_errors=0,
-                       publish_errors=0, saves_ok=0, saves_failed=0, keyframes_mapped=0, gaussians=0)
+                       publish_errors=0, log_setup_errors=0, saves_ok=0, saves_failed=0, keyframes_mapped=0, gaussians=0)
         self._keyframes_before = 0  # keyframes mapped by earlier incarnations
         # Stage times (monotonic s, system-wide) of the recent keyframes by t_s: `keyframe_stages`.
         self._stages: collections.OrderedDict[float, dict] = collections.OrderedDict()
@@ -460,6 +460,8 @@ class MappingWorker:
         elif kind == "error":
             if info["where"] == "publish":
                 c["publish_errors"] += 1
+            elif info["where"] == "log_setup":
+                c["log_setup_errors"] += 1
             else:
                 c["mapper_errors"] += 1
             self.last_error = info["error"]
@@ -480,7 +482,7 @@ class MappingWorker:
 
     def counters(self) -> dict:
         """Counts since creation: submitted, dropped (keyframes never handed to a worker), sent,
-        restarts, snapshots_published, mapper_errors, publish_errors, saves_ok, saves_failed,
+        restarts, snapshots_published, mapper_errors, publish_errors, log_setup_errors, saves_ok, saves_failed,
         keyframes_mapped and gaussians (as of the last publish), plus the current state."""
         with self._lock:
             queued = len(self._pending)
@@ -694,16 +696,17 @@ def _child_main(config: WorkerConfig, snapshot_name: str, wire, commands, events
             os.nice(config.nice)
         except OSError:
             pass
-    child = None
-    where = "log_setup"
-    try:
-        if config.log_setup is not None:
+    if config.log_setup is not None:
+        try:
             config.log_setup()  # before anything here logs (WorkerConfig.log_setup)
-        where = "startup"
+        except Exception as exc:  # noqa: BLE001 - logging is no reason to stop mapping: reported, go on
+            events.put(_event("error", where="log_setup", error=f"{type(exc).__name__}: {exc}", trace=_trace()))
+    child = None
+    try:
         child = _Child(config, snapshot_name, wire, commands, events, incarnation)
         child.build_mapper(snapshot_name)
     except Exception as exc:  # noqa: BLE001 - reported, then a nonzero exit makes the parent retry
-        events.put(_event("fatal", where=where, error=f"{type(exc).__name__}: {exc}", trace=_trace()))
+        events.put(_event("fatal", where="startup", error=f"{type(exc).__name__}: {exc}", trace=_trace()))
         _exit(events, EXIT_FATAL)
     try:
         code = child.run()

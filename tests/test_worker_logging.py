@@ -13,7 +13,7 @@ from structlog.testing import capture_logs
 
 from companion.logging_setup import configure_logging, worker_log_setup
 from mapping.gaussians import Gaussians
-from mapping.worker import EXIT_FATAL, MappingWorker, WorkerConfig
+from mapping.worker import MappingWorker, WorkerConfig
 from tests.perception_settings import online_map_settings
 
 
@@ -95,20 +95,24 @@ def test_a_process_logging_to_stderr_gets_a_worker_logging_to_stderr(capfd):
     assert "test_mapper_built" in events and "mapping_worker_started" in events
 
 
-def test_a_failing_log_setup_is_reported_as_fatal_not_a_silent_death():
-    w = MappingWorker(WorkerConfig(mapper_factory=LoggingMapper, capacity=100, nice=0,
+def test_a_failing_log_setup_is_reported_and_counted_and_the_worker_maps_on():
+    w = MappingWorker(WorkerConfig(mapper_factory=LoggingMapper, capacity=100, nice=0, idle_wait_s=0.01,
                                    log_setup=functools.partial(configure_logging, "verbose")))
     with capture_logs() as logs:
         try:
             w.start()
             deadline = time.monotonic() + 30.0
-            while w.is_alive() and time.monotonic() < deadline:
+            while not w.ready and w.is_alive() and time.monotonic() < deadline:
+                w.poll()
                 time.sleep(0.01)
+            assert w.ready  # the mapper was built and takes keyframes despite the broken log set-up
+            assert w.counters()["log_setup_errors"] == 1 and w.counters()["mapper_errors"] == 0
         finally:
             w.stop()
-    assert w.last_exitcode == EXIT_FATAL and "log level 'verbose' is invalid" in w.last_error
-    fatal = [e for e in logs if e["event"] == "mapping_worker_fatal"]
-    assert len(fatal) == 1 and fatal[0]["where"] == "log_setup" and fatal[0]["log_level"] == "error"
+    assert w.counters()["restarts"] == 0 and "log level 'verbose' is invalid" in w.last_error
+    errors = [e for e in logs if e["event"] == "mapping_error"]
+    assert len(errors) == 1 and errors[0]["where"] == "log_setup" and errors[0]["log_level"] == "error"
+    assert not [e for e in logs if e["event"] == "mapping_worker_fatal"]
 
 
 def test_log_setup_must_be_callable():
