@@ -14,6 +14,13 @@ was addressed to* (the autopilot, usually), not from 191: the daemon consumed th
 component never sees it, and MAVSDK and QGroundControl accept an ack only from the component they
 sent the command to (an ack from 191 is ignored and the GCS retries until it times out). The
 STATUSTEXT that goes with the refusal comes from 191 and says who refused.
+
+The companion's HEARTBEAT reaches the ground stations only right after an autopilot HEARTBEAT has
+been relayed to them, never while the autopilot is silent, so every GCS hears the autopilot first.
+MAVSDK takes a system as connected on its first HEARTBEAT from any component and learns that it is
+PX4 only from the autopilot's: with the companion's first, `first_autopilot()` returned a system of
+unknown autopilot and MAVSDK took its generic paths (action take-off with an AMSL altitude that PX4
+refused as "Already higher than takeoff altitude", no MIS_TAKEOFF_ALT).
 """
 
 from __future__ import annotations
@@ -167,6 +174,7 @@ class Daemon:
         self._encoders: dict[tuple[str, int, int], mavlink.MAVLink] = {}  # per (endpoint, system, component)
         self.counters = DaemonCounters()
         self.vehicle_seen = asyncio.Event()
+        self._autopilot_heartbeat = asyncio.Event()  # set by each autopilot HEARTBEAT from the vehicle
         self._target = (cfg.vehicle.system_id, cfg.vehicle.autopilot_component_id)
         self._last_command: Command | None = None
         self._last_refusal_text: dict[str, float] = {}
@@ -234,6 +242,7 @@ class Daemon:
                     self.global_ref.update(msg)
                 elif kind == "HEARTBEAT" and frame.src_component == self.cfg.vehicle.autopilot_component_id:
                     self.vehicle_seen.set()
+                    self._autopilot_heartbeat.set()
                 if kind in ("ODOMETRY", "TIMESYNC"):
                     reply = self.perception.on_vehicle_message(msg, now)
                     if reply is not None:
@@ -365,10 +374,20 @@ class Daemon:
         for name in self.gcs_names:
             self._send_own(telemetry.statustext(text, level), name)
 
-    async def _heartbeat(self) -> None:
+    async def _heartbeat_to_vehicle(self) -> None:
         while True:
+            self._send_own(telemetry.heartbeat(self.core.machine.state), VEHICLE)
+            await asyncio.sleep(1.0 / self.cfg.companion.heartbeat_hz)
+
+    async def _heartbeat_to_ground_stations(self) -> None:
+        """After each autopilot HEARTBEAT (at most heartbeat_hz): the event is set while the relay
+        handles that frame and this task resumes only once the relay has forwarded it (see the module
+        docstring for why the order matters)."""
+        while True:
+            await self._autopilot_heartbeat.wait()
+            self._autopilot_heartbeat.clear()
             hb = telemetry.heartbeat(self.core.machine.state)
-            for name in [VEHICLE, *self.gcs_names]:
+            for name in self.gcs_names:
                 self._send_own(hb, name)
             await asyncio.sleep(1.0 / self.cfg.companion.heartbeat_hz)
 
@@ -434,7 +453,8 @@ class Daemon:
         # frozen objects are never walked again.
         gc.collect()
         gc.freeze()
-        loops = [("safety_tick", self._safety_tick), ("heartbeat", self._heartbeat), ("telemetry", self._telemetry),
+        loops = [("safety_tick", self._safety_tick), ("heartbeat_vehicle", self._heartbeat_to_vehicle),
+                 ("heartbeat_gcs", self._heartbeat_to_ground_stations), ("telemetry", self._telemetry),
                  ("log_counters", self._log_counters)]
         if self.cfg.control.enabled and self.cfg.policy.global_setpoints == "convert":
             loops.append(("global_reference", self._request_global_reference))

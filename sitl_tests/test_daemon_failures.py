@@ -357,3 +357,22 @@ def test_ready_once_the_vehicle_link_is_up_and_watchdog_from_the_control_loop(tm
         assert notify.has("STOPPING", "1")
     finally:
         notify.close()
+
+
+def test_a_ground_station_hears_the_autopilot_before_the_companion(tmp_path):
+    """MAVSDK takes a system as connected on its first HEARTBEAT and learns that it is PX4 only from the
+    autopilot's: the companion's HEARTBEAT must never reach a GCS first, nor while the vehicle is silent."""
+    def source(m):
+        return m.get_srcSystem(), m.get_srcComponent()
+
+    with rig(tmp_path, start_vehicle=False) as (vehicle, daemon, ports):
+        with RawClient(ports["gcs"]) as client:
+            time.sleep(3.0)  # three companion heartbeat periods with the vehicle silent
+            assert client.messages("HEARTBEAT") == []
+            vehicle.start()
+            assert source(client.wait_msg("HEARTBEAT")) == (1, 1)
+            client.wait_msg("HEARTBEAT", lambda m: source(m) == (1, 191))  # and then the companion's
+        for sysid in (246, 247, 248):  # ground stations that join later, at any phase of the two heartbeats
+            with RawClient(ports["gcs"], sysid=sysid) as late:
+                assert source(late.wait_msg("HEARTBEAT")) == (1, 1)
+                late.wait_msg("HEARTBEAT", lambda m: source(m) == (1, 191))
