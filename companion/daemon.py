@@ -233,14 +233,18 @@ class Daemon:
             return False
         now = self.clock()
         if from_endpoint == VEHICLE:
-            if frame.src_system == self.cfg.vehicle.system_id:
+            # Only the autopilot speaks for the vehicle: PX4 forwards other components' messages (a VIO's
+            # own ODOMETRY, in the VIO's frame; a camera's TIMESYNC) on links with forwarding on, and
+            # taking those as the state mixed two frames (seen with PX4 SITL: the filter jumped between
+            # the two every few samples and let the pilot through a wall).
+            if (frame.src_system, frame.src_component) == self._target_autopilot():
                 kind = msg.get_type()
                 if kind in _STATE_MESSAGES:
                     self.counters.state_messages += 1
                     self.intake.update(msg, now)
                 elif kind in _GLOBAL_REFERENCE_MESSAGES:
                     self.global_ref.update(msg)
-                elif kind == "HEARTBEAT" and frame.src_component == self.cfg.vehicle.autopilot_component_id:
+                elif kind == "HEARTBEAT":
                     self.vehicle_seen.set()
                     self._autopilot_heartbeat.set()
                 if kind in ("ODOMETRY", "TIMESYNC"):

@@ -222,3 +222,30 @@ def test_status_file_round_trip_through_safer_splat_status(tmp_path, capsys):
     path.write_text("{broken")
     assert main(["status", str(path)]) == 2
     assert "not a daemon status file" in capsys.readouterr().err
+
+
+def test_only_the_autopilot_gives_the_vehicle_state():
+    """PX4 forwards a VIO's own ODOMETRY (another component, another frame) on the companion's link:
+    the daemon must not take it, nor any other component's, as the vehicle's state."""
+    from companion.config import config_from_dict
+    from companion.daemon import VEHICLE, Daemon
+    from companion.mavlink_frames import FrameSplitter
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14991"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14990"}]})
+    daemon = Daemon(cfg, None)
+
+    def frame_from(compid, msg):
+        return FrameSplitter().feed(msg.pack(mavlink.MAVLink(None, srcSystem=1, srcComponent=compid)), final=True)[0]
+
+    vio = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+    assert daemon._intercept(frame_from(vio, odometry((0, 0, 487.7), (2.0, 0, 0))), VEHICLE) is False  # relayed
+    assert daemon.intake.state is None and daemon.counters.state_messages == 0
+    assert daemon._intercept(frame_from(1, odometry((1, 2, -1.5), (0.5, 0, 0))), VEHICLE) is False
+    assert daemon.counters.state_messages == 1
+    assert np.allclose(daemon.intake.state.position_ned, (1, 2, -1.5))
+    daemon._intercept(frame_from(vio, odometry((0, 0, 487.7), (2.0, 0, 0))), VEHICLE)
+    daemon._intercept(frame_from(200, mavlink.MAVLink_local_position_ned_message(0, 9, 9, 9, 0, 0, 0)), VEHICLE)
+    assert np.allclose(daemon.intake.state.position_ned, (1, 2, -1.5)) and daemon.counters.state_messages == 1
+    daemon._intercept(frame_from(vio, mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3)), VEHICLE)
+    assert not daemon.vehicle_seen.is_set()  # a VIO's heartbeat is not the vehicle's
