@@ -4,7 +4,8 @@
 has heard from in the last ``peer_timeout_s``, so a companion daemon and a test client can both talk
 to the vehicle at once, as through a MAVLink router. ``udpout:HOST:PORT`` sends to a listening peer
 (e.g. a daemon or MAVSDK on ``udpin://``) from an ephemeral port and receives its replies.
-``udp:`` is ``udpin:`` as in pymavlink.
+``udp:`` is ``udpin:`` as in pymavlink. Every message received carries ``arrival_monotonic_s``, the
+``time.monotonic()`` at which its datagram was read.
 """
 
 from __future__ import annotations
@@ -81,7 +82,8 @@ class UdpLink:
                 break
             except OSError:
                 break
-            self._peers[addr] = time.monotonic()
+            now = time.monotonic()
+            self._peers[addr] = now
             parser = self._parsers.get(addr)
             if parser is None:
                 parser = mavlink.MAVLink(None)
@@ -96,6 +98,7 @@ class UdpLink:
                 if m.get_type() == "BAD_DATA":
                     self.rx_bad += 1
                     continue
+                m.arrival_monotonic_s = now
                 out.append((m, addr))
         return out
 
