@@ -1,23 +1,35 @@
 """Point-mass multicopter dynamics and PX4-like setpoint tracking for the simulated vehicle.
 
-The vehicle is a double integrator in local NED (x north, y east, z down; the ground is z = 0 and
-the vehicle cannot go below it). The commanded kinematic acceleration (no gravity term, as in
-PX4's trajectory setpoints) reaches the airframe through a first-order lag
+The vehicle is a point mass in local NED (x north, y east, z down; the ground is z = 0 and the
+vehicle cannot go below it). The commanded kinematic acceleration (no gravity term, as in PX4's
+trajectory setpoints) is limited, reaches the airframe after a dead time and a first-order lag,
+and drag and a constant error act on it:
 
-    da/dt = (clip(a_cmd, accel_limit) - a) / tau,
+    c(t)   = limit(a_cmd(t))                              (norm, tilt and thrust limits)
+    da/dt  = (c(t - latency) - a) / tau                   (tau per axis: horizontal, vertical)
+    dv/dt  = a - drag * v + bias
 
 and the velocity saturates at the configured horizontal / vertical limits. Process noise is a
 random walk on velocity. Everything advances in fixed steps of ``1 / physics_rate_hz``; the caller
 integrates elapsed wall time as a whole number of such steps, so results do not depend on timing
 jitter.
 
+Two profiles (`PROFILES`): ``ideal``, the double integrator with a 0.1 s lag that the loopback was
+built on (no dead time, drag or bias), and ``px4_sih``, fitted to recordings of real PX4 SITL with its
+SIH quadrotor flying offboard acceleration setpoints (`sitl_tests.px4_calibration`, data in
+``sitl_tests/data/px4_sih``): PX4 does not close a loop on an acceleration setpoint, it tilts the
+thrust by it, so SIH's linear drag (SIH_KDV / SIH_MASS) slows the vehicle, the attitude and motor
+loops delay it, and an error of the hover-thrust estimate makes it climb or sink under a zero command.
+
 Position and velocity setpoints are tracked by a cascaded P (position -> velocity) / P
 (velocity -> acceleration) controller, per axis, like PX4's PositionControl, inside the
-acceleration limit.
+acceleration limit; on the axes it controls, PX4's velocity integrator removes drag and bias in
+steady state, which the controller models by cancelling both.
 """
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, field
 
@@ -34,6 +46,8 @@ class DynamicsConfig:
 
     physics_rate_hz: fixed integration rate (>= 200 Hz).
     accel_time_constant_s: first-order lag from commanded to actual acceleration.
+    accel_time_constant_z_s: the lag of the vertical axis, if it differs (a multicopter changes its
+        thrust faster than it tilts); None: accel_time_constant_s.
     accel_limit_mps2: bound on the norm of the commanded kinematic acceleration.
     velocity_limit_xy_mps / velocity_limit_z_mps: horizontal-norm and vertical speed limits.
     process_noise_mps_sqrt_s: velocity random-walk density in the air (m/s per sqrt(s)).
@@ -42,10 +56,19 @@ class DynamicsConfig:
     yaw_gain_per_s / yaw_rate_limit_rps: yaw tracking.
     hover_thrust: normalised thrust that hovers, used to read SET_ATTITUDE_TARGET thrust.
     seed: RNG seed for the process noise (None: nondeterministic).
+    latency_s: dead time from a command to the start of its lag (whole physics steps).
+    drag_per_s: linear drag on the velocity, 1/s (SIH: SIH_KDV / SIH_MASS).
+    bias_mps2: constant kinematic acceleration error, NED (PX4: the hover-thrust estimate's error
+        on z, an attitude trim on x, y).
+    tilt_limit_deg: the commanded horizontal acceleration is limited to g tan(tilt_limit) (PX4
+        MPC_TILTMAX_AIR); None: no limit.
+    thrust_limits_mps2: (min, max) of the thrust's specific force, m/s^2, vertical first, then what
+        is left for the horizontal (PX4's vertical priority); None: no limit.
     """
 
     physics_rate_hz: float = 250.0
     accel_time_constant_s: float = 0.1
+    accel_time_constant_z_s: float | None = None
     accel_limit_mps2: float = 5.0
     velocity_limit_xy_mps: float = 5.0
     velocity_limit_z_mps: float = 3.0
@@ -56,16 +79,34 @@ class DynamicsConfig:
     yaw_rate_limit_rps: float = math.radians(90.0)
     hover_thrust: float = 0.5
     seed: int | None = None
+    latency_s: float = 0.0
+    drag_per_s: float = 0.0
+    bias_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tilt_limit_deg: float | None = None
+    thrust_limits_mps2: tuple[float, float] | None = None
 
     def __post_init__(self):
         if self.physics_rate_hz < 200.0:
             raise ValueError(f"physics_rate_hz={self.physics_rate_hz}: must be >= 200")
-        if self.accel_time_constant_s < 0.0:
-            raise ValueError("accel_time_constant_s must be >= 0")
+        for name in ("accel_time_constant_s", "latency_s", "drag_per_s"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.accel_time_constant_z_s is not None and not self.accel_time_constant_z_s >= 0.0:
+            raise ValueError(f"accel_time_constant_z_s must be >= 0, got {self.accel_time_constant_z_s}")
+
+    @property
+    def time_constants_s(self) -> np.ndarray:
+        """The lag of each NED axis, s."""
+        tz = self.accel_time_constant_s if self.accel_time_constant_z_s is None else self.accel_time_constant_z_s
+        return np.array([self.accel_time_constant_s, self.accel_time_constant_s, tz])
 
     @property
     def dt_s(self) -> float:
         return 1.0 / self.physics_rate_hz
+
+    @property
+    def latency_steps(self) -> int:
+        return int(round(self.latency_s * self.physics_rate_hz))
 
 
 @dataclass
@@ -137,11 +178,10 @@ class Dynamics:
         self.state.p_ned[2] = min(self.state.p_ned[2], 0.0)
         self.state.on_ground = self.state.p_ned[2] >= 0.0
         self._rng = np.random.default_rng(config.seed)
-        self._lag_alpha = (
-            1.0 - math.exp(-config.dt_s / config.accel_time_constant_s)
-            if config.accel_time_constant_s > 0
-            else 1.0
-        )
+        tau = config.time_constants_s
+        self._lag_alpha = np.where(tau > 0, 1.0 - np.exp(-config.dt_s / np.where(tau > 0, tau, 1.0)), 1.0)
+        self._pending = collections.deque([np.zeros(3)] * config.latency_steps)  # commands in their dead time
+        self._bias = np.asarray(config.bias_mps2, dtype=float)
 
     # --- controllers: each returns (kinematic acceleration demand, yaw rate demand) ---------
 
@@ -172,13 +212,18 @@ class Dynamics:
             + (c.vel_gain_per_s * (v_sp[i] - s.v_ned[i]) if math.isfinite(v_sp[i]) else 0.0)
             for i, acc in enumerate(sp.accel_ned)
         ])
-        return a, self._yaw_rate_for(sp.yaw_rad, sp.yaw_rate_rps)
+        return self._closed_loop(a, np.isfinite(v_sp)), self._yaw_rate_for(sp.yaw_rad, sp.yaw_rate_rps)
+
+    def _closed_loop(self, a: np.ndarray, axes) -> np.ndarray:
+        """`a` with drag and bias cancelled on the velocity-controlled `axes` (PX4's integrator)."""
+        c = self.config
+        return a + np.where(axes, c.drag_per_s * self.state.v_ned - np.asarray(c.bias_mps2, float), 0.0)
 
     def hold(self, hold_p_ned: np.ndarray | None) -> tuple[np.ndarray, float]:
         """Brake to zero velocity; with a hold point, also pull back to it."""
         c, s = self.config, self.state
         if hold_p_ned is None:
-            return -c.vel_gain_per_s * s.v_ned, 0.0
+            return self._closed_loop(-c.vel_gain_per_s * s.v_ned, True), 0.0
         a, _ = self.track_setpoint(Setpoint(position_ned=tuple(float(x) for x in hold_p_ned)))
         return a, 0.0
 
@@ -188,7 +233,7 @@ class Dynamics:
         a = np.zeros(3)
         a[:2] = c.vel_gain_per_s * (c.pos_gain_per_s * (hold_xy - s.p_ned[:2]) - s.v_ned[:2])
         a[2] = c.vel_gain_per_s * (vz_mps - s.v_ned[2])
-        return a, 0.0
+        return self._closed_loop(a, True), 0.0
 
     def _yaw_rate_for(self, yaw_sp: float, yaw_rate_sp: float) -> float:
         c = self.config
@@ -228,17 +273,36 @@ class Dynamics:
             a = np.array([0.0, 0.0, GRAVITY_MPS2])
             self._integrate(a, dt, limit_velocity=False)
             return
-        s.a_cmd_ned = _clip_norm(np.asarray(a_demand_ned, dtype=float), c.accel_limit_mps2)
-        s.a_act_ned = s.a_act_ned + self._lag_alpha * (s.a_cmd_ned - s.a_act_ned)
+        s.a_cmd_ned = self.limit_command(np.asarray(a_demand_ned, dtype=float))
+        if self._pending:
+            self._pending.append(s.a_cmd_ned)
+            reaching = self._pending.popleft()
+        else:
+            reaching = s.a_cmd_ned
+        s.a_act_ned = s.a_act_ned + self._lag_alpha * (reaching - s.a_act_ned)
         if s.on_ground and s.a_act_ned[2] >= -1e-9:
-            # Sitting on the ground and not pushing up: no motion.
+            # Sitting on the ground and not pushing up: no motion (PX4 keeps a landed vehicle down
+            # until a setpoint asks to climb).
             s.v_ned[:] = 0.0
             s.a_applied_ned = np.zeros(3)
             s.yaw_rate_rps = 0.0
             return
         s.yaw_rate_rps = yaw_rate_rps
         s.yaw_rad = wrap_pi(s.yaw_rad + yaw_rate_rps * dt)
-        self._integrate(s.a_act_ned, dt, limit_velocity=True)
+        self._integrate(s.a_act_ned - c.drag_per_s * s.v_ned + self._bias, dt, limit_velocity=True)
+
+    def limit_command(self, a_ned: np.ndarray) -> np.ndarray:
+        """The commanded kinematic acceleration the airframe can follow: norm limit, then PX4's tilt
+        limit on the horizontal part, then the thrust limits (vertical first)."""
+        c = self.config
+        a = _clip_norm(a_ned, c.accel_limit_mps2)
+        if c.tilt_limit_deg is not None:
+            a = np.concatenate([_clip_norm(a[:2], GRAVITY_MPS2 * math.tan(math.radians(c.tilt_limit_deg))), a[2:]])
+        if c.thrust_limits_mps2 is not None:
+            lo, hi = c.thrust_limits_mps2
+            up = min(max(GRAVITY_MPS2 - a[2], lo), hi)  # the thrust's upward specific force
+            a = np.concatenate([_clip_norm(a[:2], math.sqrt(max(hi * hi - up * up, 0.0))), [GRAVITY_MPS2 - up]])
+        return a
 
     def _integrate(self, a: np.ndarray, dt: float, limit_velocity: bool) -> None:
         c, s = self.config, self.state
@@ -270,3 +334,29 @@ class Dynamics:
             return 0.0, 0.0, s.yaw_rad
         roll, pitch = tilt_from_accel(s.a_act_ned, s.yaw_rad)
         return roll, pitch, s.yaw_rad
+
+
+#: The dynamics profiles of the simulated vehicle (module docstring). px4_sih: fitted by
+#: `python -m sitl_tests.px4_calibration --fit` to the recordings in sitl_tests/data/px4_sih; the tilt
+#: limit is PX4's MPC_TILTMAX_AIR, the thrust limits SIH's (4 x SIH_T_MAX / SIH_MASS = 20 m/s^2, PX4's
+#: MPC_THR_MIN 0.12 of it); PX4 limits no speed under acceleration setpoints (drag does). PX4 also
+#: drifts across a command (0.1-0.3 m/s RMS over a 5 m/s^2 step, no term of the model reproduces it):
+#: the velocity random walk stands in for that drift in flights; the calibration replays without it.
+PROFILES: dict[str, DynamicsConfig] = {
+    "ideal": DynamicsConfig(),
+    "px4_sih": DynamicsConfig(
+        accel_limit_mps2=math.inf, velocity_limit_xy_mps=20.0, velocity_limit_z_mps=10.0,
+        latency_s=0.08, accel_time_constant_s=0.184, accel_time_constant_z_s=0.0, drag_per_s=1.015,
+        bias_mps2=(0.022, 0.007, -0.077), process_noise_mps_sqrt_s=0.1,
+        tilt_limit_deg=45.0, thrust_limits_mps2=(2.4, 20.0),
+    ),
+}
+
+
+def profile(name: str, **overrides) -> DynamicsConfig:
+    """A copy of the named profile with `overrides` (DynamicsConfig fields) applied."""
+    if name not in PROFILES:
+        raise ValueError(f"dynamics profile {name!r}: one of {sorted(PROFILES)}")
+    from dataclasses import replace
+
+    return replace(PROFILES[name], **overrides)

@@ -117,3 +117,18 @@ def test_cli_scene_sets_spawn_and_logs_clearance(tmp_path):
         expected = float(cfg.scene.signed_distance(spawn.reshape(1, 3))[0]) - 0.25
         assert np.allclose(v.truth().p_ned, spawn)
         assert v.truth().clearance_m == pytest.approx(expected)
+
+
+def test_cli_profile_selects_the_dynamics_and_single_options_override_it():
+    from sitl_tests.dynamics import PROFILES
+    from sitl_tests.vehicle_cli import build_parser, config_from_args
+
+    default = config_from_args(build_parser().parse_args([])).dynamics
+    assert default == PROFILES["ideal"]
+    px4 = config_from_args(build_parser().parse_args(["--profile", "px4_sih", "--accel-tau", "0.3", "--seed", "4"]))
+    want = PROFILES["px4_sih"]
+    assert px4.dynamics.accel_time_constant_s == 0.3 and px4.dynamics.seed == 4
+    assert (px4.dynamics.latency_s, px4.dynamics.drag_per_s, px4.dynamics.bias_mps2) == (
+        want.latency_s, want.drag_per_s, want.bias_mps2)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--profile", "no_such_vehicle"])

@@ -12,11 +12,10 @@ import math
 import signal
 import subprocess
 import sys
-from dataclasses import replace
 
 import structlog
 
-from sitl_tests.dynamics import DynamicsConfig
+from sitl_tests.dynamics import PROFILES, DynamicsConfig, profile
 from sitl_tests.vehicle import SimVehicle, VehicleConfig
 
 def _triple(text: str) -> tuple[float, float, float]:
@@ -36,16 +35,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="initial position NED in m (D < 0 is in the air); default 0,0,0")
     a.add_argument("--yaw-deg", type=float, default=0.0, help="initial yaw in degrees")
     a.add_argument("--start-armed", action="store_true", help="start armed in hold (in the air)")
-    a.add_argument("--physics-rate", type=float, default=dc.physics_rate_hz, help="fixed integration rate, Hz (>= 200)")
-    a.add_argument("--accel-tau", type=float, default=dc.accel_time_constant_s,
-                   help="time constant of the commanded -> actual acceleration lag, s")
-    a.add_argument("--accel-limit", type=float, default=dc.accel_limit_mps2,
-                   help="bound on the commanded acceleration norm, m/s^2")
-    a.add_argument("--vel-limit-xy", type=float, default=dc.velocity_limit_xy_mps,
-                   help="horizontal speed limit, m/s")
-    a.add_argument("--vel-limit-z", type=float, default=dc.velocity_limit_z_mps,
-                   help="vertical speed limit, m/s")
-    a.add_argument("--process-noise", type=float, default=0.0, help="velocity random walk, m/s/sqrt(s)")
+    a.add_argument("--profile", choices=sorted(PROFILES), default="ideal",
+                   help="dynamics profile (sitl_tests.dynamics.PROFILES): ideal, or px4_sih fitted to PX4 SITL; "
+                        "the options below override single values of it")
+    a.add_argument("--physics-rate", type=float, default=None, help=f"fixed integration rate, Hz (>= 200; ideal: "
+                                                                    f"{dc.physics_rate_hz:g})")
+    a.add_argument("--accel-tau", type=float, default=None,
+                   help=f"time constant of the commanded -> actual acceleration lag, s (ideal: {dc.accel_time_constant_s:g})")
+    a.add_argument("--accel-limit", type=float, default=None,
+                   help=f"bound on the commanded acceleration norm, m/s^2 (ideal: {dc.accel_limit_mps2:g})")
+    a.add_argument("--vel-limit-xy", type=float, default=None,
+                   help=f"horizontal speed limit, m/s (ideal: {dc.velocity_limit_xy_mps:g})")
+    a.add_argument("--vel-limit-z", type=float, default=None,
+                   help=f"vertical speed limit, m/s (ideal: {dc.velocity_limit_z_mps:g})")
+    a.add_argument("--process-noise", type=float, default=None, help="velocity random walk, m/s/sqrt(s) (ideal: 0)")
     a.add_argument("--pos-noise", type=float, default=0.0, help="reported position noise sigma, m")
     a.add_argument("--vel-noise", type=float, default=0.0, help="reported velocity noise sigma, m/s")
     a.add_argument("--att-noise", type=float, default=0.0, help="reported attitude noise sigma, rad")
@@ -71,12 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> VehicleConfig:
-    dyn = replace(
-        DynamicsConfig(), physics_rate_hz=args.physics_rate, accel_time_constant_s=args.accel_tau,
-        accel_limit_mps2=args.accel_limit, velocity_limit_xy_mps=args.vel_limit_xy,
-        velocity_limit_z_mps=args.vel_limit_z, process_noise_mps_sqrt_s=args.process_noise,
-        seed=args.seed,
-    )
+    overrides = {"physics_rate_hz": args.physics_rate, "accel_time_constant_s": args.accel_tau,
+                 "accel_limit_mps2": args.accel_limit, "velocity_limit_xy_mps": args.vel_limit_xy,
+                 "velocity_limit_z_mps": args.vel_limit_z, "process_noise_mps_sqrt_s": args.process_noise}
+    dyn = profile(args.profile, seed=args.seed, **{k: v for k, v in overrides.items() if v is not None})
     scene, position = None, args.position
     if args.scene:
         from sitl_tests.scenes import load_scene  # lazy: only when a scene is asked for
