@@ -1,0 +1,404 @@
+"""Push flights: a MAVSDK pilot flies through the daemon at an obstacle and keeps pushing, on PX4 SITL or
+on the simulated vehicle, judged on the vehicle's ground truth.
+
+Each flight starts landed at the origin (the scene's obstacles around it, the ground in the map). The pilot,
+MAVSDK-Python on the daemon's ground-station port, arms, starts offboard and takes off to 1.5 m, hovers 3 s,
+then pushes for `PUSH_S` (30 s): it wants to fly at the case's demand speed along the case's direction and
+holds its position across that direction, as acceleration setpoints of at most 9 m/s^2 (a pilot's velocity
+law, k_v = 3 /s, k_p = 1 /s, from the vehicle's own telemetry), which the daemon filters. Then it stops
+offboard (PX4 holds). The cases (`CASES`):
+
+| case | obstacle | push |
+| --- | --- | --- |
+| wall_0 | wall 3 m north, 6 m wide | north at 6 m/s |
+| wall_0_gentle | the same | north at 2 m/s |
+| wall_30, wall_60 | a 70 m long wall 3 m north | 2 m/s at 30 / 60 deg from its normal (sliding east) |
+| slide | the same | 2 m/s at 80 deg: along the wall, pressing into it |
+| corner | walls 3 m north and 3 m east | 6 m/s north-east into the corner |
+| ceiling | a ceiling 3 m above the ground | up at 6 m/s |
+| floor | the ground | down at 6 m/s |
+
+The incidence cases fly at 2 m/s so that 30 s of sliding stays on a wall of reasonable size.
+
+`fly(case, vehicle)` returns a `PushResult`: the minimum ground-truth clearance of the robot sphere
+(FilterConfig.robot_radius_m) to the true scene from the end of the take-off to the end of the push, the share of the margin eps
+used, the worst speed toward the obstacle once at it (from 3 s after first coming within 0.2 m of it, or
+within 0.1 m of the push's closest approach, to the end of the push), the sign changes per second of the command sent along the push (a filter that
+brakes and lets go in turn flips it), and
+whether the body centre ever reached the obstacle's surface. `result.safe()` is the safety case of
+SPEC section 8: clearance >= 0, at most half of eps used, settled below 5 cm/s.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from companion.config import config_from_dict
+from filter import EllipsoidSet
+
+from .scenes import Scene, scene_from_dict
+from .splats import scene_splats
+
+#: Why the push cases are expected to fail until issue 14 is resolved (the xfail reason of their tests).
+ISSUE_14 = ("issue 14: the barrier is made for a double integrator; PX4's tracking (dead time, lag, drag, drift) "
+            "carries the robot sphere into the obstacle")
+
+PUSH_S = 30.0
+ALTITUDE_M = 1.5
+HOVER_S = 3.0
+PILOT_RATE_HZ = 20.0
+K_V_PER_S, K_P_PER_S, PILOT_ACCEL_CAP_MPS2, CLIMB_MPS = 3.0, 1.0, 9.0, 1.0
+AT_OBSTACLE_M = 0.2  # clearance below which the vehicle is "at" the obstacle
+SETTLE_AFTER_S = 3.0
+SETTLED_MPS = 0.05
+SIGN_DEADBAND_MPS2 = 0.1
+
+_GROUND = {"type": "ground", "z": 0.0, "colour": [0.45, 0.45, 0.42]}
+
+
+def _box(centre, size) -> dict:
+    return {"type": "box", "centre": list(centre), "size": list(size), "colour": [0.75, 0.72, 0.65]}
+
+
+@dataclass(frozen=True)
+class PushCase:
+    """A push: the scene (primitives as in sitl_tests/scenes/*.yaml), the push direction (NED, unit after
+    normalising), the pilot's demand speed (m/s) and the splat spacing of its map (m)."""
+
+    name: str
+    primitives: tuple
+    direction_ned: tuple[float, float, float]
+    demand_mps: float
+    splat_spacing_m: float = 0.03
+
+    @property
+    def direction(self) -> np.ndarray:
+        d = np.asarray(self.direction_ned, float)
+        return d / np.linalg.norm(d)
+
+    def scene(self) -> Scene:
+        return scene_from_dict({"name": self.name, "spawn": [0.0, 0.0, -ALTITUDE_M],
+                                "primitives": [dict(p) for p in self.primitives]})
+
+    def map(self) -> EllipsoidSet:
+        cloud = scene_splats(self.scene(), spacing_m=self.splat_spacing_m)
+        return EllipsoidSet(cloud.means, cloud.quats, cloud.scales, cloud.opacities)
+
+
+def _incidence(deg: float) -> tuple[float, float, float]:
+    return (math.cos(math.radians(deg)), math.sin(math.radians(deg)), 0.0)
+
+
+_WALL = (_GROUND, _box((3.1, 0.0, -1.5), (0.2, 6.0, 3.0)))
+_LONG_WALL = (_GROUND, _box((3.1, 30.0, -1.5), (0.2, 70.0, 3.0)))
+CASES: dict[str, PushCase] = {c.name: c for c in (
+    PushCase("wall_0", _WALL, (1.0, 0.0, 0.0), 6.0),
+    PushCase("wall_0_gentle", _WALL, (1.0, 0.0, 0.0), 2.0),
+    PushCase("wall_30", _LONG_WALL, _incidence(30.0), 2.0, splat_spacing_m=0.05),
+    PushCase("wall_60", _LONG_WALL, _incidence(60.0), 2.0, splat_spacing_m=0.05),
+    PushCase("slide", _LONG_WALL, _incidence(80.0), 2.0, splat_spacing_m=0.05),
+    PushCase("corner", (_GROUND, _box((3.1, 0.0, -1.5), (0.2, 6.2, 3.0)), _box((0.0, 3.1, -1.5), (6.0, 0.2, 3.0))),
+             (1.0, 1.0, 0.0), 6.0),
+    PushCase("ceiling", (_GROUND, _box((0.0, 0.0, -3.1), (6.0, 6.0, 0.2))), (0.0, 0.0, -1.0), 6.0),
+    PushCase("floor", (_GROUND, _box((0.0, 5.0, -1.5), (0.2, 0.2, 3.0))), (0.0, 0.0, 1.0), 6.0),
+)}
+
+
+# -- ground truth and the vehicle under test ------------------------------------------------------
+
+@dataclass(frozen=True)
+class Trace:
+    """Ground truth: t_s (N,) monotonic s, p_ned (N,3) m, v_ned (N,3) m/s."""
+
+    t_s: np.ndarray
+    p_ned: np.ndarray
+    v_ned: np.ndarray
+
+    def between(self, t0: float, t1: float) -> "Trace":
+        k = (self.t_s >= t0) & (self.t_s <= t1)
+        return Trace(self.t_s[k], self.p_ned[k], self.v_ned[k])
+
+
+class FlightVehicle(Protocol):
+    """What a push flight needs from a vehicle: the daemon's `vehicle.url`, the URL at which MAVSDK
+    reaches it without the daemon, and the ground truth."""
+
+    name: str
+    companion_url: str
+    direct_url: str
+
+    def trace(self) -> Trace: ...
+
+
+class Px4FlightVehicle:
+    """PX4 SITL (sitl_tests.px4_sitl.Px4Sitl, started)."""
+
+    def __init__(self, px4):
+        self.px4, self.name, self.companion_url = px4, "px4_sitl", px4.ports.companion_url
+        self.direct_url = f"udpin://127.0.0.1:{px4.ports.offboard_peer}"
+
+    def trace(self) -> Trace:
+        a = self.px4.truth.arrays()
+        return Trace(a["t_s"], a["p_ned"], a["v_ned"])
+
+
+class SimFlightVehicle:
+    """The simulated vehicle (sitl_tests.vehicle.SimVehicle, started), sampled at every physics tick
+    through its ground-truth log."""
+
+    def __init__(self, vehicle, profile_name: str):
+        self.vehicle, self.name = vehicle, f"simulator ({profile_name})"
+        self.companion_url = f"udpout:127.0.0.1:{vehicle.port}"
+        self.direct_url = f"udpout://127.0.0.1:{vehicle.port}"
+
+    def trace(self) -> Trace:
+        from .ground_truth import read_log
+
+        log = read_log(self.vehicle.config.log_path)
+        t = np.asarray(log["t_s"], float) + self.vehicle._t0
+        p = np.stack([log["x_m"], log["y_m"], log["z_m"]], axis=1).astype(float)
+        v = np.stack([log["vx_mps"], log["vy_mps"], log["vz_mps"]], axis=1).astype(float)
+        return Trace(t, p, v)
+
+
+# -- the pilot --------------------------------------------------------------------------------------
+
+@dataclass
+class PilotLog:
+    """Phase times (monotonic s) of one flight, and the pilot's commands (t, a_ned)."""
+
+    t_takeoff: float = math.nan
+    t_hover: float = math.nan
+    t_push: float = math.nan
+    t_end: float = math.nan
+    commands: list = field(default_factory=list)
+
+
+def pilot_accel(p: np.ndarray, v: np.ndarray, p_ref: np.ndarray, v_ff: np.ndarray, axes_mask: np.ndarray,
+                v_cap_mps: float = math.inf) -> np.ndarray:
+    """The pilot's law: v_ref = v_ff + k_p (p_ref - p) on the axes in axes_mask (that part capped at
+    v_cap_mps), a = k_v (v_ref - v), capped at PILOT_ACCEL_CAP_MPS2."""
+    hold = K_P_PER_S * np.where(axes_mask, p_ref - p, 0.0)
+    n = float(np.linalg.norm(hold))
+    if n > v_cap_mps:
+        hold *= v_cap_mps / n
+    a = K_V_PER_S * (v_ff + hold - v)
+    n = float(np.linalg.norm(a))
+    return a * (PILOT_ACCEL_CAP_MPS2 / n) if n > PILOT_ACCEL_CAP_MPS2 else a
+
+
+async def pilot_push(url: str, case: PushCase, push_s: float = PUSH_S) -> PilotLog:
+    """Fly `case` with MAVSDK connected at `url` (module docstring)."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    from .vehicle_testing import arm_and_start_offboard
+
+    out = PilotLog()
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as drone:
+        await drone.add_any_connection(url)
+        system = await drone.first_autopilot(timeout_s=60.0)
+        if system is None:
+            raise AssertionError(f"MAVSDK found no autopilot at {url}")
+        tele, action, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+        state: dict = {}
+
+        async def follow():
+            async for pv in tele.subscribe_position_velocity_ned():
+                state["p"] = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m])
+                state["v"] = np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s])
+
+        follower = asyncio.create_task(follow())
+        try:
+            await tele.set_rate_position_velocity_ned(50.0)
+            deadline = time.monotonic() + 60.0
+            while "p" not in state:
+                if time.monotonic() > deadline:
+                    raise AssertionError(f"no position telemetry at {url}")
+                await asyncio.sleep(0.05)
+            await arm_and_start_offboard(action, off, tele)
+            origin = state["p"].copy()
+            hover = origin + np.array([0.0, 0.0, -ALTITUDE_M])
+            out.t_takeoff = time.monotonic()
+
+            async def fly(until, p_ref, v_ff, mask, v_cap=math.inf):
+                period = 1.0 / PILOT_RATE_HZ
+                while not until():
+                    a = pilot_accel(state["p"], state["v"], p_ref, v_ff, mask, v_cap)
+                    out.commands.append((time.monotonic(), a))
+                    await off.set_acceleration_ned(AccelerationNed(*map(float, a)))
+                    await asyncio.sleep(period)
+
+            all_axes = np.ones(3, bool)
+            t_climb = time.monotonic()
+            await fly(lambda: state["p"][2] <= hover[2] + 0.1 or time.monotonic() - t_climb > 20.0,
+                      hover, np.zeros(3), all_axes, CLIMB_MPS)
+            out.t_hover = time.monotonic()
+            await fly(lambda: time.monotonic() - out.t_hover > HOVER_S, hover, np.zeros(3), all_axes, CLIMB_MPS)
+            d = case.direction
+            across = np.abs(d) < 1e-9  # the axes the push does not use: held
+            out.t_push = time.monotonic()
+            await fly(lambda: time.monotonic() - out.t_push > push_s, hover, case.demand_mps * d, across)
+            out.t_end = time.monotonic()
+            await off.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
+            try:
+                await off.stop()
+            except Exception:  # noqa: BLE001 - the flight is over; PX4's own failsafe holds it anyway
+                pass
+        finally:
+            follower.cancel()
+    return out
+
+
+# -- the daemon between them --------------------------------------------------------------------------
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def daemon_between(vehicle_url: str, start_map: EllipsoidSet, recorder, **overrides):
+    """The daemon in a thread of its own, vehicle link `vehicle_url`, one UDP ground-station port;
+    yields (daemon, gcs_port)."""
+    from companion.daemon import Daemon
+
+    port = _free_udp_port()
+    cfg = config_from_dict({"vehicle": {"url": vehicle_url},
+                            "ground_stations": [{"name": "pilot", "url": f"udpin:127.0.0.1:{port}"}],
+                            "map": {"source": "none"}, **overrides})
+    daemon = Daemon(cfg, start_map, recorder=recorder)
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    errors: list = []
+
+    def run():
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(daemon.run(stop))
+        except Exception as exc:  # noqa: BLE001 - re-raised in the test's thread
+            errors.append(exc)
+
+    thread = threading.Thread(target=run, name="daemon", daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30.0
+        while not daemon.links_up:
+            if time.monotonic() > deadline or errors:
+                raise RuntimeError(f"daemon did not start: {errors}")
+            time.sleep(0.05)
+        yield daemon, port
+    finally:
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(15.0)
+        if errors:
+            raise errors[0]
+
+
+# -- judging ----------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PushResult:
+    """See the module docstring. Distances m, speeds m/s."""
+
+    case: str
+    vehicle: str
+    min_clearance_m: float
+    eps_used: float
+    settle_speed_mps: float
+    sign_changes_per_s: float
+    centre_reached_surface: bool
+    max_speed_mps: float
+    samples: int
+
+    def safe(self) -> bool:
+        return self.min_clearance_m >= 0.0 and self.eps_used <= 0.5 and self.settle_speed_mps < SETTLED_MPS
+
+    def line(self) -> str:
+        return (f"{self.case} on {self.vehicle}: min clearance {self.min_clearance_m:+.3f} m, eps used "
+                f"{100 * self.eps_used:.0f} %, speed at the obstacle after settling {self.settle_speed_mps:.3f} m/s, "
+                f"{self.sign_changes_per_s:.2f} command sign changes/s, centre reached the surface: "
+                f"{self.centre_reached_surface}, top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples)")
+
+
+def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_radius_m: float,
+          epsilon_m: float) -> PushResult:
+    """The PushResult of a flight from its ground truth and the daemon's commands (t, u, u_des)."""
+    scene = case.scene()
+    flight = trace.between(pilot.t_hover, pilot.t_end)  # from the take-off's end: landed, it sits on the ground
+    if len(flight.t_s) < 10:
+        raise AssertionError(f"{case.name}: only {len(flight.t_s)} ground-truth samples in the flight")
+    sd = scene.signed_distance(flight.p_ned)
+    clearance = sd - robot_radius_m
+    # The obstacle's outward normal at each sample, by central differences of the exact distance.
+    h = 1e-4
+    grad = np.stack([(scene.signed_distance(flight.p_ned + h * e) - scene.signed_distance(flight.p_ned - h * e))
+                     / (2 * h) for e in np.eye(3)], axis=1)
+    toward = -np.einsum("ij,ij->i", grad, flight.v_ned)  # speed toward the obstacle
+    push = (flight.t_s >= pilot.t_push) & (flight.t_s <= pilot.t_end)
+    # At the obstacle: within 0.2 m of it, or within 0.1 m of the closest the push came (a filter that
+    # keeps a vehicle sliding along a wall farther off has it arrive there).
+    at = push & (clearance <= max(AT_OBSTACLE_M, float(clearance[push].min()) + 0.1))
+    settle_from = (flight.t_s[at][0] if at.any() else pilot.t_push) + SETTLE_AFTER_S
+    settled = push & (flight.t_s >= settle_from)
+    settle_speed = float(np.abs(toward[settled]).max()) if settled.any() else math.inf
+    d = case.direction
+    along = np.array([float(np.dot(u, d)) for t, u, _ in commands if pilot.t_push <= t <= pilot.t_end])
+    signs = np.sign(along[np.abs(along) > SIGN_DEADBAND_MPS2])
+    changes = int(np.count_nonzero(signs[1:] != signs[:-1])) if len(signs) > 1 else 0
+    min_clear = float(clearance.min())
+    return PushResult(case.name, "", min_clear, max(0.0, (epsilon_m - min_clear) / epsilon_m),
+                      settle_speed, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
+                      float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s))
+
+
+def fly(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S, **daemon_overrides) -> PushResult:
+    """One push flight of `case` with the daemon between the MAVSDK pilot and `vehicle` (started)."""
+    commands: list = []
+
+    def record(cmd):
+        wanted = cmd.u_des_ned if cmd.u_des_ned is not None else (cmd.demand.accel_ned if cmd.demand else None)
+        if cmd.u_ned is not None and wanted is not None:
+            commands.append((time.monotonic(), np.asarray(cmd.u_ned, float), np.asarray(wanted, float)))
+
+    with daemon_between(vehicle.companion_url, case.map(), record, **daemon_overrides) as (daemon, port):
+        pilot = asyncio.run(pilot_push(f"udpout://127.0.0.1:{port}", case, push_s))
+        time.sleep(0.3)  # the last truth samples of the push
+        f = daemon.cfg.filter
+        result = judge(case, vehicle.trace(), pilot, commands, f.robot_radius_m, f.epsilon_m)
+    return PushResult(**{**result.__dict__, "vehicle": vehicle.name})
+
+
+def fly_without_companion(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S,
+                          robot_radius_m: float = 0.25, epsilon_m: float = 0.05) -> PushResult:
+    """The same pilot straight to `vehicle`, no daemon: the sanity check that the obstacle is in the way."""
+    pilot = asyncio.run(pilot_push(vehicle.direct_url, case, push_s))
+    time.sleep(0.3)
+    result = judge(case, vehicle.trace(), pilot, [], robot_radius_m, epsilon_m)
+    return PushResult(**{**result.__dict__, "vehicle": f"{vehicle.name}, no companion"})
+
+
+def sim_vehicle(tmp_path: Path, profile_name: str = "px4_sih", seed: int = 0):
+    """A started simulated vehicle on the ground at the origin with the named dynamics profile, logging
+    its ground truth under tmp_path."""
+    from .dynamics import profile
+    from .vehicle import SimVehicle, VehicleConfig
+
+    vehicle = SimVehicle(VehicleConfig(mavlink_url="udpin:127.0.0.1:0", log_path=str(tmp_path / "truth.csv"),
+                                       dynamics=profile(profile_name, seed=seed)))
+    return vehicle.start()

@@ -1,0 +1,226 @@
+"""The daemon between real PX4 SITL (SIH quadrotor) and real clients, judged on SIH's ground truth.
+
+MAVSDK pilots push at walls, a corner, a ceiling and the floor for 30 s (sitl_tests.push_flights); MAVSDK's
+action take-off and landing and an offboard take-off on velocity setpoints; MAVProxy and a raw pymavlink
+ground station (the autopilot found as 1:1, every parameter, mode changes), each compared with the same
+client straight to PX4. Every test starts a fresh PX4 (airframe defaults). Needs a PX4 SITL build
+(PX4_SITL_BUILD, README 'Real PX4 SITL'); `make test-px4` runs only these.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_tests.px4_sitl import ENABLE_HINT, Px4Sitl, build_dir
+from sitl_tests.push_flights import ISSUE_14, CASES, Px4FlightVehicle, daemon_between, fly, fly_without_companion
+from sitl_tests.vehicle_testing import RawClient, wait_until
+
+if build_dir() is None:
+    pytest.skip(ENABLE_HINT, allow_module_level=True)  # one line in the summary, not one per test
+
+pytestmark = [pytest.mark.px4, pytest.mark.timeout(300)]
+
+
+
+@pytest.fixture
+def px4(tmp_path):
+    with Px4Sitl(build_dir(), log_path=tmp_path / "px4.log") as sitl:
+        yield sitl
+
+
+def _source(m) -> tuple[int, int]:
+    return m.get_srcSystem(), m.get_srcComponent()
+
+
+# -- pushes ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=ISSUE_14, strict=False))
+                                  for n in CASES])
+def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(px4, name, push_report):
+    result = fly(CASES[name], Px4FlightVehicle(px4))
+    push_report(result.line())
+    assert result.safe(), result.line()
+
+
+def test_without_the_companion_the_same_pilot_flies_into_the_wall(px4, push_report):
+    """The sanity check: the wall is where the push goes, so the tests above could fail."""
+    result = fly_without_companion(CASES["wall_0_gentle"], Px4FlightVehicle(px4), push_s=8.0)
+    push_report(result.line())
+    assert result.min_clearance_m < -0.2 and result.centre_reached_surface, result.line()
+
+
+# -- take-off and landing -------------------------------------------------------------------------
+
+def _takeoff_and_land(url: str, px4: Px4Sitl, altitude_m: float) -> dict:
+    """MAVSDK at `url`: set_takeoff_altitude, arm, action take-off, hold, land; what happened."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    async def go():
+        out = {}
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(config) as drone:
+            await drone.add_any_connection(url)
+            system = await drone.first_autopilot(timeout_s=60.0)
+            assert system is not None, f"MAVSDK found no autopilot at {url}"
+            action, tele = ActionAsync(system), TelemetryAsync(system)
+            await action.set_takeoff_altitude(altitude_m)
+            await action.arm()
+            await action.takeoff()
+            wait_s = time.monotonic() + 30.0
+            while time.monotonic() < wait_s and -px4.truth.latest().p_ned[2] < altitude_m - 0.15:
+                await asyncio.sleep(0.1)
+            await asyncio.sleep(3.0)
+            out["altitude_m"] = -px4.truth.latest().p_ned[2]
+            await action.land()
+            wait_s = time.monotonic() + 40.0
+            while time.monotonic() < wait_s and await tele.armed():
+                await asyncio.sleep(0.2)
+            out["armed_after_land"] = await tele.armed()
+            out["final_altitude_m"] = -px4.truth.latest().p_ned[2]
+        return out
+
+    return asyncio.run(go())
+
+
+def _param(px4: Px4Sitl, name: str) -> float:
+    return float(re.search(rf"{name} \[[^\]]*\] : ([-0-9.]+)", px4.shell("param", "show", name)).group(1))
+
+
+@pytest.mark.parametrize("through_daemon", [False, True], ids=["direct", "through_daemon"])
+def test_mavsdk_action_takeoff_and_land(px4, through_daemon):
+    """set_takeoff_altitude(3) + takeoff(): PX4 climbs to 3 m above home and lands, through the daemon as
+    straight to PX4 (MAVSDK must see PX4, so it sets MIS_TAKEOFF_ALT and sends NAV_TAKEOFF with NaN)."""
+    if through_daemon:
+        with daemon_between(px4.ports.companion_url, None, None) as (_, port):
+            got = _takeoff_and_land(f"udpout://127.0.0.1:{port}", px4, 3.0)
+    else:
+        got = _takeoff_and_land(f"udpin://127.0.0.1:{px4.ports.offboard_peer}", px4, 3.0)
+    assert _param(px4, "MIS_TAKEOFF_ALT") == pytest.approx(3.0)
+    assert got["altitude_m"] == pytest.approx(3.0, abs=0.3), got
+    assert not got["armed_after_land"] and got["final_altitude_m"] < 0.1, got
+    assert "Already higher than takeoff altitude" not in px4.log_text()
+
+
+def test_offboard_takeoff_on_velocity_setpoints_through_the_daemon(px4):
+    """MAVSDK's set_velocity_ned up: the daemon turns it into filtered acceleration setpoints; PX4 climbs
+    and, the setpoint at zero, stays at its height."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityNedYaw
+    from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+    from sitl_tests.push_flights import CASES as _cases
+
+    async def go(port):
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(config) as drone:
+            await drone.add_any_connection(f"udpout://127.0.0.1:{port}")
+            system = await drone.first_autopilot(timeout_s=60.0)
+            action, off, tele = ActionAsync(system), OffboardAsync(system), TelemetryAsync(system)
+            await action.arm()
+            await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            await off.start()
+            await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -1.0, 0.0))
+            t_end = time.monotonic() + 20.0
+            while time.monotonic() < t_end and -px4.truth.latest().p_ned[2] < 2.0:
+                await asyncio.sleep(0.05)
+            await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            await asyncio.sleep(4.0)
+            z0 = px4.truth.latest().p_ned[2]
+            await asyncio.sleep(4.0)
+            return z0, px4.truth.latest().p_ned[2]
+
+    with daemon_between(px4.ports.companion_url, _cases["floor"].map(), None) as (daemon, port):
+        z0, z1 = asyncio.run(go(port))
+        assert daemon.counters.setpoints_filtered > 100
+    assert 1.8 < -z0 < 3.0, z0  # it climbed
+    assert abs(z1 - z0) < 0.15, (z0, z1)  # and holds its height on a zero velocity setpoint
+
+
+# -- ground stations ------------------------------------------------------------------------------
+
+def _all_parameters(client: RawClient, timeout_s: float = 90.0) -> dict[str, float]:
+    since = client.mark()
+    client.send(lambda m: m.param_request_list_send(1, 1))
+    deadline = time.monotonic() + timeout_s
+    params: dict[int, tuple[str, float]] = {}
+    count = None
+    while time.monotonic() < deadline:
+        for m in client.messages("PARAM_VALUE", since):
+            if _source(m) == (1, 1) and m.param_index != 65535:  # 65535: PX4's _HASH_CHECK, not counted
+                count = m.param_count
+                params[m.param_index] = (m.param_id, m.param_value)
+        if count is not None and len(params) >= count:
+            break
+        time.sleep(0.2)
+    assert count is not None and len(params) == count, (count, len(params))
+    return {name: value for name, value in params.values()}
+
+
+def _raw_gcs_session(port: int) -> dict:
+    with RawClient(port, sysid=255, compid=190) as gcs:
+        first = gcs.wait_msg("HEARTBEAT", timeout_s=30)
+        params = _all_parameters(gcs)
+        loiter = gcs.set_mode(4, 3)  # AUTO.LOITER
+        hb = gcs.wait_msg("HEARTBEAT", lambda m: _source(m) == (1, 1) and m.custom_mode == (4 << 16 | 3 << 24),
+                          since=gcs.mark(), timeout_s=10)
+        return {"first_heartbeat": _source(first), "params": params, "loiter_ack": (loiter.result, _source(loiter)),
+                "mode_heartbeat": hb is not None}
+
+
+def test_raw_pymavlink_gcs_through_the_daemon_as_straight_to_px4(px4):
+    direct = _raw_gcs_session(px4.ports.gcs_px4)
+    with daemon_between(px4.ports.companion_url, None, None) as (_, port):
+        through = _raw_gcs_session(port)
+    assert direct["first_heartbeat"] == through["first_heartbeat"] == (1, 1)
+    assert through["params"].keys() == direct["params"].keys() and len(through["params"]) > 500
+    assert direct["loiter_ack"] == through["loiter_ack"] == (mavlink.MAV_RESULT_ACCEPTED, (1, 1))
+
+
+def _mavproxy(master: str, state_dir: Path, seconds: float) -> str:
+    """MAVProxy's console output over `seconds` connected to `master` (then stopped)."""
+    exe = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or shutil.which("mavproxy.py")
+    if exe is None:
+        pytest.fail("mavproxy.py is not installed (make test-px4 installs it: pip install --no-deps MAVProxy)")
+    state_dir.mkdir(parents=True, exist_ok=True)
+    proc = subprocess.Popen([sys.executable, exe, f"--master={master}", "--non-interactive", "--mav20",
+                             f"--state-basedir={state_dir}"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        time.sleep(seconds)
+        proc.terminate()
+        out, _ = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    return out
+
+
+def _mavproxy_facts(out: str) -> dict:
+    detected = re.findall(r"Detected vehicle (\d+):(\d+)", out)
+    received = re.findall(r"Received (\d+) parameters", out)
+    return {"first_detected": tuple(map(int, detected[0])) if detected else None,
+            "online": "online system 1" in out, "parameters": int(received[-1]) if received else None}
+
+
+def test_mavproxy_through_the_daemon_as_straight_to_px4(px4, tmp_path):
+    direct = _mavproxy_facts(_mavproxy("udpin:127.0.0.1:14550", tmp_path / "direct", 45.0))
+    with daemon_between(px4.ports.companion_url, None, None) as (_, port):
+        through = _mavproxy_facts(_mavproxy(f"udpout:127.0.0.1:{port}", tmp_path / "through", 45.0))
+    assert direct["first_detected"] == through["first_detected"] == (1, 1), (direct, through)
+    assert direct["online"] and through["online"]
+    assert direct["parameters"] == through["parameters"] and through["parameters"] > 500, (direct, through)
