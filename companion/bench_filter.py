@@ -6,6 +6,13 @@ box, a pillar and a thin pole, tiled at fixed density, cell (0,0) at the origin)
 through the pruned filter at 50 Hz from the origin at each obstacle of cell (0,0) in turn, records
 every (p, v, u_des), then replays a subset of those exact states through the `full` variant. Both
 are timed per step with time.perf_counter; the commands of the two are compared.
+
+The worst case, not p99, is what bounds the vehicle's reaction: each size also times an adversarial
+sweep, a state per speed in ADVERSARIAL_SPEEDS_MPS (2 m/s to 1e30 m/s: huge but finite) from each of
+ADVERSARIAL_RANGES_M short of each obstacle of cell (0,0), flying at it with the pilot's demand at the
+box. Such states once made one step take 4-7 s (the slack QP ran to piqp's iteration limit); the
+filter's time budget (FilterConfig.time_budget_s) now ends them with braking. The report gives the
+sweep's worst step and its outcomes, and the worst step of all.
 """
 
 from __future__ import annotations
@@ -26,6 +33,27 @@ GOALS_NED = ((2.0, 0.0, -1.0), (0.3, 1.6, -1.0), (-1.6, -1.6, -1.0), (-1.6, 1.6,
 LEG_STEPS = 100
 DT_S = 0.02
 SPEED_MPS = 2.0
+#: The adversarial sweep (module docstring): obstacles of cell (0,0), ranges short of them, speeds at them.
+ADVERSARIAL_TARGETS_NED = ((1.0, 0.0, -1.0), (0.3, 1.0, -1.0), (-1.0, -1.0, -1.0), (-1.0, 1.0, -1.0))
+ADVERSARIAL_RANGES_M = (0.3, 1.0, 3.0)
+ADVERSARIAL_SPEEDS_MPS = (2.0, 5.0, 8.0, 20.0, 1e3, 1e6, 1e30)
+
+
+def adversarial_sweep(sf: SafetyFilter, accel_limit: float) -> tuple[list[float], dict[str, int]]:
+    """Step times (s) and outcome counts of the adversarial states (module docstring)."""
+    times, outcomes = [], {}
+    for target in ADVERSARIAL_TARGETS_NED:
+        goal = np.asarray(target)
+        for rng in ADVERSARIAL_RANGES_M:
+            for speed in ADVERSARIAL_SPEEDS_MPS:
+                heading = goal - np.array([0.0, 0.0, -1.0])
+                heading /= np.linalg.norm(heading)
+                p = goal - rng * heading
+                t = time.perf_counter()
+                res = sf.filter(p, speed * heading, accel_limit * heading)
+                times.append(time.perf_counter() - t)
+                outcomes[res.status] = outcomes.get(res.status, 0) + 1
+    return times, outcomes
 
 
 def pilot_command(p: np.ndarray, v: np.ndarray, goal: np.ndarray, speed: float, accel_limit: float) -> np.ndarray:
@@ -60,8 +88,10 @@ def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue) ->
             outputs.append(res.u)
             p, v = p + v * DT_S + 0.5 * res.u * DT_S**2, v + res.u * DT_S
     rss_pruned_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    adv_times, adv_outcomes = adversarial_sweep(pruned, config.accel_limit_mps2)
 
-    full = SafetyFilter(emap, FilterConfig(**{**asdict(config), "variant": "full"}))
+    # No time budget for the reference: its answers are compared, not flown (it takes ~100 ms a step).
+    full = SafetyFilter(emap, FilterConfig(**{**asdict(config), "variant": "full", "time_budget_s": float("inf")}))
     picks = np.unique(np.linspace(0, len(states) - 1, min(full_steps, len(states))).astype(int))
     full_times, max_diff = [], 0.0
     for i in picks:
@@ -91,6 +121,10 @@ def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue) ->
         "max_abs_diff_vs_full_mps2": max_diff,
         "peak_rss_pruned_mb": round(rss_pruned_mb, 1),
         "peak_rss_with_full_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+        "adversarial_states": len(adv_times),
+        "adversarial_max_ms": round(float(np.max(adv_times)) * ms, 3),
+        "adversarial_outcomes": adv_outcomes,
+        "worst_ms": round(float(max(np.max(times), np.max(adv_times))) * ms, 3),
     })
 
 
@@ -127,17 +161,22 @@ def format_table(report: dict) -> str:
         f"alpha={c['alpha']} beta={c['beta']} r={c['robot_radius_m']} eps={c['epsilon_m']} "
         f"a_max={c['accel_limit_mps2']}",
         f"{'gaussians':>10} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'cand':>7} {'rows':>6} "
-        f"{'full p50':>9} {'speedup':>8} {'|du|max':>9} {'RSS MB':>7} {'build s':>8}",
+        f"{'full p50':>9} {'speedup':>8} {'|du|max':>9} {'RSS MB':>7} {'build s':>8} {'adv max':>8} {'worst':>8}",
     ]
     for r in report["sizes"]:
         lines.append(
             f"{r['gaussians']:>10} {r['pruned_p50_ms']:>8.3f} {r['pruned_p99_ms']:>8.3f} {r['pruned_max_ms']:>8.3f} "
             f"{r['candidates_mean']:>7.1f} {r['constraints_mean']:>6.2f} {r['full_p50_ms']:>9.1f} "
             f"{r['speedup_p50']:>7.0f}x {r['max_abs_diff_vs_full_mps2']:>9.1e} {r['peak_rss_pruned_mb']:>7.0f} "
-            f"{r['map_build_s']:>8.2f}"
+            f"{r['map_build_s']:>8.2f} {r['adversarial_max_ms']:>8.2f} {r['worst_ms']:>8.2f}"
         )
     if "p50_ratio_largest_vs_smallest" in report:
         lines.append(f"p50 ratio largest/smallest map: {report['p50_ratio_largest_vs_smallest']}")
     lines.append("cand = ellipsoids evaluated per step (mean), rows = QP rows per step (mean); "
                  "full = every ellipsoid, replayed on the same states")
+    lines.append(f"adv = the adversarial sweep ({report['sizes'][0]['adversarial_states']} states, speeds "
+                 f"{ADVERSARIAL_SPEEDS_MPS[0]:g} to {ADVERSARIAL_SPEEDS_MPS[-1]:g} m/s at each obstacle); worst = the "
+                 f"slowest step of all, ms; time budget {c.get('time_budget_s', 0) * 1e3:.0f} ms")
+    for r in report["sizes"]:
+        lines.append(f"  {r['gaussians']} Gaussians, adversarial outcomes: {r['adversarial_outcomes']}")
     return "\n".join(lines)

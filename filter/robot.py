@@ -34,6 +34,7 @@ class RobotShape:
             self.psi = np.diag(1.0 / axes) @ rot.T
             self.rho = 1.0
             self.is_identity = False
+        self.psi_inv = np.linalg.inv(self.psi)
         #: Largest and smallest stretch of psi: min_stretch |u| <= |psi u| <= stretch |u|.
         sv = np.linalg.svd(self.psi, compute_uv=False)
         self.stretch = float(sv.max())
@@ -42,6 +43,10 @@ class RobotShape:
     def to_filter_frame(self, x: np.ndarray) -> np.ndarray:
         """Points or vectors (...,3) from NED into the filter frame."""
         return x if self.is_identity else x @ self.psi.T
+
+    def to_world(self, x_filter: np.ndarray) -> np.ndarray:
+        """Points or vectors (...,3) from the filter frame back into NED."""
+        return x_filter if self.is_identity else x_filter @ self.psi_inv.T
 
     def rows_to_world(self, a_filter: np.ndarray) -> np.ndarray:
         """Row vectors a_W (K,3) acting on u_W -> rows acting on the world-frame command u."""

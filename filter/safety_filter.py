@@ -28,6 +28,7 @@ Outcomes, in order (status field):
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,14 @@ from .pruning import SpatialIndex, query_ball, static_ball
 from .robot import RobotShape
 
 VARIANTS = ("safer_splat", "full", "ball", "means")
+#: The surface the robot rests on (FilterConfig.recover_inside_barrier): a flat ellipsoid (smallest
+#: semi-axis below FLAT_RATIO of the middle one) whose plane is within acos(SUPPORT_COS) of level and
+#: whose centre is below the robot's (or level with it, within RESTING_TOLERANCE_M); any other ellipsoid whose outward normal at the closest point is
+#: within acos(SUPPORT_COS) of straight up. (A floor of flat splats: the rim of a splat beside the robot
+#: has a sideways normal, but its plane is the floor's.)
+SUPPORT_COS = 0.5
+FLAT_RATIO = 0.5
+RESTING_TOLERANCE_M = 0.02
 #: A row binds at u if a u - b is below this many row tolerances (qp.row_slack units).
 _BINDING_SLACK = 1e3
 
@@ -68,10 +77,24 @@ class FilterConfig:
     min_opacity: ellipsoids below this opacity are ignored (0 keeps every ellipsoid).
     stop_speed_tolerance_mps: closing speed allowed beyond the stopping bound before the
         "cannot stop before the barrier" braking takes over (absorbs discretisation at the barrier).
-    recover_inside_barrier: inside the barrier (h < 0, e.g. on the ground before take-off, or after
-        a map update revealed a surface close by) Eq. (11) demands a push back out, which would move
-        the vehicle without a pilot command (a landed vehicle would lift off on its own). False (the
-        default) only forbids closing in there; True keeps the paper's push-out.
+    recover_inside_barrier: inside the barrier (h < 0: carried in by a tracking error or a gust, or a
+        map update revealed a surface close by) Eq. (11) pushes the vehicle back out. True (the default)
+        keeps that push-out, at most push_out_limit_mps2 of it, except from the surface the vehicle rests
+        on: a row whose outward normal is within 60 deg of straight up (the ground, a table top) only
+        forbids closing in, so a landed vehicle stays put until the pilot climbs. False only forbids
+        closing in, for every surface.
+    push_out_limit_mps2: the most acceleration the push-out asks for, m/s^2.
+    time_budget_s: a filter step that has not decided within this wall time (s) brakes instead
+        ("braking: over the time budget"): checked between the steps of the work (each batch of rows,
+        each QP), so the worst step ends within the budget plus one batch or one QP. inf: no budget
+        (offline replays that compare variants, where a late answer is still the answer).
+    slack_max_rows: the infeasible fallback's slack QP takes the rows most violated at the desired
+        command, at most this many (with thousands of rows piqp took seconds to give up).
+    tracking_error_mps2: a bound delta on the vehicle's acceleration error that stays after the
+        disturbance estimate (the filter's `disturbance_ned`): a constant error delta towards a surface
+        carries a vehicle held by Eq. (11) delta / (alpha beta) into the barrier, so the barrier keeps
+        that much more room (`robust_margin_m`), the steady-state form of an input-to-state-safe CBF
+        (Kolathaya and Ames, 2018) that keeps the rows of Eq. (11), and with them the certified pruning.
     """
 
     robot_radius_m: float = 0.25
@@ -89,7 +112,11 @@ class FilterConfig:
     eval_batch: int = 1024
     min_opacity: float = 0.0
     stop_speed_tolerance_mps: float = 0.1
-    recover_inside_barrier: bool = False
+    recover_inside_barrier: bool = True
+    push_out_limit_mps2: float = 1.0
+    tracking_error_mps2: float = 0.45
+    time_budget_s: float = 0.02
+    slack_max_rows: int = 128
 
     def __post_init__(self):
         def need(ok: bool, name: str, allowed: str):
@@ -100,7 +127,8 @@ class FilterConfig:
             v = getattr(self, name)
             need(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, "a finite number > 0")
 
-        for name in ("alpha", "beta", "accel_limit_mps2", "slack_penalty", "stop_speed_tolerance_mps"):
+        for name in ("alpha", "beta", "accel_limit_mps2", "slack_penalty", "stop_speed_tolerance_mps",
+                     "push_out_limit_mps2"):
             positive(name)
         r, e = self.robot_radius_m, self.epsilon_m
         need(isinstance(r, (int, float)) and math.isfinite(r) and r >= 0, "robot_radius_m", "a finite number >= 0")
@@ -119,8 +147,26 @@ class FilterConfig:
         need(isinstance(self.max_refinements, int) and self.max_refinements >= 1, "max_refinements", "an int >= 1")
         need(isinstance(self.rows_per_round, int) and self.rows_per_round >= 1, "rows_per_round", "an int >= 1")
         need(isinstance(self.eval_batch, int) and self.eval_batch >= 1, "eval_batch", "an int >= 1")
+        need(isinstance(self.slack_max_rows, int) and self.slack_max_rows >= 1, "slack_max_rows", "an int >= 1")
+        need(isinstance(self.time_budget_s, (int, float)) and self.time_budget_s > 0, "time_budget_s",
+             "a number > 0 (inf: no budget, for offline replays)")
         need(0.0 <= self.min_opacity <= 1.0, "min_opacity", "in [0, 1]")
         need(isinstance(self.recover_inside_barrier, bool), "recover_inside_barrier", "true or false")
+        d = self.tracking_error_mps2
+        need(isinstance(d, (int, float)) and math.isfinite(d) and 0 <= d <= self.accel_limit_mps2,
+             "tracking_error_mps2", "a finite number in [0, accel_limit_mps2]")
+
+    @classmethod
+    def paper(cls, **overrides) -> "FilterConfig":
+        """The paper's filter for a double integrator whose acceleration is the command: Eq. (11)'s
+        push-out unbounded, no margin for a tracking error, no time budget (the study of issue 7)."""
+        return cls(**{"push_out_limit_mps2": 1e9, "tracking_error_mps2": 0.0, "time_budget_s": math.inf,
+                      **overrides})
+
+    @property
+    def robust_margin_m(self) -> float:
+        """The room the barrier keeps for tracking_error_mps2, m (see the field)."""
+        return self.tracking_error_mps2 / (self.alpha * self.beta)
 
 
 @dataclass
@@ -184,6 +230,12 @@ class _PreparedMap:
                     self.rot, self.axes = np.take(self.rot, order, axis=0), np.take(self.axes, order, axis=0)
                 self.source = order if self.source is None else self.source[order]
         self.radii = radii
+        # The map's extent (every ellipsoid's bounding sphere inside): a query ball holding it all needs
+        # no index walk (at a huge speed the balls grow far past the map).
+        if self.n:
+            self.extent = (np.min(self.means - radii[:, None], axis=0), np.max(self.means + radii[:, None], axis=0))
+        else:
+            self.extent = (np.zeros(3), np.zeros(3))
         self.stamps = np.zeros(self.n, dtype=np.int32)
         self.slots = np.zeros(self.n, dtype=np.int32)
         self._stamp = 0
@@ -263,7 +315,8 @@ class SafetyFilter:
     def __init__(self, ellipsoids: EllipsoidSet, config: FilterConfig | None = None):
         self.config = config or FilterConfig()
         c = self.config
-        self.robot = RobotShape(c.robot_radius_m, c.epsilon_m, c.robot_semi_axes_m, c.robot_rotation_wxyz)
+        self.robot = RobotShape(c.robot_radius_m, c.epsilon_m + c.robust_margin_m, c.robot_semi_axes_m,
+                                c.robot_rotation_wxyz)
         self._map = _PreparedMap(ellipsoids, c, self.robot)
         # Last step's map, binding rows and command: the next step starts its active set there.
         self._warm: tuple[_PreparedMap, np.ndarray, np.ndarray] | None = None
@@ -277,8 +330,17 @@ class SafetyFilter:
         """Build the new map's index, then swap it in with one reference assignment."""
         self._map = _PreparedMap(ellipsoids, self.config, self.robot)
 
-    def filter(self, position_ned, velocity_ned, u_des) -> FilterResult:
-        """Filter the desired acceleration u_des (m/s^2 NED) at position (m) and velocity (m/s) NED."""
+    def filter(self, position_ned, velocity_ned, u_des, disturbance_ned=None, resting: bool = True) -> FilterResult:
+        """Filter the desired acceleration u_des (m/s^2 NED) at position (m) and velocity (m/s) NED.
+
+        disturbance_ned (m/s^2 NED, optional): an acceleration the vehicle gets besides the command (an
+        estimate of its bias); the rows of Eq. (11) then hold for u + disturbance, the vehicle's
+        acceleration, and the pruning balls of (P1) are taken at u + disturbance too, so every dropped
+        row is still certified. It must be finite and within the box.
+
+        resting: the vehicle may be resting on a surface (landed, taking off or landing, or not known):
+        the push-out of recover_inside_barrier then skips what it rests on. False (PX4 says it is in the
+        air): the floor pushes out like any surface."""
         p = np.asarray(position_ned, dtype=np.float64).reshape(-1)
         v = np.asarray(velocity_ned, dtype=np.float64).reshape(-1)
         ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
@@ -287,14 +349,20 @@ class SafetyFilter:
         self._last_velocity = v.copy()
         if ud.shape != (3,) or not np.isfinite(ud).all():
             return self.brake(v, "braking: non-finite or malformed command")
+        d = np.zeros(3) if disturbance_ned is None else np.asarray(disturbance_ned, dtype=np.float64).reshape(-1)
+        if d.shape != (3,) or not np.isfinite(d).all() or np.abs(d).max() > self.config.accel_limit_mps2:
+            return self.brake(v, "braking: non-finite or out-of-box disturbance")
         try:
             m = self._map
             warm = self._warm[1:] if self._warm is not None and self._warm[0] is m else None
-            step = _Step(self, m, p, v, ud)
+            step = _Step(self, m, p, v, ud, d, time.perf_counter() + self.config.time_budget_s, resting)
             result = step.run(warm)
             if result.status in ("filtered", "relaxed", "unchanged", "clipped"):
                 self._warm = (m, step.binding(result), result.u)
             return result
+        except _OverBudget:
+            self._warm = None
+            return self.brake(v, "braking: over the time budget")
         except Exception as exc:  # noqa: BLE001 - the vehicle brakes; the raw command never passes
             return self.brake(v, f"braking: filter error {type(exc).__name__}: {exc}")
 
@@ -310,12 +378,24 @@ class SafetyFilter:
         return FilterResult(u, True, float("nan"), 0, 0, status)
 
 
+#: Ellipsoids beyond_recovery tests between two looks at the deadline (~1 ms of work).
+_RECOVERY_CHUNK = 16384
+
+
+class _OverBudget(Exception):
+    """A step ran past its deadline (FilterConfig.time_budget_s)."""
+
+
 class _Step:
     """One filter step: the state in the filter frame, the rows evaluated so far, and the solve."""
 
-    def __init__(self, sf: SafetyFilter, m: _PreparedMap, p: np.ndarray, v: np.ndarray, ud: np.ndarray):
+    def __init__(self, sf: SafetyFilter, m: _PreparedMap, p: np.ndarray, v: np.ndarray, ud: np.ndarray,
+                 d: np.ndarray, deadline_s: float = math.inf, resting: bool = True):
         self.sf, self.m, self.c, self.robot = sf, m, sf.config, sf.robot
-        self.v, self.ud = v, ud
+        self.deadline_s = deadline_s
+        self.resting = resting
+        self.v, self.ud, self.d = v, ud, d
+        self.d_f = self.robot.to_filter_frame(d)
         lim = self.c.accel_limit_mps2
         self.u_box = np.clip(ud, -lim, lim)
         self.box_status = "unchanged" if np.array_equal(self.u_box, ud) else "clipped"
@@ -331,6 +411,10 @@ class _Step:
 
         Index answers are kept for the step: a later ball inside an earlier one is answered by
         filtering that answer instead of another tree query."""
+        lo, hi = self.m.extent
+        far = np.maximum(np.abs(centre - lo), np.abs(centre - hi))  # the farthest corner of the extent
+        if radius >= math.sqrt(float(far @ far)):
+            return np.arange(self.m.n)  # the ball holds the whole map
         for c0, r0, idx in self._balls:
             d = centre - c0
             if math.sqrt(float(d @ d)) + radius <= r0:
@@ -353,6 +437,8 @@ class _Step:
         m, c, robot = self.m, self.c, self.robot
         if m.n == 0:
             return self.result(self.u_box, False, np.zeros(0, np.int64), 0)
+        if self.beyond_recovery():  # decided before any QP: a state no command in the box can save
+            return self.braking_at_limit()
         every = np.arange(m.n) if m.index is None else None
         active = np.zeros(0, dtype=np.int64)
         if every is not None:
@@ -361,7 +447,8 @@ class _Step:
             # Last step's binding rows, plus what meets the ball of last step's command (where this
             # step's answer usually lands), evaluated in one batch.
             warm_active, u_last = warm
-            centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last), robot.rho, c.alpha, c.beta)
+            centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last) + self.d_f, robot.rho,
+                                        c.alpha, c.beta)
             self.evaluate(self.near(centre, radius))
             self.evaluate(warm_active)
             active = self.activate(active, warm_active)
@@ -373,7 +460,8 @@ class _Step:
                 if failed:
                     return self.sf.brake(self.v, f"braking: {failed}")
             if every is None:
-                centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u), robot.rho, c.alpha, c.beta)
+                centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u) + self.d_f, robot.rho,
+                                            c.alpha, c.beta)
                 cand = self.near(centre, radius)
             else:
                 centre, cand = self.p_f, every
@@ -384,7 +472,7 @@ class _Step:
         # The active set did not settle: one QP over every ellipsoid that can ever bind here (P2).
         if every is not None:
             return self.solve_all(every)
-        u_max_filter = robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2
+        u_max_filter = robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2 + float(np.linalg.norm(self.d_f))
         centre, radius = static_ball(self.p_f, self.v_f, u_max_filter, robot.rho, c.alpha, c.beta)
         return self.solve_all(m.index.query(centre, radius))
 
@@ -423,14 +511,49 @@ class _Step:
         slack = qp.row_slack(self.cache.a[pos], self.cache.b[pos], result.u)
         return result.active[slack < _BINDING_SLACK]
 
+    def check_time(self) -> None:
+        if time.perf_counter() > self.deadline_s:
+            raise _OverBudget()
+
     def evaluate(self, idx: np.ndarray) -> np.ndarray:
         """Rows for `idx` (computed once per step); returns their positions in the cache."""
         new = self.cache.missing(idx)
         if new.size:
+            self.check_time()
+            c = self.c
             dist = self.m.curvature(new, self.p_f, self.v_f)
-            rows = cbf_rows(dist, self.v_f, self.robot.rho, self.c.alpha, self.c.beta, self.c.recover_inside_barrier)
-            self.cache.add(new, rows, self.robot.rows_to_world(rows.a), dist.phi)
+            a_world = self.robot.rows_to_world(dist.grad)
+            support = self.supports(new, a_world)
+            rows = cbf_rows(dist, self.v_f, self.robot.rho, c.alpha, c.beta, c.recover_inside_barrier,
+                            c.push_out_limit_mps2, support if self.resting else None)
+            if self.d.any():  # the rows hold for the vehicle's acceleration u + d: a (u + d) >= b
+                rows = rows._replace(b=rows.b - a_world @ self.d)
+            # A surface it rests on seen from below (the estimate a centimetre under the floor's splats) would
+            # forbid the climb: the vehicle cannot be under what supports it, so that row holds for every u.
+            under = support & (a_world[:, 2] > 0)
+            if under.any():
+                a_world = np.where(under[:, None], 0.0, a_world)
+                rows = rows._replace(b=np.where(under, 0.0, rows.b))
+            self.cache.add(new, rows, a_world, dist.phi)
         return self.cache.lookup(idx)
+
+    def supports(self, idx: np.ndarray, a_world: np.ndarray) -> np.ndarray:
+        """Which of ellipsoids `idx` (rows a_world, world frame) are the surface the robot rests on."""
+        up = a_world[:, 2] < -SUPPORT_COS * qp.row_norms(a_world)  # NED: up is -z
+        m = self.m
+        if m.points_only:
+            return up
+        axes = m.axes[idx]
+        flat = axes[:, 2] < FLAT_RATIO * axes[:, 1]
+        if not flat.any():
+            return up
+        # The thin axis (last principal column) in the world frame: normals map with psi^T.
+        normal = self.robot.rows_to_world(m.rot[idx][:, :, 2])
+        level = np.abs(normal[:, 2]) >= SUPPORT_COS * qp.row_norms(normal)
+        # NED: the splat's centre lower than the robot's, or level with it to within RESTING_TOLERANCE_M (a
+        # vehicle resting on the floor has its centre in the floor's splats, give or take its estimate).
+        below = self.robot.to_world(m.means[idx] - self.p_f)[:, 2] > -RESTING_TOLERANCE_M
+        return np.where(flat, level & below, up)
 
     def solve_all(self, idx: np.ndarray) -> FilterResult:
         self.evaluate(idx)
@@ -450,10 +573,15 @@ class _Step:
         if qp.row_slack(a, b, self.u_box).min(initial=np.inf) >= -1.0:
             return self.u_box, False, ""
         lim = self.c.accel_limit_mps2  # u_box violates a row here, so the QP is needed
+        self.check_time()
         hard = qp.solve_hard(self.u_box, a, b, lim, np.searchsorted(idx, self.guess))
         if hard.status == "optimal":
             self.guess = idx[qp.row_slack(a, b, hard.u) < _BINDING_SLACK]
             return hard.u, False, ""
+        self.check_time()
+        if len(b) > self.c.slack_max_rows:  # the most violated at the desired command
+            worst = np.argpartition(qp.row_slack(a, b, self.u_box), self.c.slack_max_rows)[: self.c.slack_max_rows]
+            a, b = a[worst], b[worst]
         soft = qp.solve_slack(self.u_box, a, b, lim, self.c.slack_penalty)
         if soft.status == "optimal":
             return soft.u, True, ""
@@ -461,10 +589,6 @@ class _Step:
 
     def result(self, u, relaxed: bool, active: np.ndarray, rounds: int) -> FilterResult:
         cache = self.cache
-        if self.m.n and self.beyond_recovery():
-            res = self.sf.brake(self.v, "braking: cannot stop before the barrier", at_limit=True)
-            res.h_min, res.n_candidates = cache.h_min(), cache.count
-            return res
         h_min = cache.h_min()
         if u is self.u_box:
             status = self.box_status
@@ -477,8 +601,13 @@ class _Step:
         return FilterResult(np.array(out, dtype=np.float64), status != "unchanged", h_min, cache.count,
                             n_rows, status, rounds, active, self.m.map_positions(active))
 
+    def braking_at_limit(self) -> FilterResult:
+        res = self.sf.brake(self.v, "braking: cannot stop before the barrier", at_limit=True)
+        res.h_min, res.n_candidates = self.cache.h_min(), self.cache.count
+        return res
+
     def beyond_recovery(self) -> bool:
-        """True if the robot cannot stop before the barrier of an ellipsoid it is outside of.
+        """True if the robot cannot stop before the barrier of an ellipsoid it is outside the barrier of.
 
         Eq. (11) protects states in the invariant set of the second-order barrier; there the closing
         speed c towards an ellipsoid obeys c <= beta (d - rho^2) / (2 sqrt(d)), below the stopping
@@ -487,9 +616,12 @@ class _Step:
         command), the v^T H v term of Eq. (11) can leave every row satisfied right up to impact.
         Then the filter brakes at the limit, beyond the paper, when for some ellipsoid
 
-            c^2 > 2 a_brake max(gap, 0) + tol^2,
+            gap > 0 and c^2 > 2 a_brake gap + tol^2,
 
-        a_brake being the deceleration the box guarantees in any direction. Only ellipsoids within
+        a_brake being the deceleration the box guarantees in any direction less the disturbance. Inside the
+        barrier (gap <= 0) the rows decide (with the push-out of recover_inside_barrier): braking at the limit
+        there, on and off as the closing speed crossed tol, drove a limit cycle against a wall on PX4, whose
+        acceleration lags the command. Only ellipsoids within
         rho + (|v|^2 - tol^2) / (2 a_brake) can qualify; among those, a bounding-sphere bound
         (gap >= |p - mu| - R - rho, and the direction to the closest point lies within
         asin(R / |p - mu|) of the direction to mu) discards most before the exact test, so every
@@ -497,16 +629,35 @@ class _Step:
         """
         m, robot, c = self.m, self.robot, self.c
         speed = math.sqrt(float(self.v_f @ self.v_f))
-        a_brake = c.accel_limit_mps2 * robot.min_stretch
+        a_brake = max(c.accel_limit_mps2 * robot.min_stretch - float(np.linalg.norm(self.d_f)), 0.1)
         tol = c.stop_speed_tolerance_mps * robot.min_stretch
         if speed <= tol:
             return False
         reach = robot.rho + (speed * speed - tol * tol) / (2.0 * a_brake)
-        idx = np.arange(m.n) if m.index is None else self.near(self.p_f, reach)
-        if idx.size == 0:
-            return False
-        to_centre = m.means[idx] - self.p_f
-        dist_c = qp.row_norms(to_centre)
+        # Nearest first, in balls of doubling radius up to the reach: the obstacle that cannot be
+        # stopped short of is usually in the first. Each ball's newcomers are tested in chunks with the
+        # deadline checked between them, so no piece of the work is long (at a huge speed every
+        # ellipsoid of a large map is within reach).
+        seen = np.zeros(m.n, dtype=bool)
+        radius = robot.rho + 0.5
+        while True:
+            radius = min(radius, reach)
+            idx = np.arange(m.n) if m.index is None else self.near(self.p_f, radius)
+            idx = idx[~seen[idx]]
+            seen[idx] = True
+            for start in range(0, idx.size, _RECOVERY_CHUNK):
+                chunk = idx[start:start + _RECOVERY_CHUNK]
+                to_centre = m.means[chunk] - self.p_f
+                if self._beyond_in(chunk, to_centre, qp.row_norms(to_centre), speed, a_brake, tol):
+                    return True
+                self.check_time()
+            if radius >= reach or m.index is None:
+                return False
+            radius *= 2.0
+
+    def _beyond_in(self, idx, to_centre, dist_c, speed, a_brake, tol) -> bool:
+        """beyond_recovery's test on ellipsoids idx (their centres' offsets and distances given)."""
+        m, robot, c = self.m, self.robot, self.c
         radii = m.radii[idx]
         with np.errstate(divide="ignore", invalid="ignore"):
             cos_to_centre = np.clip((to_centre @ self.v_f) / (dist_c * speed), -1.0, 1.0)
@@ -514,13 +665,16 @@ class _Step:
         angle = np.where(dist_c > radii, np.maximum(np.arccos(cos_to_centre) - spread, 0.0), 0.0)
         closing_bound = speed * np.cos(angle)
         gap_bound = np.maximum(dist_c - radii - robot.rho, 0.0)
-        maybe = idx[closing_bound * closing_bound > 2.0 * a_brake * gap_bound + tol * tol]
-        if maybe.size == 0:
-            return False
-        pos = self.evaluate(maybe)
-        outside = self.cache.phi[pos] > 0
-        a_f = self.cache.a_filter[pos][outside]  # 2 (p - y*) in the filter frame
-        dist = 0.5 * qp.row_norms(a_f)
-        closing = -(a_f @ self.v_f) / np.maximum(2.0 * dist, 1e-300)
-        gap = np.maximum(dist - robot.rho, 0.0)
-        return bool(np.any((closing > 0) & (closing * closing > 2.0 * a_brake * gap + tol * tol)))
+        excess = closing_bound * closing_bound - 2.0 * a_brake * gap_bound - tol * tol
+        qualify = np.flatnonzero(excess > 0)
+        maybe = idx[qualify[np.argsort(-excess[qualify], kind="stable")]]  # the likeliest first
+        for start in range(0, maybe.size, c.eval_batch):
+            pos = self.evaluate(maybe[start:start + c.eval_batch])
+            outside = self.cache.phi[pos] > 0
+            a_f = self.cache.a_filter[pos][outside]  # 2 (p - y*) in the filter frame
+            dist = 0.5 * qp.row_norms(a_f)
+            closing = -(a_f @ self.v_f) / np.maximum(2.0 * dist, 1e-300)
+            gap = dist - robot.rho
+            if np.any((gap > 0) & (closing > 0) & (closing * closing > 2.0 * a_brake * gap + tol * tol)):
+                return True
+        return False

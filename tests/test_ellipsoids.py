@@ -98,7 +98,9 @@ def test_given_principal_frames_give_the_filter_the_same_map_as_computed_ones():
     for _ in range(20):
         p, v, u = rng.uniform(-2, 2, 3), rng.normal(size=3), rng.normal(size=3) * 3
         a, b = plain.filter(p, v, u), given.filter(p, v, u)
-        np.testing.assert_array_equal(a.u, b.u)
+        # The set computes its frames from the normalised quaternions: the same frames to rounding, and
+        # inside the barrier (the push-out) that rounding reaches the command.
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-12)
         assert a.status == b.status
 
 

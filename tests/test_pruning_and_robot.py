@@ -171,7 +171,7 @@ def test_ellipsoid_robot_barrier_zero_level_is_contact_by_brute_force(seed):
 def test_ellipsoid_robot_closed_loop_keeps_its_body_off_a_wall():
     emap = combine(wall(1.2, (-1.5, 1.5), (-2.5, 0.0)))
     axes, eps = (0.35, 0.35, 0.12), 0.03
-    cfg = FilterConfig(robot_semi_axes_m=axes, epsilon_m=eps)
+    cfg = FilterConfig.paper(robot_semi_axes_m=axes, epsilon_m=eps)  # a double integrator: the paper's form
     sf = SafetyFilter(emap, cfg)
     p, v, dt = np.array([-0.5, 0.0, -1.0]), np.zeros(3), 0.02
     for _ in range(200):

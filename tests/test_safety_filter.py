@@ -1,5 +1,6 @@
 """SafetyFilter: minimally invasive, pruned == full, closed-loop safety, and safe failure."""
 
+import math
 import threading
 
 import numpy as np
@@ -22,8 +23,21 @@ def _cluttered_scene(seed):
 
 
 def _all_rows(emap: EllipsoidSet, cfg: FilterConfig, p, v):
+    """Every row of the map, as FilterConfig defines them (sphere robot: world frame = filter frame)."""
     d = point_ellipsoid(p, emap.means, emap.quats, emap.scales)
-    return cbf_rows(d, v, cfg.robot_radius_m + cfg.epsilon_m, cfg.alpha, cfg.beta, cfg.recover_inside_barrier)
+    # The surface the robot rests on: a flat ellipsoid with a level plane and its centre below the robot,
+    # or another one whose outward normal is within 60 deg of straight up.
+    axes = np.sort(emap.scales, axis=1)[:, ::-1]
+    thin = np.argmin(emap.scales, axis=1)
+    normal = emap.rotations()[np.arange(len(emap)), :, thin]
+    flat = axes[:, 2] < 0.5 * axes[:, 1]
+    level_below = (np.abs(normal[:, 2]) >= 0.5) & (emap.means[:, 2] > p[2] - 0.02)
+    up = d.grad[:, 2] < -0.5 * np.linalg.norm(d.grad, axis=1)
+    support = np.where(flat, level_below, up)
+    rows = cbf_rows(d, v, cfg.robot_radius_m + cfg.epsilon_m + cfg.robust_margin_m, cfg.alpha, cfg.beta,
+                    cfg.recover_inside_barrier, cfg.push_out_limit_mps2, support)
+    under = support & (d.grad[:, 2] > 0)  # a support seen from below holds for every u
+    return rows._replace(a=np.where(under[:, None], 0.0, rows.a), b=np.where(under, 0.0, rows.b))
 
 
 def test_far_from_obstacles_command_is_returned_bit_for_bit():
@@ -59,9 +73,9 @@ def test_command_into_a_wall_is_modified_to_satisfy_every_row():
 @pytest.mark.parametrize("seed, recover", [(0, False), (1, True)])
 def test_pruned_filter_equals_full_filter_on_random_states(seed, recover):
     emap = _cluttered_scene(seed)
-    cfg = FilterConfig(recover_inside_barrier=recover)
+    cfg = FilterConfig(recover_inside_barrier=recover, time_budget_s=math.inf)  # equal answers, however late
     pruned = SafetyFilter(emap, cfg)
-    full = SafetyFilter(emap, FilterConfig(variant="full", recover_inside_barrier=recover))
+    full = SafetyFilter(emap, FilterConfig(variant="full", recover_inside_barrier=recover, time_budget_s=math.inf))
     rng = np.random.default_rng(100 + seed)
     n_states, n_modified, n_relaxed = 2600, 0, 0
     for _ in range(n_states):
@@ -175,7 +189,7 @@ def test_unsafe_setpoint_never_passes_when_the_solver_fails(monkeypatch):
     failed = qp.QPOutcome(None, "failed: injected")
     monkeypatch.setattr(qp, "solve_hard", lambda *a, **k: failed)
     monkeypatch.setattr(qp, "solve_slack", lambda *a, **k: failed)
-    v = np.array([2.0, 0.0, 0.0])
+    v = np.array([1.0, 0.0, 0.0])  # it can still stop short of the wall: the QP is needed
     u_des = np.array([4.0, 0.0, 0.0])
     res = sf.filter([0.4, 0.0, -1.0], v, u_des)
     assert res.status.startswith("braking") and "injected" in res.status
@@ -197,7 +211,7 @@ def test_unsafe_setpoint_never_passes_when_the_filter_raises(monkeypatch):
 
 def test_infeasible_bounded_qp_falls_back_to_least_violation_braking():
     emap = combine(wall(1.0, (-1, 1), (-2, 0)))
-    sf = SafetyFilter(emap, FilterConfig())
+    sf = SafetyFilter(emap, FilterConfig(time_budget_s=math.inf))  # the fallback's answer, however late
     # 3.5 m/s, 2 m from the wall: Eq. (11) asks for more braking than the 5 m/s^2 box, though the
     # robot can still stop (3.5^2 / (2 * 5) = 1.2 m < 1.7 m to the barrier).
     res = sf.filter([-1.0, 0.0, -1.0], [3.5, 0.0, 0.0], [2.0, 0.0, 0.0])
@@ -247,7 +261,7 @@ def test_empty_map_passes_commands_unchanged():
 def test_update_map_is_atomic_under_concurrent_filtering():
     map_a = combine(wall(0.8, (-1, 1), (-2, 0)))
     map_b = combine(wall(-0.8, (-1, 1), (-2, 0)))
-    cfg = FilterConfig()
+    cfg = FilterConfig(time_budget_s=math.inf)  # the swapper holds the GIL at times: no overrun braking here
     p, v, u_des = np.array([0.0, 0.0, -1.0]), np.array([0.5, 0.0, 0.0]), np.array([3.0, 0.0, 0.0])
     ref_a = SafetyFilter(map_a, cfg).filter(p, v, u_des).u
     ref_b = SafetyFilter(map_b, cfg).filter(p, v, u_des).u
@@ -284,7 +298,7 @@ def test_variants_share_the_interface_and_leave_free_space_alone(variant):
     sf = SafetyFilter(emap, FilterConfig(variant=variant))
     free = sf.filter([-3.0, 0.0, -1.0], [0.0, 0.0, 0.0], [0.5, 0.0, 0.0])
     assert free.status == "unchanged"
-    near = sf.filter([0.4, 0.0, -1.0], [1.5, 0.0, 0.0], [3.0, 0.0, 0.0])
+    near = sf.filter([0.4, 0.0, -1.0], [1.2, 0.0, 0.0], [3.0, 0.0, 0.0])  # it can still stop: the QP decides
     assert near.status == "filtered" and near.u[0] < 3.0
 
 
@@ -329,10 +343,24 @@ def test_landed_vehicle_inside_the_barrier_does_not_take_off_on_its_own_but_may_
     assert abs(descend.u[0]) < 1e-6
 
 
-def test_the_paper_push_out_is_kept_when_configured():
-    sf = SafetyFilter(_ground(), FilterConfig(recover_inside_barrier=True))
-    res = sf.filter(np.array([0.0, 0.0, -0.08]), np.zeros(3), np.zeros(3))
-    assert res.status == "filtered" and res.u[2] < 0  # Eq. (11) lifts the vehicle out of the barrier
+@pytest.mark.parametrize("depth_m", [0.01, 0.05, 0.2])
+def test_inside_the_barrier_of_a_wall_the_vehicle_is_pushed_back_out_at_most_the_limit(depth_m):
+    """Eq. (11)'s push-out, alpha beta |h| / |grad h| along the normal for a vehicle at rest, bounded by
+    push_out_limit_mps2; only for surfaces it does not rest on."""
+    cfg = FilterConfig()
+    emap = combine(wall(1.0, (-1.5, 1.5), (-2.5, -0.5), spacing=0.04))
+    rho = cfg.robot_radius_m + cfg.epsilon_m + cfg.robust_margin_m
+    d = rho - depth_m  # robot centre to the wall plane (the splats are 2 mm thick)
+    res = SafetyFilter(emap, cfg).filter(np.array([1.0 - d, 0.0, -1.5]), np.zeros(3), np.zeros(3))
+    d_true = d - 0.002  # to the splats' face
+    k = cfg.alpha * cfg.beta
+    push = k * min(rho * rho - d_true * d_true, 2 * rho * cfg.push_out_limit_mps2 / k) / (2 * d_true)
+    assert res.u[0] == pytest.approx(-push, rel=0.05, abs=1e-3)
+    assert -res.u[0] <= cfg.push_out_limit_mps2 * rho / d_true * 1.01
+    assert abs(res.u[1]) < 1e-6 and abs(res.u[2]) < 1e-6
+    off = SafetyFilter(emap, FilterConfig(recover_inside_barrier=False)).filter(
+        np.array([1.0 - d, 0.0, -1.5]), np.zeros(3), np.zeros(3))
+    assert off.status == "unchanged"  # recover off: only closing in is forbidden
 
 
 def test_descending_to_land_in_offboard_stops_above_the_floor():
@@ -343,3 +371,81 @@ def test_descending_to_land_in_offboard_stops_above_the_floor():
         res = sf.filter(p, v, np.clip(3.0 * (np.array([0, 0, 1.0]) - v), -5, 5))
         p, v = p + v * dt + 0.5 * res.u * dt * dt, v + res.u * dt
     assert -p[2] >= 0.3 - 0.01 and abs(v[2]) < 0.05
+
+
+def test_a_step_past_its_time_budget_brakes_and_never_passes_the_command():
+    emap = combine(wall(1.0, (-1.5, 1.5), (-2.5, -0.5), spacing=0.04))
+    p, v, u_des = np.array([0.3, 0.0, -1.5]), np.array([1.0, 0.0, 0.0]), np.array([4.0, 0.0, 0.0])
+    late = SafetyFilter(emap, FilterConfig(time_budget_s=1e-9)).filter(p, v, u_des)
+    assert late.status == "braking: over the time budget"
+    np.testing.assert_allclose(late.u, SafetyFilter(emap, FilterConfig()).brake(v, "").u)
+    assert SafetyFilter(emap, FilterConfig()).filter(p, v, u_des).status == "filtered"  # in time: decided
+
+
+@pytest.mark.parametrize("speed", [5.0, 8.0, 20.0, 1e3, 1e6, 1e30])
+def test_states_that_once_stalled_the_filter_are_decided_by_braking(speed):
+    """5 m/s at a wall 3 m ahead once took 4-7 s (the slack QP ran to piqp's iteration limit); huge but
+    finite speeds walked the whole map. Now each ends braking against the velocity, never with u_des."""
+    emap = combine(wall(3.0, (-3.0, 3.0), (-3.0, 0.0), spacing=0.03))
+    res = SafetyFilter(emap, FilterConfig()).filter(np.array([0.0, 0.0, -1.5]), np.array([speed, 0.0, 0.0]),
+                                                    np.array([5.0, 0.0, 0.0]))
+    assert res.status.startswith("braking") or res.status in ("relaxed", "filtered"), res.status
+    assert res.u[0] < 0  # braking, not the 5 m/s^2 towards the wall
+
+
+def test_the_rows_hold_for_the_vehicles_acceleration_with_a_disturbance():
+    """With an extra acceleration d, the command u is chosen so that u + d satisfies Eq. (11): the same
+    answer as the disturbance-free filter asked for u_des + d, less d (an independent reformulation)."""
+    emap = combine(wall(1.0, (-1.5, 1.5), (-2.5, -0.5), spacing=0.04))
+    cfg = FilterConfig(time_budget_s=math.inf)
+    p, v = np.array([0.35, 0.1, -1.5]), np.array([0.8, 0.2, 0.0])
+    for d in (np.array([0.4, 0.0, 0.0]), np.array([-0.3, 0.2, 0.1])):
+        u_des = np.array([2.0, 0.5, 0.0])
+        with_d = SafetyFilter(emap, cfg).filter(p, v, u_des, d)
+        shifted = SafetyFilter(emap, FilterConfig(accel_limit_mps2=50.0, time_budget_s=math.inf)).filter(p, v, u_des + d)
+        if np.all(np.abs(shifted.u - d) <= cfg.accel_limit_mps2 - 1e-6):  # the box is shifted by d: same QP inside
+            np.testing.assert_allclose(with_d.u, shifted.u - d, atol=1e-6)
+        rows = _all_rows(emap, cfg, p, v)
+        assert qp.row_slack(rows.a, rows.b, with_d.u + d).min() >= -1.0
+    bad = SafetyFilter(emap, cfg).filter(p, v, u_des, np.array([math.nan, 0, 0]))
+    assert bad.status.startswith("braking") and bad.u[0] < 0
+
+
+def test_the_tracking_error_margin_holds_a_pushed_vehicle_farther_out_by_delta_over_k():
+    """Against a wall, a double integrator pushed at the box with a constant error delta towards the wall
+    settles at the barrier of rho + delta / (alpha beta): with the margin it stays outside rho, without
+    it the same error carries it in."""
+    emap = combine(wall(2.0, (-1.5, 1.5), (-2.5, -0.5), spacing=0.04))
+    delta = 0.45
+    for margin, outside in ((delta, True), (0.0, False)):
+        sf = SafetyFilter(emap, FilterConfig(tracking_error_mps2=margin, time_budget_s=math.inf))
+        p, v, dt = np.array([0.5, 0.0, -1.5]), np.zeros(3), 0.01
+        for _ in range(1500):
+            u = sf.filter(p, v, np.array([5.0, 0.0, 0.0])).u
+            a = u + np.array([delta, 0.0, 0.0])
+            p, v = p + v * dt + 0.5 * a * dt * dt, v + a * dt
+        gap = 2.0 - 0.002 - p[0] - (0.25 + 0.05)  # to the barrier of r + eps
+        assert (gap >= -1e-3) == outside, (margin, gap)
+
+
+@pytest.mark.parametrize("height_m", [0.0, 0.001, -0.01])
+def test_a_vehicle_resting_in_the_floor_splats_takes_off_on_a_climb_command(height_m):
+    """Landed, its centre in the floor's (2 mm thick) splats, give or take its estimate: a zero command
+    stays zero and a climb passes (the floor is what it rests on: no push-out, no block)."""
+    sf = SafetyFilter(_ground(), FilterConfig())
+    p = np.array([0.01, 0.02, height_m])  # NED: -z is up; 0.01 m below the surface for a negative height
+    p[2] = -height_m
+    hold = sf.filter(p, np.zeros(3), np.zeros(3))
+    assert np.allclose(hold.u, 0.0), hold
+    climb = sf.filter(p, np.zeros(3), np.array([0.0, 0.0, -3.0]))
+    assert climb.u[2] == pytest.approx(-3.0), climb
+
+
+def test_in_the_air_the_floor_pushes_out_like_any_surface():
+    """Resting (landed, or not known) the floor only forbids closing in; in the air (PX4's land detector
+    says so) a vehicle carried into the floor's barrier is pushed back up."""
+    sf = SafetyFilter(_ground(), FilterConfig())
+    p, v = np.array([0.0, 0.0, -0.08]), np.zeros(3)
+    assert sf.filter(p, v, np.zeros(3), resting=True).status == "unchanged"
+    flying = sf.filter(p, v, np.zeros(3), resting=False)
+    assert flying.status == "filtered" and flying.u[2] < -0.5  # NED: up, about the push-out limit

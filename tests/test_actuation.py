@@ -1,0 +1,141 @@
+"""filter.actuation: the state a command will meet, and the vehicle's extra acceleration, against an
+independent fine-step simulation of the same model (and sitl_tests' vehicle dynamics where they agree)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from filter.actuation import ActuationModel, StatePredictor
+
+MODEL = ActuationModel(dead_time_s=0.08, lag_s=0.18, lag_z_s=0.0, drag_per_s=1.0)
+
+
+def _reference(model: ActuationModel, commands, p0, v0, t0, t1, d=np.zeros(3), dt=1e-5):
+    """Euler at 10 us of da/dt = (u(t - L) - a) / tau, dv/dt = a - k v + d from (p0, v0, a(t0)) with a
+    at t0 itself integrated from zero over the commands before it."""
+    def u_at(t):
+        u = np.zeros(3)
+        for tc, c in commands:
+            if tc <= t:
+                u = np.asarray(c, float)
+        return u
+
+    taus = np.array([model.lag_s, model.lag_s, model.lag_z_s])
+    a = np.zeros(3)
+    t = t0 - 1.5
+    while t < t0:
+        target = u_at(t - model.dead_time_s)
+        a = np.where(taus > 0, a + dt * (target - a) / np.where(taus > 0, taus, 1.0), target)
+        t += dt
+    p, v = np.array(p0, float), np.array(v0, float)
+    t = t0
+    while t < t1 - 1e-12:
+        target = u_at(t - model.dead_time_s)
+        a = np.where(taus > 0, a + dt * (target - a) / np.where(taus > 0, taus, 1.0), target)
+        v = v + dt * (a - model.drag_per_s * v + d)
+        p = p + dt * v
+        t += dt
+    return p, v
+
+
+COMMANDS = [(0.0, (5.0, 0.0, -1.0)), (0.42, (-3.0, 2.0, 1.5)), (0.61, (0.5, -4.0, 0.0)), (0.83, (2.0, 1.0, -2.0))]
+
+
+@pytest.mark.parametrize("t_state, now", [(0.80, 0.812), (0.70, 0.85), (0.95, 0.95)])
+def test_prediction_over_the_dead_time_matches_a_fine_step_simulation(t_state, now):
+    sp = StatePredictor(MODEL)
+    for t, u in COMMANDS:
+        if t <= now:
+            sp.command(t, u)
+    p0, v0 = np.array([1.0, -2.0, -1.5]), np.array([0.7, -0.3, 0.2])
+    p, v = sp.predict(p0, v0, t_state, now)
+    p_ref, v_ref = _reference(MODEL, [c for c in COMMANDS if c[0] <= now], p0, v0, t_state,
+                              now + MODEL.dead_time_s)
+    # The predictor's grid (5 ms) puts command changes and the horizon to within half a step.
+    np.testing.assert_allclose(v, v_ref, atol=0.03)
+    np.testing.assert_allclose(p, p_ref, atol=0.002)
+
+
+def test_the_ideal_model_predicts_nothing_and_bad_input_is_returned_as_is():
+    sp = StatePredictor(ActuationModel())
+    sp.command(0.0, (5.0, 0, 0))
+    p, v = sp.predict((1.0, 2.0, 3.0), (1.0, 0.0, 0.0), 0.0, 0.1)
+    assert p.tolist() == [1.0, 2.0, 3.0] and v.tolist() == [1.0, 0.0, 0.0]
+    sp = StatePredictor(MODEL)
+    sp.command(0.0, (math.nan, 0, 0))  # never recorded
+    p, v = sp.predict((0.0, 0.0, -1.0), (math.inf, 0.0, 0.0), 0.0, 0.1)
+    assert math.isinf(v[0])  # the filter refuses it and brakes; the predictor does not hide it
+
+
+def test_a_stale_state_is_propagated_no_further_than_max_age():
+    sp = StatePredictor(MODEL, max_age_s=0.5)
+    sp.command(0.0, (0.0, 0.0, 0.0))
+    p, _ = sp.predict((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), -100.0, 0.0)
+    assert p[0] < 1.0  # 0.5 s + the dead time of coasting at <= 1 m/s, not 100 s
+
+
+def test_the_prediction_agrees_with_the_simulated_vehicles_px4_profile():
+    """Independent code: sitl_tests.dynamics with the same dead time, lags and drag, no bias or noise."""
+    from sitl_tests.dynamics import Dynamics, profile
+
+    cfg = profile("px4_sih", latency_s=0.08, accel_time_constant_s=0.18, accel_time_constant_z_s=0.0,
+                  drag_per_s=1.0, bias_mps2=(0.0, 0.0, 0.0), process_noise_mps_sqrt_s=0.0)
+    dyn = Dynamics(cfg, p0_ned=(0.0, 0.0, -2.0))
+    dyn.state.on_ground = False
+    sp = StatePredictor(MODEL)
+    states, last = {}, None
+    for k in range(int(1.2 / cfg.dt_s)):
+        t = k * cfg.dt_s
+        u = next(c for tc, c in reversed(COMMANDS) if tc <= t + 1e-9)
+        if u != last:  # sent when it changes, at the physics step it starts on
+            sp.command(t, u)
+            last = u
+        states[k] = (dyn.state.p_ned.copy(), dyn.state.v_ned.copy())
+        dyn.step(np.asarray(u, float), 0.0, True)
+    k_now = int(round(0.9 / cfg.dt_s))
+    k_end = k_now + int(round(0.08 / cfg.dt_s))
+    p, v = sp.predict(*states[k_now], 0.9, 0.9)
+    np.testing.assert_allclose(v, states[k_end][1], atol=0.04)
+    np.testing.assert_allclose(p, states[k_end][0], atol=0.003)
+
+
+def test_the_observer_finds_a_constant_extra_acceleration_and_bounds_it():
+    """A vehicle that gets u + d: the observer's estimate converges to d; a huge one is held to the bound."""
+    for d_true, limit, expect in (((0.4, -0.2, 0.3), 1.0, (0.4, -0.2, 0.3)), ((3.0, 0.0, 0.0), 1.0, (1.0, 0.0, 0.0))):
+        sp = StatePredictor(MODEL, observer_time_constant_s=0.5, observer_limit_mps2=limit)
+        model = MODEL
+        d = np.asarray(d_true)
+        a, v, dt = np.zeros(3), np.zeros(3), 0.001
+        taus = np.array([model.lag_s, model.lag_s, model.lag_z_s])
+        history = []
+        for k in range(int(6.0 / dt)):
+            t = k * dt
+            u = np.array([math.sin(t), math.cos(2 * t), 0.5 * math.sin(3 * t)])  # the pilot keeps moving
+            if k % 20 == 0:
+                sp.command(t, u)
+                history.append((t, u))
+            target = next(c for tc, c in reversed(history) if tc <= t - model.dead_time_s) if t >= model.dead_time_s \
+                else np.zeros(3)
+            a = np.where(taus > 0, a + dt * (target - a) / np.where(taus > 0, taus, 1.0), target)
+            v = v + dt * (a - model.drag_per_s * v + d)
+            if k % 33 == 0:
+                sp.observe(t, v)
+        np.testing.assert_allclose(sp.disturbance, expect, atol=0.05)
+
+
+def test_without_an_observer_time_constant_the_estimate_stays_zero():
+    sp = StatePredictor(MODEL)
+    for k in range(100):
+        sp.command(k * 0.02, (1.0, 0.0, 0.0))
+        sp.observe(k * 0.02, (5.0 * k, 0.0, 0.0))
+    assert sp.disturbance.tolist() == [0.0, 0.0, 0.0]
+
+
+def test_invalid_models_name_the_field():
+    with pytest.raises(ValueError, match="lag_s"):
+        ActuationModel(lag_s=-0.1)
+    with pytest.raises(ValueError, match="drag_per_s"):
+        ActuationModel(drag_per_s=math.nan)
