@@ -19,11 +19,12 @@ sinusoid (1.5 m/s^2 at 0.25 Hz), so the filter holds the vehicle off the wall an
 most of `--seconds`; then it retreats at a walking pace (`sitl_tests.online_loopback.back_off`: what
 is behind it may never have been seen) before it stops. Measured during those seconds, in the
 daemon process, with no change to the daemon: its `SafetyFilter.filter`, `ControlCore.tick` and
-`ControlCore.on_setpoint` are wrapped on the instance (one `time.perf_counter` pair per call):
+`ControlCore.accept` are wrapped on the instance (one `time.perf_counter` pair per call):
 
 * filter step: the time of each `filter` call (safety tick and setpoint path alike), ms;
-* safety tick: the intervals between successive safety-tick evaluations (`tick` calls that are not
-  part of `on_setpoint`) against the configured period; jitter = interval - period;
+* safety tick: the intervals between successive periodic safety-tick evaluations (`tick` calls other
+  than the one a newly accepted setpoint asks for at once) against the configured period; jitter =
+  interval - period;
 * snapshot age at the filter, at each filter step: seconds since the map it filters against was
   swapped in (`Daemon._map_time`), and for the online map the age of its newest keyframe (vehicle
   clock through the TIMESYNC offset) at that moment;
@@ -82,7 +83,7 @@ class _Probe:
         self.map_age_s: list[float] = []
         self.keyframe_age_s: list[float] = []
         self.tick_times: list[float] = []
-        self._in_setpoint = False
+        self._setpoint_waiting = False
         online = daemon.perception.online
         self._applied = online.applied if online is not None else None
         self._timesync = daemon.perception.timesync
@@ -101,7 +102,7 @@ class _Probe:
         self._on_gc = on_gc
         gc.callbacks.append(on_gc)
         sf, core = daemon.safety_filter, daemon.core
-        filter_fn, tick_fn, setpoint_fn = sf.filter, core.tick, core.on_setpoint
+        filter_fn, tick_fn, accept_fn = sf.filter, core.tick, core.accept
 
         def filter_timed(*args, **kwargs):
             t0 = time.perf_counter()
@@ -123,18 +124,18 @@ class _Probe:
             return res
 
         def tick_timed(now_s):
-            if self.recording and not self._in_setpoint:
+            if self._setpoint_waiting:  # the decision a setpoint asked for, not a periodic tick
+                self._setpoint_waiting = False
+            elif self.recording:
                 self.tick_times.append(time.perf_counter())
             return tick_fn(now_s)
 
-        def setpoint_timed(msg, now_s):
-            self._in_setpoint = True
-            try:
-                return setpoint_fn(msg, now_s)
-            finally:
-                self._in_setpoint = False
+        def accept_timed(msg, now_s):
+            why = accept_fn(msg, now_s)
+            self._setpoint_waiting = self._setpoint_waiting or not why
+            return why
 
-        sf.filter, core.tick, core.on_setpoint = filter_timed, tick_timed, setpoint_timed
+        sf.filter, core.tick, core.accept = filter_timed, tick_timed, accept_timed
 
     def close(self) -> None:
         """Stop watching the garbage collector (the wrappers stay, recording nothing)."""

@@ -466,6 +466,18 @@ class ControlConfig:
     brake_gain_per_s: float = _setting(2.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
     velocity_tracking_gain_per_s: float = _setting(2.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
     position_tracking_gain_per_s: float = _setting(1.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
+    # What the vehicle does with an acceleration command (filter.actuation): dead time, lag of the
+    # horizontal and vertical axes, linear drag; the filter decides on the state the command will meet.
+    actuation_dead_time_s: float = _setting(0.08, number(0.0, 1.0, unit="s"))
+    actuation_lag_s: float = _setting(0.18, number(0.0, 2.0, unit="s"))
+    actuation_lag_z_s: float = _setting(0.0, number(0.0, 2.0, unit="s"))
+    actuation_drag_per_s: float = _setting(1.0, number(0.0, 10.0, unit="1/s"))
+    # Age of the state estimate when its ODOMETRY arrives (estimator delay and transport), s.
+    odometry_latency_s: float = _setting(0.012, number(0.0, 0.5, unit="s"))
+    # The vehicle's extra acceleration (bias, drift) estimated from its velocity: low-pass time constant,
+    # s (0: off), and the bound of the estimate per axis, m/s^2.
+    disturbance_time_constant_s: float = _setting(1.0, number(0.0, 60.0, unit="s"))
+    disturbance_limit_mps2: float = _setting(1.0, number(0.0, 5.0, unit="m/s^2"))
     # With online mapping: the pilot's speed held to what the map's lag allows (companion.speed_governor).
     speed_governor: bool = _setting(True, boolean)
     reveal_distance_m: float = _setting(2.0, number(0.0, 50.0, lo_open=True, unit="m"))

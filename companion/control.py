@@ -13,11 +13,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from filter import FilterResult, SafetyFilter
+from filter.actuation import ActuationModel, StatePredictor
 
 from .safety_state import SafetyInputs, SafetyState, SafetyStateMachine, Transition
-from .setpoints import Demand, demand_from_local_setpoint
+from .setpoints import Demand, demand_from_local_setpoint, local_setpoint_kind
 from .speed_governor import SpeedGovernor
 from .state_intake import StateIntake
 
@@ -30,6 +32,14 @@ class ControlGains:
     position_tracking_gain_per_s: float
     brake_gain_per_s: float
     accel_limit_mps2: float
+
+
+def state_predictor(control) -> StatePredictor:
+    """The predictor of config `control` (its actuation_* and disturbance_* keys)."""
+    model = ActuationModel(control.actuation_dead_time_s, control.actuation_lag_s, control.actuation_lag_z_s,
+                           control.actuation_drag_per_s)
+    return StatePredictor(model, observer_time_constant_s=control.disturbance_time_constant_s,
+                          observer_limit_mps2=control.disturbance_limit_mps2)
 
 
 @dataclass(frozen=True)
@@ -65,11 +75,17 @@ class Command:
 
 class ControlCore:
     """governor, with map_lag_s(now_s) -> the online map's lag in s (NaN if unknown): the pilot's
-    demand is held to `companion.speed_governor`'s limit before the filter sees it."""
+    demand is held to `companion.speed_governor`'s limit before the filter sees it.
+
+    predictor (filter.actuation.StatePredictor): every command sent is recorded in it (`sent`), and the filter
+    decides on the state the command will meet when it starts to act (the measured state, taken
+    `odometry_latency_s` before its arrival, propagated over the vehicle's dead time with the commands
+    already sent), with the predictor's estimate of the vehicle's extra acceleration in its rows; None: on
+    the measured state, as for a double integrator."""
 
     def __init__(self, safety_filter: SafetyFilter, machine: SafetyStateMachine, intake: StateIntake,
                  gains: ControlGains, filter_enabled: bool = True, governor: SpeedGovernor | None = None,
-                 map_lag_s=None):
+                 map_lag_s=None, predictor: StatePredictor | None = None, odometry_latency_s: float = 0.0):
         self.filter = safety_filter
         self.machine = machine
         self.intake = intake
@@ -77,37 +93,57 @@ class ControlCore:
         self.filter_enabled = filter_enabled
         self.governor = governor
         self.map_lag_s = map_lag_s
+        self.predictor = predictor
+        self.odometry_latency_s = odometry_latency_s
+        self._observed_s = -math.inf  # arrival time of the last state the predictor's observer took
         self.map_ready = False
-        self._setpoint = None
-        self._setpoint_s = -math.inf
+        self._latest_setpoint = (None, -math.inf)  # (message, time received)
         self.refusals: dict[str, int] = {}
         self.speed_limited = 0  # ticks whose demand the speed governor changed
         self.governor_errors = 0  # ticks the governor failed on (the vehicle brakes then)
         self.last_governor_error = ""
 
-    def on_setpoint(self, msg, now_s: float) -> tuple[Command | None, str]:
-        """A SET_POSITION_TARGET_LOCAL_NED the policy sends to the filter. Returns the command to
-        send now, or (None, reason) when the setpoint is refused (it is then not stored)."""
+    def accept(self, msg, now_s: float) -> str:
+        """Store a SET_POSITION_TARGET_LOCAL_NED the policy sends to the filter, received at now_s, for
+        the next `tick`; "" or why it is refused (it is then not stored). Cheap: the event loop calls it."""
         demand, why = demand_from_local_setpoint(msg, self.intake.state, self.gains.velocity_tracking_gain_per_s,
                                                  self.gains.position_tracking_gain_per_s)
         if demand is None:
             self.refusals[why] = self.refusals.get(why, 0) + 1
-            return None, why
-        self._setpoint, self._setpoint_s = msg, now_s
-        return self.tick(now_s), ""
+            return why
+        self._latest_setpoint = (msg, now_s)  # one assignment: the control thread reads it whole
+        return ""
+
+    def on_setpoint(self, msg, now_s: float) -> tuple[Command | None, str]:
+        """`accept`, then the command for this instant (`tick`), or (None, reason) when refused."""
+        why = self.accept(msg, now_s)
+        return (None, why) if why else (self.tick(now_s), "")
+
+    def sent(self, now_s: float, u_ned) -> None:
+        """The command the vehicle was sent at now_s (None: nothing; PX4 flies its own mode), for the
+        predictor's model of what is acting on the vehicle."""
+        if self.predictor is not None:
+            self.predictor.command(now_s, np.zeros(3) if u_ned is None else u_ned)
+
+    def braking(self, now_s: float, why: str) -> Command:
+        """A braking command decided without the filter (it did not answer in time): u = -k v."""
+        return Command(SafetyState.BRAKING, self._brake(now_s), None, None,
+                       FilterResult(np.zeros(3), True, math.nan, 0, 0, f"braking: {why}"), None)
 
     def tick(self, now_s: float) -> Command:
-        """Evaluate the safety state and produce the command for this instant."""
+        """Evaluate the safety state and produce the command for this instant (on the daemon's control
+        thread: the setpoint and the state are each read once, as the event loop stored them)."""
+        setpoint, setpoint_s = self._latest_setpoint
+        vs, received_s = self.intake.latest
         inputs = SafetyInputs(
             filter_enabled=self.filter_enabled,
-            setpoint_age_s=now_s - self._setpoint_s,
-            odometry_age_s=self.intake.age_s(now_s),
+            setpoint_age_s=now_s - setpoint_s,
+            odometry_age_s=now_s - received_s,
             map_ready=self.map_ready,
         )
         result = demand = v_lim = None
         if self.machine.decide(inputs)[0] is SafetyState.FILTERING:
-            vs = self.intake.state
-            demand, _ = demand_from_local_setpoint(self._setpoint, vs, self.gains.velocity_tracking_gain_per_s,
+            demand, _ = demand_from_local_setpoint(setpoint, vs, self.gains.velocity_tracking_gain_per_s,
                                                    self.gains.position_tracking_gain_per_s)
             if demand is not None:
                 u_des = demand.accel_ned
@@ -120,7 +156,22 @@ class ControlCore:
                     self.governor_errors += 1
                     self.last_governor_error = f"{type(exc).__name__}: {exc}"[:200]
                 else:
-                    result = self.filter.filter(vs.position_ned, vs.velocity_ned, u_des)
+                    p, v, d = vs.position_ned, vs.velocity_ned, None
+                    if self.predictor is not None:
+                        t_state = received_s - self.odometry_latency_s
+                        if received_s != self._observed_s:
+                            self._observed_s = received_s
+                            self.predictor.observe(t_state, v)
+                        p, v = self.predictor.predict(p, v, t_state, now_s)
+                        d = self.predictor.disturbance
+                        if local_setpoint_kind(setpoint.type_mask) != "acceleration_setpoint":
+                            # The tracking law is the velocity loop now (PX4 runs none under acceleration
+                            # setpoints): it cancels the vehicle's estimated extra acceleration, as PX4's own
+                            # velocity integrator would, so a zero velocity setpoint holds.
+                            u_des = u_des - d
+                    # Resting (not known to be in the air): no push-out off the surface it rests on.
+                    resting = self.intake.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR
+                    result = self.filter.filter(p, v, u_des, d, resting)
             # The filter braking for "cannot stop before the barrier" is a decision, not an error.
             error = result is None or (result.status.startswith("braking") and "cannot stop" not in result.status)
             inputs = SafetyInputs(inputs.filter_enabled, inputs.setpoint_age_s, inputs.odometry_age_s,
@@ -139,11 +190,11 @@ class ControlCore:
         v is the newest velocity known, propagated from its time with the braking law itself
         (v(t) = v0 exp(-k t)) so that braking blind on stale odometry decays to a hold instead of
         repeating the same push (which would fly the vehicle backwards)."""
-        vs = self.intake.state
+        vs, received_s = self.intake.latest
         if vs is None:
             return np.zeros(3)
         k = self.gains.brake_gain_per_s
-        blind_s = max(0.0, now_s - self.intake.received_s)
+        blind_s = max(0.0, now_s - received_s)
         v = vs.velocity_ned * math.exp(-k * blind_s)
         u = -k * v
         peak = float(np.abs(u).max())

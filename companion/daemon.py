@@ -15,6 +15,14 @@ component never sees it, and MAVSDK and QGroundControl accept an ack only from t
 sent the command to (an ack from 191 is ignored and the GCS retries until it times out). The
 STATUSTEXT that goes with the refusal comes from 191 and says who refused.
 
+Decisions run off the event loop. A setpoint is checked and stored on the loop (`ControlCore.accept`;
+one older than control.setpoint_timeout_s when the loop takes it is dropped and counted, never
+executed) and the safety tick decides at once: `ControlCore.tick`, the filter with it, runs on one
+control thread, and the loop waits for it at most the filter's time budget (filter.time_budget_s, plus
+a few ms for the hand-off). A decision that has not come by then is dropped when it comes; the vehicle
+gets u = -k v, counted (decision_overruns) and logged. So relaying, heartbeats and the tick itself
+never wait on the filter.
+
 The companion's HEARTBEAT reaches the ground stations only right after an autopilot HEARTBEAT has
 been relayed to them, never while the autopilot is silent, so every GCS hears the autopilot first.
 MAVSDK takes a system as connected on its first HEARTBEAT from any component and learns that it is
@@ -26,11 +34,13 @@ refused as "Already higher than takeoff altitude", no MIS_TAKEOFF_ALT).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import gc
 import inspect
 import json
 import math
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -45,7 +55,7 @@ from filter import EllipsoidSet, SafetyFilter
 
 from . import sdnotify, telemetry
 from .config import DaemonConfig, LinkUrl
-from .control import Command, ControlCore, ControlGains
+from .control import Command, ControlCore, ControlGains, state_predictor
 from .global_frame import GlobalReference, local_from_global
 from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
 from .mavlink_frames import _default_dialect as frame_dialect
@@ -56,6 +66,7 @@ from .setpoints import Action, acceleration_setpoint, classify
 from .signing import LinkSigning, SigningClock, StreamTable, strip_signature
 from .speed_governor import SpeedGovernor
 from .state_intake import StateIntake
+from .timeouts import wait_for
 from .tlog import TlogWriter
 
 log = structlog.get_logger("safer_splat")
@@ -76,6 +87,12 @@ COUNTERS_LOG_PERIOD_S = 10.0
 SHUTDOWN_TASKS_S = 10.0  # the daemon's tasks must end this soon after stop
 SHUTDOWN_MAPPING_S = 30.0  # stopping the mapping worker (it saves the map first) must end this soon
 TASK_RESTART_S = 0.1  # a daemon task that raised is restarted after this (logged and counted)
+DECISION_HANDOFF_S = 0.005  # the control thread's hand-off, on top of the filter's time budget
+# How long a thread holds the interpreter before another that waits for it gets it, s. At CPython's
+# 5 ms default each hand-off of a decision (loop -> control thread -> loop) can wait 5 ms on a thread
+# that decodes frames or relays: in the online loopback (vehicle, renderer and daemon in one process on
+# 2 cores) 18 % of the decisions overran the budget in a run at 5 ms, 3-12 % in five runs at 1 ms.
+GIL_SWITCH_INTERVAL_S = 0.001
 
 
 def write_status(path: str, snapshot: dict) -> None:
@@ -134,7 +151,9 @@ def make_endpoint(name: str, url: LinkUrl):
 @dataclass
 class DaemonCounters:
     setpoints_filtered: int = 0
-    setpoints_modified: int = 0
+    setpoints_modified: int = 0  # commands sent that differ from the pilot's demand
+    stale_setpoints: int = 0  # setpoints dropped: older than control.setpoint_timeout_s when taken
+    decision_overruns: int = 0  # ticks that braked: no decision within the budget
     refused: dict = field(default_factory=dict)
     commands_sent: int = 0
     state_messages: int = 0
@@ -163,19 +182,30 @@ class Daemon:
             ControlGains(c.velocity_tracking_gain_per_s, c.position_tracking_gain_per_s, c.brake_gain_per_s,
                          cfg.filter.accel_limit_mps2),
             filter_enabled=c.enabled,
+            predictor=state_predictor(c),
+            odometry_latency_s=c.odometry_latency_s,
         )
         self.core.map_ready = start_map is not None
         self.gcs_names = [g.name for g in cfg.ground_stations]
         endpoints = [make_endpoint(VEHICLE, cfg.vehicle.url)] + [make_endpoint(g.name, g.url) for g in cfg.ground_stations]
         self.signing_clock: SigningClock | None = None
         self.signing = self._make_signing(cfg)
-        self.relay = Relay(endpoints, intercept=self._intercept, signing=self.signing, trusted=(VEHICLE,))
+        self.relay = Relay(endpoints, intercept=self._intercept, signing=self.signing, trusted=(VEHICLE,),
+                           settle=self._settle)
         self.mav = mavlink.MAVLink(None, srcSystem=cfg.vehicle.system_id, srcComponent=cfg.companion.component_id)
         self._encoders: dict[tuple[str, int, int], mavlink.MAVLink] = {}  # per (endpoint, system, component)
         self.counters = DaemonCounters()
         self.vehicle_seen = asyncio.Event()
         self._autopilot_heartbeat = asyncio.Event()  # set by each autopilot HEARTBEAT from the vehicle
-        self._target = (cfg.vehicle.system_id, cfg.vehicle.autopilot_component_id)
+        self._decide_now = asyncio.Event()  # a setpoint arrived: decide before the next tick
+        # The decisions setpoints asked for, resolved once one has been sent; per ground station, the one
+        # its last frame asked for, which its next frame waits for (`_settle`).
+        self._decision_waiters: list[asyncio.Future] = []
+        self._awaiting_decision: dict[str, asyncio.Future] = {}
+        self._control_thread = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="control")
+        self._deciding: concurrent.futures.Future | None = None
+        # The event loop waits this long for a decision: the filter's own budget plus the thread hand-off.
+        self._decision_budget_s = cfg.filter.time_budget_s + DECISION_HANDOFF_S
         self._last_command: Command | None = None
         self._last_refusal_text: dict[str, float] = {}
         self.links_up = False  # set once every endpoint is bound / connecting
@@ -244,6 +274,8 @@ class Daemon:
                     self.intake.update(msg, now)
                 elif kind in _GLOBAL_REFERENCE_MESSAGES:
                     self.global_ref.update(msg)
+                elif kind == "EXTENDED_SYS_STATE":
+                    self.intake.landed_state = int(msg.landed_state)
                 elif kind == "HEARTBEAT":
                     self.vehicle_seen.set()
                     self._autopilot_heartbeat.set()
@@ -269,16 +301,29 @@ class Daemon:
                 self.core.refusals[why] = self.core.refusals.get(why, 0) + 1
                 self._refuse(msg, frame, from_endpoint, verdict.kind, why)
                 return True
-        cmd, why = self.core.on_setpoint(local, now)
-        if cmd is None:
+        age_s = now - frame.received_s
+        if age_s > self.cfg.control.setpoint_timeout_s:
+            # It waited (a stalled loop, a backlog) longer than a setpoint may: acting on it now would
+            # execute an old demand as if it were fresh.
+            self.counters.stale_setpoints += 1
+            if now - self._last_refusal_text.get("stale_setpoint", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
+                self._last_refusal_text["stale_setpoint"] = now
+                log.warning("setpoint_dropped_stale", age_s=round(age_s, 3), count=self.counters.stale_setpoints)
+            return True
+        why = self.core.accept(local, frame.received_s)
+        if why:
             self._refuse(msg, frame, from_endpoint, verdict.kind, why)
             return True
-        self._target = (msg.target_system or self.cfg.vehicle.system_id,
-                        msg.target_component or self.cfg.vehicle.autopilot_component_id)
         self.counters.setpoints_filtered += 1
-        self.counters.setpoints_modified += cmd.changed
-        self._apply(cmd)
+        self._decide_now.set()  # the safety tick decides on it at once, off the event loop
+        waiter = asyncio.get_running_loop().create_future()
+        self._decision_waiters.append(waiter)
+        self._awaiting_decision[from_endpoint] = waiter
         return True
+
+    def _settle(self, endpoint: str):
+        """The relay's wait after a frame of `endpoint`: for a setpoint, its decision sent (module docstring)."""
+        return self._awaiting_decision.pop(endpoint, None)
 
     def _refuse(self, msg, frame, from_endpoint: str, kind: str, reason: str) -> None:
         """Count it; deny a command; log and tell the GCS at most once a second per kind."""
@@ -336,9 +381,11 @@ class Daemon:
         self._last_command = cmd
         if self.recorder is not None:
             self.recorder(cmd)
+        self.core.sent(self.clock(), cmd.u_ned)
         if cmd.u_ned is None:
             return
-        sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target)
+        self.counters.setpoints_modified += cmd.changed
+        sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target_autopilot())
         self._send_own(sp, VEHICLE)
         self.counters.commands_sent += 1
 
@@ -359,17 +406,48 @@ class Daemon:
                 await asyncio.sleep(TASK_RESTART_S)
 
     async def _safety_tick(self) -> None:
+        """Decide and send a command every tick, and at once when a setpoint arrives. The decision (the
+        control core and its filter) runs on the control thread; the event loop waits for it at most
+        the filter's time budget and brakes when it has not come (module docstring)."""
         period = 1.0 / self.cfg.control.safety_tick_hz
         deadline = self.clock()
         while True:
-            self._apply(self.core.tick(self.clock()))
+            self._decide_now.clear()
+            waiting, self._decision_waiters = self._decision_waiters, []
+            self._apply(await self._decide(self.clock()))
+            for fut in waiting:  # these setpoints' commands are out: their senders' next frames may go
+                if not fut.done():
+                    fut.set_result(None)
             sdnotify.watchdog()
             deadline += period
             delay = deadline - self.clock()
             if delay < -period:  # fell behind (a stall): restart the schedule instead of bursting
                 deadline = self.clock()
                 delay = 0.0
-            await asyncio.sleep(max(delay, 0.0))
+            if delay > 0:
+                try:
+                    await wait_for(self._decide_now.wait(), delay)
+                except asyncio.TimeoutError:
+                    pass
+
+    async def _decide(self, now: float) -> Command:
+        """core.tick(now) on the control thread, or a braking command when it does not answer within
+        the budget (the late answer is dropped; the next decisions brake until the thread is free)."""
+        if self._deciding is not None and not self._deciding.done():
+            return self._overrun(now, "the control thread is still on an earlier decision")
+        future = self._control_thread.submit(self.core.tick, now)
+        self._deciding = future
+        try:
+            return await wait_for(asyncio.wrap_future(future), self._decision_budget_s)
+        except asyncio.TimeoutError:
+            return self._overrun(now, f"no decision within {self._decision_budget_s * 1e3:.0f} ms")
+
+    def _overrun(self, now: float, why: str) -> Command:
+        self.counters.decision_overruns += 1
+        if now - self._last_refusal_text.get("decision_overrun", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
+            self._last_refusal_text["decision_overrun"] = now
+            log.warning("decision_overrun", why=why, count=self.counters.decision_overruns)
+        return self.core.braking(now, why)
 
     def say(self, text: str, severity: str = "info") -> None:
         """A STATUSTEXT to every ground station (severity "info", "warning" or "critical")."""
@@ -450,6 +528,7 @@ class Daemon:
     # -- lifecycle -------------------------------------------------------------------------------
 
     async def run(self, stop: asyncio.Event) -> None:
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         await self.relay.start()
         self.links_up = True
         # Everything allocated so far (modules: torch, numba, the map) lives as long as the process. A
@@ -491,6 +570,8 @@ class Daemon:
             _, stuck = await asyncio.wait(tasks + [waiter], timeout=SHUTDOWN_TASKS_S)
             if stuck:
                 log.error("shutdown_tasks_stuck", tasks=sorted(t.get_name() for t in stuck), waited_s=SHUTDOWN_TASKS_S)
+            await self._shutdown_step("control_thread_stop",
+                                      lambda: self._control_thread.shutdown(wait=False, cancel_futures=True))
             await self._shutdown_step("online_mapping_stop", self._stop_mapping)
             await self._shutdown_step("relay_close", self.relay.close)
             if self.tlog is not None:
@@ -516,7 +597,7 @@ class Daemon:
         t_stop = time.monotonic()
         stopping = on_daemon_thread(self.perception.stop, "online-mapping-stop")
         try:
-            await asyncio.wait_for(stopping, SHUTDOWN_MAPPING_S)
+            await wait_for(stopping, SHUTDOWN_MAPPING_S)
         except asyncio.TimeoutError:
             log.error("online_mapping_stop_stuck", waited_s=SHUTDOWN_MAPPING_S)
             return

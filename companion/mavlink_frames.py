@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import re
 import struct
+import time
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -59,7 +60,8 @@ class Frame:
 
     target_system / target_component are 0 (broadcast) when the message has no such field or its id
     is unknown. signed: the frame carries a MAVLink 2 signature; verified: that signature was checked
-    against the receiving endpoint's key and accepted (companion.signing).
+    against the receiving endpoint's key and accepted (companion.signing). received_s: time.monotonic()
+    when its bytes were taken off the link (a frame that waited in a queue is as old as that).
     """
 
     __slots__ = (
@@ -74,6 +76,7 @@ class Frame:
         "signed",
         "verified",
         "known",
+        "received_s",
         "_dialect",
         "_msg",
     )
@@ -91,7 +94,9 @@ class Frame:
         signed: bool = False,
         known: bool = True,
         dialect: ModuleType = _default_dialect,
+        received_s: float | None = None,
     ) -> None:
+        self.received_s = time.monotonic() if received_s is None else received_s
         self.raw = raw
         self.version = version
         self.msgid = msgid

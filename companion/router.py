@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from collections.abc import AsyncIterator, Callable, Iterable, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
 
@@ -107,6 +107,9 @@ class Endpoint(Protocol):
 
 
 Intercept = Callable[[Frame, str], bool]
+#: After a frame of an endpoint has been handled: something to wait for before that endpoint's next
+#: frame (None: nothing). Keeps a GCS's frames in order where the intercept's work on one finishes later.
+Settle = Callable[[str], "Awaitable[object] | None"]
 
 
 def _take_none(frame: Frame, endpoint: str) -> bool:
@@ -158,6 +161,10 @@ class Relay:
     signing: the `LinkSigning` of each endpoint that has a key; trusted: the endpoints whose unsigned
     frames the daemon signs for a signed endpoint (the vehicle link), see `signing.relay_bytes`.
     "Forwarded unchanged" then means: unchanged except for a signature where a signed link needs one.
+
+    settle(endpoint), if given, is asked after every frame of an endpoint; what it returns is awaited
+    before that endpoint's next frame (the daemon: a setpoint's filtered command goes out before the
+    command that followed it, as PX4 needs for a switch to offboard). Other endpoints' frames go on.
     """
 
     def __init__(
@@ -167,6 +174,7 @@ class Relay:
         table: RouteTable | None = None,
         signing: dict[str, LinkSigning] | None = None,
         trusted: Iterable[str] = (),
+        settle: Settle | None = None,
     ) -> None:
         names = [e.name for e in endpoints]
         if len(set(names)) != len(names):
@@ -180,6 +188,7 @@ class Relay:
         if unknown:
             raise ValueError(f"signing for endpoints that do not exist: {sorted(unknown)}")
         self.trusted = frozenset(trusted)
+        self.settle = settle
         self._tasks: list[asyncio.Task[None]] = []
 
     async def start(self) -> None:
@@ -215,6 +224,11 @@ class Relay:
         async for frame in ep.frames():
             try:
                 self.handle(ep.name, frame)
+                waiter = self.settle(ep.name) if self.settle is not None else None
+                if waiter is not None:
+                    await waiter
+            except asyncio.CancelledError:
+                raise
             except Exception:  # a bug here must not stop the link's traffic
                 log.exception("relay_handle_failed endpoint=%s frame=%r", ep.name, frame)
 

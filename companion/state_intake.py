@@ -43,6 +43,8 @@ class StateIntake:
     prefer_odometry_s: float = 0.5
     state: VehicleState | None = None
     received_s: float = -math.inf
+    latest: tuple = (None, -math.inf)  # (state, received_s), replaced as one
+    landed_state: int = 0  # EXTENDED_SYS_STATE.landed_state of the autopilot (0: not known)
     source: str = ""
     rejected: dict = field(default_factory=dict)
     _odometry_s: float = -math.inf
@@ -96,6 +98,7 @@ class StateIntake:
 
     def _store(self, state: VehicleState, now_s: float, source: str) -> bool:
         self.state, self.received_s, self.source = state, now_s, source
+        self.latest = (state, now_s)  # one assignment: a reader on another thread sees a matching pair
         return True
 
     def _reject(self, reason: str) -> bool:

@@ -116,10 +116,21 @@ filter:
   min_opacity: 0.0
   # Closing speed allowed beyond the stopping bound before full braking takes over, m/s, > 0.
   stop_speed_tolerance_mps: 0.1
-  # Inside the barrier (e.g. landed, body centre within robot_radius_m + epsilon_m of the floor):
-  # false only forbids closing in (a landed vehicle stays put until the pilot climbs); true keeps the
-  # paper's Eq. (11), which pushes the vehicle back out on its own. true or false.
-  recover_inside_barrier: false
+  # Inside the barrier (carried in by a tracking error, or a surface mapped close by): true pushes the
+  # vehicle back out, as the paper's Eq. (11) does, except from the surface it rests on (a level flat
+  # splat below it, or any surface whose normal is within 60 deg of up: a landed vehicle stays put
+  # until the pilot climbs); false only forbids closing in, everywhere. true or false.
+  recover_inside_barrier: true
+  # The most acceleration the push-out asks for just inside the barrier, m/s^2, > 0.
+  push_out_limit_mps2: 1.0
+  # Bound on the vehicle's acceleration error left after the disturbance estimate (control.disturbance_*),
+  # m/s^2, in [0, accel_limit_mps2]: the barrier keeps tracking_error / (alpha beta) more room, the
+  # standoff a constant error that large would carry a held vehicle in by. 0.45 holds PX4 SITL's.
+  tracking_error_mps2: 0.45
+  # A filter step that has not decided within this time brakes instead, s, > 0 (.inf: no budget).
+  time_budget_s: 0.02
+  # The infeasible fallback's slack QP takes at most this many rows (the most violated), integer >= 1.
+  slack_max_rows: 128
 
 # The control loop.
 control:
@@ -143,6 +154,26 @@ control:
   velocity_tracking_gain_per_s: 2.0
   # Position setpoints become a velocity demand k (p_sp - p), then tracked as above. 1/s, in (0, 100].
   position_tracking_gain_per_s: 1.0
+  # What the vehicle does with an acceleration setpoint (filter.actuation): it starts after the dead
+  # time, follows through a first-order lag (horizontal, vertical) and drag slows it. The filter decides
+  # on the state its command will meet (the state estimate propagated over the dead time with the
+  # commands already sent). Defaults: PX4 SITL with its SIH quadrotor (python -m
+  # sitl_tests.px4_calibration); identify them for your vehicle; all 0: the paper's double integrator.
+  # Dead time, s, in [0, 1].
+  actuation_dead_time_s: 0.08
+  # Lag of the horizontal axes (PX4 tilts the thrust: the attitude loop), s, in [0, 2].
+  actuation_lag_s: 0.18
+  # Lag of the vertical axis (the thrust itself), s, in [0, 2].
+  actuation_lag_z_s: 0.0
+  # Linear drag on the velocity, 1/s, in [0, 10].
+  actuation_drag_per_s: 1.0
+  # Age of the state estimate when its ODOMETRY arrives (estimator delay and transport), s, in [0, 0.5].
+  odometry_latency_s: 0.012
+  # The vehicle's extra acceleration (PX4's hover-thrust error, attitude trim, drift) estimated from its
+  # velocity, taken by the filter's rows: the estimate's low-pass time constant, s, in [0, 60] (0: off).
+  disturbance_time_constant_s: 1.0
+  # The bound of the estimate per axis, m/s^2, in [0, 5].
+  disturbance_limit_mps2: 1.0
   # With online mapping (a sensors: source), hold the pilot's speed to what the map's lag L allows:
   # a surface first seen reveal_distance_m ahead must reach the filter before the vehicle needs
   # more than the acceleration limit to stop short of it, v L + v^2 / (2 a) <= D - (r + eps).

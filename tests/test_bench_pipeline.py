@@ -24,12 +24,12 @@ class _Core:
         self.ticks += 1
         return self.sf.filter(None, None, None)
 
-    def on_setpoint(self, msg, now_s):
-        return self.tick(now_s), ""  # as ControlCore: the setpoint path evaluates through tick
+    def accept(self, msg, now_s):
+        return ""  # as ControlCore: stored; the daemon then decides at once through tick
 
 
 class _Filter:
-    def filter(self, p, v, u):
+    def filter(self, p, v, u, d=None, resting=True):
         return SimpleNamespace(n_candidates=7)
 
 
@@ -46,12 +46,13 @@ def test_probe_times_every_filter_step_but_counts_only_safety_ticks_as_ticks():
     probe.recording = True
     for _ in range(3):
         d.core.tick(0.0)
-        d.core.on_setpoint(object(), 0.0)
+        d.core.accept(object(), 0.0)
+        d.core.tick(0.0)  # the decision the accepted setpoint asks for
     probe.close()
     d.core.tick(0.0)
     assert d.core.ticks == 8  # the wrapped methods still run
     assert len(probe.steps_ms) == 6 and all(t >= 0 for t in probe.steps_ms)
-    assert len(probe.tick_times) == 3  # the setpoint path's tick is not a safety tick
+    assert len(probe.tick_times) == 3  # the setpoint's decision is not a periodic safety tick
     assert probe.candidates == [7] * 6 and len(probe.map_age_s) == 6 and probe.keyframe_age_s == []
 
 

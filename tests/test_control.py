@@ -134,7 +134,7 @@ def test_filter_error_degrades_to_braking_and_never_passes_the_command(monkeypat
     core = _core()
     core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
 
-    def broken(p, v, u):
+    def broken(p, v, u, d=None, resting=True):
         return FilterResult(np.zeros(3), True, NAN, 0, 0, "braking: filter error RuntimeError: injected")
 
     monkeypatch.setattr(core.filter, "filter", broken)
@@ -249,3 +249,52 @@ def test_only_the_autopilot_gives_the_vehicle_state():
     assert np.allclose(daemon.intake.state.position_ned, (1, 2, -1.5)) and daemon.counters.state_messages == 1
     daemon._intercept(frame_from(vio, mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 0, 3)), VEHICLE)
     assert not daemon.vehicle_seen.is_set()  # a VIO's heartbeat is not the vehicle's
+
+
+def test_a_setpoint_that_waited_longer_than_its_timeout_is_dropped_never_executed():
+    """A frame as old as its timeout when the daemon takes it (a stalled loop, a backlog) would execute an
+    old demand as if it were fresh: it is dropped and counted; a fresh one is stored for the decision."""
+    import asyncio
+
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+    from companion.mavlink_frames import FrameSplitter
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14989"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14988"}]})
+    daemon = Daemon(cfg, None)
+    raw = accel((3.0, 0, 0)).pack(mavlink.MAVLink(None, srcSystem=245, srcComponent=190))
+
+    async def go():
+        old = FrameSplitter().feed(raw, final=True)[0]
+        old.received_s = daemon.clock() - 1.0  # setpoint_timeout_s is 0.5
+        assert daemon._intercept(old, "gcs") is True  # taken: it goes nowhere
+        assert daemon.counters.stale_setpoints == 1 and daemon.core._latest_setpoint[0] is None
+        fresh = FrameSplitter().feed(raw, final=True)[0]
+        assert daemon._intercept(fresh, "gcs") is True
+        assert daemon.counters.stale_setpoints == 1 and daemon.core._latest_setpoint[0] is not None
+        assert daemon._settle("gcs") is not None  # the GCS's next frame waits for this setpoint's decision
+
+    asyncio.run(go())
+
+
+def test_a_velocity_setpoint_cancels_the_vehicles_estimated_extra_acceleration():
+    """The tracking law is the velocity loop under acceleration setpoints: with the predictor's estimate d
+    of the vehicle's bias, u = k (v_sp - v) - d, so a zero velocity setpoint holds; an acceleration setpoint
+    is the pilot's own and passes as sent."""
+    from filter.actuation import ActuationModel, StatePredictor
+
+    predictor = StatePredictor(ActuationModel(0.08, 0.18, 0.0, 1.0))
+    core = ControlCore(SafetyFilter(combine(wall(20.0, (-1, 1), (-2, 0))), FilterConfig()),
+                       SafetyStateMachine(0.5, 0.2, 1.5), StateIntake(), GAINS, predictor=predictor)
+    core.map_ready = True
+    core.intake.update(odometry((0, 0, -1), (0.0, 0, 0)), 0.0)
+    predictor.disturbance = np.array([0.0, 0.0, -0.4])  # it climbs 0.4 m/s^2 on a zero command
+    mask = 0b1101_1100_0111  # velocity only
+    hover = mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                                   0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0, 0)
+    cmd, _ = core.on_setpoint(hover, 0.0)
+    np.testing.assert_allclose(cmd.u_ned, [0.0, 0.0, 0.4], atol=1e-9)
+    np.testing.assert_allclose(cmd.u_des_ned, [0.0, 0.0, 0.0])  # the pilot's demand, as reported
+    cmd, _ = core.on_setpoint(accel((0.0, 0.0, 0.0)), 0.02)
+    np.testing.assert_allclose(cmd.u_ned, [0.0, 0.0, 0.0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import numpy as np
@@ -135,14 +136,18 @@ def test_daemon_refuses_a_global_position_while_the_origin_is_unknown_and_conver
     def handle(endpoint, msg, mav):
         daemon.relay.handle(endpoint, parse_frame(msg.pack(mav)))
 
-    handle("gcs", global_sp(), gcs)
-    assert daemon.counters.refused == {"global_setpoint": 1}
-    assert daemon.core.refusals == {"the vehicle's global origin is not known yet (no GPS_GLOBAL_ORIGIN)": 1}
-    handle(VEHICLE, mavlink.MAVLink_gps_global_origin_message(
-        round(ZURICH.lat_deg * 1e7), round(ZURICH.lon_deg * 1e7), 488000, 0), px4)
-    handle(VEHICLE, mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), px4)
-    handle(VEHICLE, mavlink.MAVLink_local_position_ned_message(0, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0), px4)
-    handle("gcs", global_sp(alt=489.0), gcs)
-    assert daemon.counters.refused == {"global_setpoint": 1} and daemon.counters.setpoints_filtered == 1
-    assert daemon._last_command.demand.accel_ned == pytest.approx([0.0, 0.0, 2.0])  # 1 m down: 489 m AMSL
+    async def go():  # the daemon takes setpoints on its event loop
+        handle("gcs", global_sp(), gcs)
+        assert daemon.counters.refused == {"global_setpoint": 1}
+        assert daemon.core.refusals == {"the vehicle's global origin is not known yet (no GPS_GLOBAL_ORIGIN)": 1}
+        handle(VEHICLE, mavlink.MAVLink_gps_global_origin_message(
+            round(ZURICH.lat_deg * 1e7), round(ZURICH.lon_deg * 1e7), 488000, 0), px4)
+        handle(VEHICLE, mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), px4)
+        handle(VEHICLE, mavlink.MAVLink_local_position_ned_message(0, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0), px4)
+        handle("gcs", global_sp(alt=489.0), gcs)
+        assert daemon.counters.refused == {"global_setpoint": 1} and daemon.counters.setpoints_filtered == 1
+        cmd = daemon.core.tick(daemon.clock())  # the decision the accepted setpoint asks for
+        assert cmd.demand.accel_ned == pytest.approx([0.0, 0.0, 2.0])  # 1 m down: 489 m AMSL
+
+    asyncio.run(go())
     assert daemon.counters_snapshot()["global_reference"]["origin_known"]
