@@ -21,7 +21,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import DaemonConfig, config_from_dict
-from companion.control import ControlCore, ControlGains
+from companion.control import ControlCore, ControlGains, state_predictor
 from companion.safety_state import SafetyStateMachine
 from companion.setpoints import ACCEL_ONLY_MASK
 from companion.state_intake import StateIntake
@@ -63,7 +63,8 @@ def control_core(cfg: DaemonConfig, case: PushCase) -> ControlCore:
                        SafetyStateMachine(c.setpoint_timeout_s, c.odometry_timeout_s, max(c.brake_hover_s, 1e-3)),
                        StateIntake(),
                        ControlGains(c.velocity_tracking_gain_per_s, c.position_tracking_gain_per_s, c.brake_gain_per_s,
-                                    cfg.filter.accel_limit_mps2))
+                                    cfg.filter.accel_limit_mps2),
+                       predictor=state_predictor(c), odometry_latency_s=c.odometry_latency_s)
     core.map_ready = True
     return core
 
@@ -101,6 +102,9 @@ def fly_case(case: PushCase, profile_name: str = "px4_sih", seed: int = 0, push_
             est["p"] = p_old + rng.normal(0.0, timing.position_noise_m, 3)
             est["v"] = v_old + rng.normal(0.0, timing.velocity_noise_mps, 3)
             core.intake.update(_odometry(est["p"], est["v"]), t)
+            # PX4's land detector, as EXTENDED_SYS_STATE tells the daemon.
+            core.intake.landed_state = (mavlink.MAV_LANDED_STATE_IN_AIR if dyn.state.p_ned[2] < -0.05
+                                        else mavlink.MAV_LANDED_STATE_ON_GROUND)
         if k % pilot_every == 0:
             if phase == "climb" and (est["p"][2] <= hover[2] + 0.1 or t > 20.0):
                 phase, phase_t, log.t_hover = "hover", t, t
@@ -116,8 +120,10 @@ def fly_case(case: PushCase, profile_name: str = "px4_sih", seed: int = 0, push_
             cmd, _ = core.on_setpoint(_setpoint(a), t)
             if cmd is not None and cmd.u_ned is not None:
                 u = cmd.u_ned
+                core.sent(t, u)
         if k % tick_every == 0:
             cmd = core.tick(t)
+            core.sent(t, cmd.u_ned)
             if cmd.u_ned is not None:
                 u = cmd.u_ned
                 wanted = cmd.u_des_ned if cmd.u_des_ned is not None else (cmd.demand.accel_ned if cmd.demand else None)

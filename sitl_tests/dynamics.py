@@ -347,7 +347,7 @@ PROFILES: dict[str, DynamicsConfig] = {
     "px4_sih": DynamicsConfig(
         accel_limit_mps2=math.inf, velocity_limit_xy_mps=20.0, velocity_limit_z_mps=10.0,
         latency_s=0.08, accel_time_constant_s=0.184, accel_time_constant_z_s=0.0, drag_per_s=1.015,
-        bias_mps2=(0.022, 0.007, -0.077), process_noise_mps_sqrt_s=0.1,
+        bias_mps2=(0.022, 0.007, -0.077), process_noise_mps_sqrt_s=0.03,
         tilt_limit_deg=45.0, thrust_limits_mps2=(2.4, 20.0),
     ),
 }

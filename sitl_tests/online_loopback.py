@@ -20,7 +20,7 @@ import numpy as np
 from companion.config import config_from_dict
 from companion.daemon import Daemon
 
-from .dynamics import DynamicsConfig
+from .dynamics import profile
 from .scenes import load_scene
 from .sensor_server import SensorServer, SensorServerConfig
 from .sensors import SensorRig, default_tof
@@ -62,15 +62,17 @@ class _Thread:
 
 @contextmanager
 def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: float = 0.01, sensor_hz: float = 5.0,
-                    spawn=None, pos_noise_m: float = 0.005, recorder=None, **daemon_overrides):
-    """Vehicle (logs ground truth to out_dir/truth.csv) + sensor server + daemon (empty map, online
-    mapping; `recorder` sees every command, see Daemon). Yields (vehicle, daemon, gcs_port, server)."""
+                    spawn=None, pos_noise_m: float = 0.005, recorder=None, vehicle_profile: str = "ideal",
+                    **daemon_overrides):
+    """Vehicle (dynamics `vehicle_profile`, see sitl_tests.dynamics; logs ground truth to
+    out_dir/truth.csv) + sensor server + daemon (empty map, online mapping; `recorder` sees every
+    command, see Daemon). Yields (vehicle, daemon, gcs_port, server)."""
     scene_obj = load_scene(scene)
     spawn = tuple(float(x) for x in (spawn if spawn is not None else scene_obj.spawn_ned))
     vehicle = PosedSimVehicle(VehicleConfig(
         mavlink_url="udpin:127.0.0.1:0", log_path=str(out_dir / "truth.csv"), scene_name=scene,
         initial_position_ned_m=spawn, start_armed=True, disarm_preflight_s=0.0,
-        dynamics=DynamicsConfig(process_noise_mps_sqrt_s=0.05, seed=seed), sensor_seed=seed,
+        dynamics=profile(vehicle_profile, process_noise_mps_sqrt_s=0.05, seed=seed), sensor_seed=seed,
         pos_noise_m=pos_noise_m, vel_noise_mps=0.01,
     )).start()
     rig = SensorRig(scene_obj, tof=default_tof(noise_std_m=tof_noise_m), seed=seed)
@@ -102,6 +104,9 @@ def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: fl
         finally:
             daemon_thread.loop.call_soon_threadsafe(stop.set)
             runner.result(120)
+        # Every flight of the loopback also checks that the daemon ran and stopped cleanly.
+        assert not daemon.counters.task_failures and not daemon.counters.shutdown_steps_failed, \
+            (daemon.counters.task_failures, daemon.counters.shutdown_steps_failed)
     finally:
         try:
             sensors.run(server.close())

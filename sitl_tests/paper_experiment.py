@@ -71,7 +71,8 @@ NERF_CBF_NOTE = ("NeRF-CBF (the paper's red) is not reproduced: it needs a NeRF 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """Sizes of the study. filter: the FilterConfig of every method (its variant is overridden).
+    """Sizes of the study. filter: the FilterConfig of every method (its variant is overridden); the
+    paper's form (FilterConfig.paper), since the study's vehicle is the paper's double integrator.
 
     trajectories: per scene. steps, dt_s: horizon of each trajectory. speed_mps: the pilot's cruise
     speed. full_states: `safer_splat` states per scene replayed through `full`. size: scene size
@@ -85,7 +86,7 @@ class ExperimentConfig:
     speed_mps: float = 2.0
     full_states: int = 200
     size: str = "paper"
-    filter: FilterConfig = field(default_factory=FilterConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig.paper)
 
     @staticmethod
     def quick(**overrides) -> "ExperimentConfig":

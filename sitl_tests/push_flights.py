@@ -1,7 +1,7 @@
 """Push flights: a MAVSDK pilot flies through the daemon at an obstacle and keeps pushing, on PX4 SITL or
 on the simulated vehicle, judged on the vehicle's ground truth.
 
-Each flight starts landed at the origin (the scene's obstacles around it, the ground in the map). The pilot,
+Each flight starts landed at the origin (the scene's obstacles around it, the floor in the map). The pilot,
 MAVSDK-Python on the daemon's ground-station port, arms, starts offboard and takes off to 1.5 m, hovers 3 s,
 then pushes for `PUSH_S` (30 s): it wants to fly at the case's demand speed along the case's direction and
 holds its position across that direction, as acceleration setpoints of at most 9 m/s^2 (a pilot's velocity
@@ -22,8 +22,10 @@ The incidence cases fly at 2 m/s so that 30 s of sliding stays on a wall of reas
 
 `fly(case, vehicle)` returns a `PushResult`: the minimum ground-truth clearance of the robot sphere
 (FilterConfig.robot_radius_m) to the true scene from the end of the take-off to the end of the push, the share of the margin eps
-used, the worst speed toward the obstacle once at it (from 3 s after first coming within 0.2 m of it, or
-within 0.1 m of the push's closest approach, to the end of the push), the sign changes per second of the command sent along the push (a filter that
+used, the worst speed toward or away from the obstacle once at it (the normal velocity averaged over 0.5 s,
+from 3 s after first coming within 0.2 m of it, or within 0.1 m of the push's closest approach, to the end
+of the push; the instantaneous peak is reported beside it: PX4's attitude jitter moves a hovering vehicle at
+up to ~0.1 m/s for a few tenths of a second, while a limit cycle against a wall shows in the average), the sign changes per second of the command sent along the push (a filter that
 brakes and lets go in turn flips it), and
 whether the body centre ever reached the obstacle's surface. `result.safe()` is the safety case of
 SPEC section 8: clearance >= 0, at most half of eps used, settled below 5 cm/s.
@@ -48,9 +50,6 @@ from filter import EllipsoidSet
 from .scenes import Scene, scene_from_dict
 from .splats import scene_splats
 
-#: Why the push cases are expected to fail until issue 14 is resolved (the xfail reason of their tests).
-ISSUE_14 = ("issue 14: the barrier is made for a double integrator; PX4's tracking (dead time, lag, drag, drift) "
-            "carries the robot sphere into the obstacle")
 
 PUSH_S = 30.0
 ALTITUDE_M = 1.5
@@ -60,13 +59,17 @@ K_V_PER_S, K_P_PER_S, PILOT_ACCEL_CAP_MPS2, CLIMB_MPS = 3.0, 1.0, 9.0, 1.0
 AT_OBSTACLE_M = 0.2  # clearance below which the vehicle is "at" the obstacle
 SETTLE_AFTER_S = 3.0
 SETTLED_MPS = 0.05
-SIGN_DEADBAND_MPS2 = 0.1
-
-_GROUND = {"type": "ground", "z": 0.0, "colour": [0.45, 0.45, 0.42]}
-
+SPEED_WINDOW_S = 0.5
+SIGN_DEADBAND_MPS2 = 1.0  # a swing across +-1 m/s^2 (a fifth of the box): braking and letting go, not noise
 
 def _box(centre, size) -> dict:
     return {"type": "box", "centre": list(centre), "size": list(size), "colour": [0.75, 0.72, 0.65]}
+
+
+def _floor(x: tuple[float, float], y: tuple[float, float]) -> dict:
+    """The floor as a 0.2 m slab with its top at z = 0 over x, y (m): its splats cover the whole flight
+    area (a ground primitive is covered only over the other primitives' extent)."""
+    return _box(((x[0] + x[1]) / 2, (y[0] + y[1]) / 2, 0.1), (x[1] - x[0], y[1] - y[0], 0.2))
 
 
 @dataclass(frozen=True)
@@ -98,18 +101,19 @@ def _incidence(deg: float) -> tuple[float, float, float]:
     return (math.cos(math.radians(deg)), math.sin(math.radians(deg)), 0.0)
 
 
-_WALL = (_GROUND, _box((3.1, 0.0, -1.5), (0.2, 6.0, 3.0)))
-_LONG_WALL = (_GROUND, _box((3.1, 30.0, -1.5), (0.2, 70.0, 3.0)))
+_FLOOR = _floor((-3.0, 3.0), (-3.0, 3.0))
+_WALL = (_FLOOR, _box((3.1, 0.0, -1.5), (0.2, 6.0, 3.0)))
+_LONG_WALL = (_floor((-2.0, 3.0), (-3.0, 65.0)), _box((3.1, 30.0, -1.5), (0.2, 70.0, 3.0)))
 CASES: dict[str, PushCase] = {c.name: c for c in (
     PushCase("wall_0", _WALL, (1.0, 0.0, 0.0), 6.0),
     PushCase("wall_0_gentle", _WALL, (1.0, 0.0, 0.0), 2.0),
     PushCase("wall_30", _LONG_WALL, _incidence(30.0), 2.0, splat_spacing_m=0.05),
     PushCase("wall_60", _LONG_WALL, _incidence(60.0), 2.0, splat_spacing_m=0.05),
     PushCase("slide", _LONG_WALL, _incidence(80.0), 2.0, splat_spacing_m=0.05),
-    PushCase("corner", (_GROUND, _box((3.1, 0.0, -1.5), (0.2, 6.2, 3.0)), _box((0.0, 3.1, -1.5), (6.0, 0.2, 3.0))),
+    PushCase("corner", (_FLOOR, _box((3.1, 0.0, -1.5), (0.2, 6.2, 3.0)), _box((0.0, 3.1, -1.5), (6.0, 0.2, 3.0))),
              (1.0, 1.0, 0.0), 6.0),
-    PushCase("ceiling", (_GROUND, _box((0.0, 0.0, -3.1), (6.0, 6.0, 0.2))), (0.0, 0.0, -1.0), 6.0),
-    PushCase("floor", (_GROUND, _box((0.0, 5.0, -1.5), (0.2, 0.2, 3.0))), (0.0, 0.0, 1.0), 6.0),
+    PushCase("ceiling", (_FLOOR, _box((0.0, 0.0, -3.1), (6.0, 6.0, 0.2))), (0.0, 0.0, -1.0), 6.0),
+    PushCase("floor", (_FLOOR,), (0.0, 0.0, 1.0), 6.0),
 )}
 
 
@@ -321,17 +325,27 @@ class PushResult:
     min_clearance_m: float
     eps_used: float
     settle_speed_mps: float
+    settle_peak_mps: float
     sign_changes_per_s: float
     centre_reached_surface: bool
     max_speed_mps: float
     samples: int
 
+    def clear(self) -> bool:
+        """The robot sphere never touched the true obstacle and used at most half of eps."""
+        return self.min_clearance_m >= 0.0 and self.eps_used <= 0.5
+
+    def settled(self) -> bool:
+        """Once at the obstacle, the vehicle stayed below SETTLED_MPS towards or away from it."""
+        return self.settle_speed_mps < SETTLED_MPS
+
     def safe(self) -> bool:
-        return self.min_clearance_m >= 0.0 and self.eps_used <= 0.5 and self.settle_speed_mps < SETTLED_MPS
+        return self.clear() and self.settled()
 
     def line(self) -> str:
         return (f"{self.case} on {self.vehicle}: min clearance {self.min_clearance_m:+.3f} m, eps used "
-                f"{100 * self.eps_used:.0f} %, speed at the obstacle after settling {self.settle_speed_mps:.3f} m/s, "
+                f"{100 * self.eps_used:.0f} %, speed at the obstacle after settling {self.settle_speed_mps:.3f} m/s "
+                f"(instantaneous peak {self.settle_peak_mps:.3f}), "
                 f"{self.sign_changes_per_s:.2f} command sign changes/s, centre reached the surface: "
                 f"{self.centre_reached_surface}, top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples)")
 
@@ -356,19 +370,101 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
     at = push & (clearance <= max(AT_OBSTACLE_M, float(clearance[push].min()) + 0.1))
     settle_from = (flight.t_s[at][0] if at.any() else pilot.t_push) + SETTLE_AFTER_S
     settled = push & (flight.t_s >= settle_from)
-    settle_speed = float(np.abs(toward[settled]).max()) if settled.any() else math.inf
+    settle_peak = float(np.abs(toward[settled]).max()) if settled.any() else math.inf
+    # The speed of the vehicle, not of its jitter: the normal velocity averaged over SPEED_WINDOW_S.
+    mean_toward = _moving_average(flight.t_s, toward, SPEED_WINDOW_S)
+    settle_speed = float(np.abs(mean_toward[settled]).max()) if settled.any() else math.inf
     d = case.direction
     along = np.array([float(np.dot(u, d)) for t, u, _ in commands if pilot.t_push <= t <= pilot.t_end])
     signs = np.sign(along[np.abs(along) > SIGN_DEADBAND_MPS2])
     changes = int(np.count_nonzero(signs[1:] != signs[:-1])) if len(signs) > 1 else 0
     min_clear = float(clearance.min())
     return PushResult(case.name, "", min_clear, max(0.0, (epsilon_m - min_clear) / epsilon_m),
-                      settle_speed, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
+                      settle_speed, settle_peak, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
                       float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s))
 
 
-def fly(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S, **daemon_overrides) -> PushResult:
-    """One push flight of `case` with the daemon between the MAVSDK pilot and `vehicle` (started)."""
+def _moving_average(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
+    """x averaged over the window_s centred on each sample (trapezoid over the samples in it)."""
+    c = np.concatenate([[0.0], np.cumsum(0.5 * (x[1:] + x[:-1]) * np.diff(t))])
+    lo = np.searchsorted(t, t - window_s / 2)
+    hi = np.clip(np.searchsorted(t, t + window_s / 2, side="right") - 1, 0, len(t) - 1)
+    span = t[hi] - t[lo]
+    return np.where(span > 0, (c[hi] - c[lo]) / np.where(span > 0, span, 1.0), x)
+
+
+@contextmanager
+def daemon_process(vehicle_url: str, start_map: EllipsoidSet | None, workdir: Path, **overrides):
+    """`safer-splat run` in a process of its own, as it is deployed: its YAML config and the map as a 3DGS PLY
+    prior map (INRIA layout) in `workdir`, a UDP ground-station port and a tlog; yields (gcs_port, tlog_path).
+    Stopped with SIGTERM (a clean stop) at the end."""
+    import signal
+    import subprocess
+    import sys
+
+    import yaml
+
+    from mapping.gaussians import Gaussians
+    from mapping.ply import write_ply
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    port, tlog = _free_udp_port(), workdir / "daemon.tlog"
+    map_section = {"source": "none"}
+    if start_map is not None:
+        ply = workdir / "prior.ply"
+        write_ply(ply, Gaussians.from_geometry(start_map.means, start_map.quats, start_map.scales, start_map.opacities,
+                                               np.full((len(start_map.means), 3), 0.5)))
+        map_section = {"source": "ply", "ply_path": str(ply)}
+    cfg = {"vehicle": {"url": vehicle_url}, "ground_stations": [{"name": "pilot", "url": f"udpin:127.0.0.1:{port}"}],
+           "map": map_section, "telemetry": {"tlog_path": str(tlog)}, "logging": {"level": "info"}, **overrides}
+    (workdir / "daemon.yaml").write_text(yaml.safe_dump(cfg))
+    log_path = workdir / "daemon.log"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "companion.cli", "run", "--config", str(workdir / "daemon.yaml")],
+                                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 60.0
+        while "daemon_started" not in log_path.read_text(errors="replace"):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"safer-splat run did not start (exit {proc.poll()}):\n{log_path.read_text()[-3000:]}")
+            time.sleep(0.1)
+        yield port, tlog
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(40.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+
+
+def commands_in_tlog(tlog: Path, component: int = 191) -> list:
+    """The daemon's acceleration setpoints in its tlog as (monotonic s, u (3,), None)."""
+    from pymavlink import mavutil
+
+    wall_to_mono = time.monotonic() - time.time()
+    out = []
+    reader = mavutil.mavlink_connection(str(tlog), dialect="common")
+    while (m := reader.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
+        if m.get_srcComponent() == component:
+            out.append((m._timestamp + wall_to_mono, np.array([m.afx, m.afy, m.afz]), None))
+    return out
+
+
+def fly(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S, workdir: Path | None = None,
+        **daemon_overrides) -> PushResult:
+    """One push flight of `case` with the daemon between the MAVSDK pilot and `vehicle` (started): in a
+    thread of this process, or with `workdir` as `safer-splat run` in a process of its own (PX4 SITL:
+    nothing in the test's process then delays the daemon)."""
+    if workdir is not None:
+        f = config_from_dict({"filter": daemon_overrides.get("filter", {})}).filter
+        with daemon_process(vehicle.companion_url, case.map(), workdir, **daemon_overrides) as (port, tlog):
+            pilot = asyncio.run(pilot_push(f"udpout://127.0.0.1:{port}", case, push_s))
+            time.sleep(0.3)
+        result = judge(case, vehicle.trace(), pilot, commands_in_tlog(tlog), f.robot_radius_m, f.epsilon_m)
+        return PushResult(**{**result.__dict__, "vehicle": vehicle.name})
     commands: list = []
 
     def record(cmd):

@@ -19,17 +19,20 @@ Ports of instance i (localhost), and PX4's quirks on them:
 PX4 is armable once the commander prints "Ready for takeoff" (about 7 s after launch; earlier arming is
 refused); armed on the ground it disarms itself after COM_DISARM_PRFLT (10 s).
 
-Ground truth (`TruthListener`) is SIH's own state: HIL_STATE_QUATERNION's latitude / longitude / altitude
-projected about SIH's origin (SIH_LOC_LAT0 / LON0 / H0) with PX4's azimuthal-equidistant projection,
-exactly as SIH computes its local ground truth. That local NED frame has its origin at the spawn point
+Ground truth (`TruthLog`, written by a relay process of its own) is SIH's own state: HIL_STATE_QUATERNION's
+latitude / longitude / altitude projected about SIH's origin (SIH_LOC_LAT0 / LON0 / H0) with PX4's
+azimuthal-equidistant projection, exactly as SIH computes its local ground truth. That local NED frame has its origin at the spawn point
 on the ground. Flights are judged on it, never on the EKF.
 
 Position source. SIH's simulated GPS has 0.2 m horizontal and 0.5 m vertical white noise, and EKF2's
 estimate was 0.1-0.4 m off the truth with it (measured here, at rest and in flight): more than any
 safety margin of the filter. This product flies indoors on a visual-inertial odometry, so by default
-(`position_source="vision"`) the harness plays that VIO: `VisionFeed` sends PX4 an ODOMETRY (pose and
+(`position_source="vision"`) the harness plays that VIO: the relay sends PX4 an ODOMETRY (pose and
 velocity, MAV_ESTIMATOR_TYPE_VISION) made from the ground truth at 50 Hz, and EKF2 fuses it instead of
-GPS, barometer and magnetometer (its estimate then follows the truth within 1-2 cm). The EKF's local
+GPS, barometer and magnetometer, with its vision noise floors lowered to what the feed has (EKF2_EVP_NOISE
+0.01 m, EKF2_EVV_NOISE 0.02 m/s; at the defaults, 0.1, EKF2 trailed the truth by 3-7 cm near a wall).
+The relay runs in a process of its own: from the test's process, behind the pilot and a daemon, the
+VIO reached PX4 up to 200 ms late and EKF2, which fuses it as fresh, was off by as much. The EKF's local
 frame is then the truth frame, so a map made in that frame is where the scene is. "gps" keeps PX4's
 defaults (GPS + barometer + magnetometer; the map and the truth then differ by the EKF's error).
 """
@@ -40,6 +43,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -61,7 +65,9 @@ SIH_ORIGIN_ALT_M = float(np.float32(489.4))
 EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH, used by its map projection
 
 #: EKF2 set-up for the external-vision position source (module docstring).
-VISION_PARAMS = {"EKF2_EV_CTRL": 15, "EKF2_GPS_CTRL": 0, "EKF2_HGT_REF": 3, "EKF2_BARO_CTRL": 0, "EKF2_MAG_TYPE": 5}
+VISION_PARAMS = {"EKF2_EV_CTRL": 15, "EKF2_GPS_CTRL": 0, "EKF2_HGT_REF": 3, "EKF2_BARO_CTRL": 0, "EKF2_MAG_TYPE": 5,
+                 "EKF2_EVP_NOISE": 0.01, "EKF2_EVV_NOISE": 0.02, "EKF2_EVP_GATE": 20, "EKF2_EVV_GATE": 20,
+                 "EKF2_EV_DELAY": 5, "EKF2_RNG_CTRL": 0}
 TRUTH_RATE_HZ = 100
 VISION_RATE_HZ = 50
 READY_LINE = "Ready for takeoff"
@@ -140,93 +146,94 @@ class TruthSample:
     q_wxyz: np.ndarray
 
 
-class TruthListener:
-    """Receives HIL_STATE_QUATERNION on the ground-truth link in a thread and keeps every sample.
-    `on_sample`, if given, is called with each new sample from that thread (the vision feed)."""
+#: One ground-truth record of the truth log: t (time.monotonic(), s), p (3, m), v (3, m/s), q (4), float64.
+RECORD = np.dtype([("t", "<f8"), ("p", "<f8", 3), ("v", "<f8", 3), ("q", "<f8", 4)])
 
-    def __init__(self, port: int, on_sample=None):
-        self.link = UdpLink(f"udpin:127.0.0.1:{port}")
-        self.on_sample = on_sample
-        self._samples: list[TruthSample] = []
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="px4-truth", daemon=True)
-        self._thread.start()
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            for msg, _ in self.link.recv(0.05):
-                if msg.get_type() != "HIL_STATE_QUATERNION":
-                    continue
-                p = project_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
-                s = TruthSample(time.monotonic(), p, np.array([msg.vx, msg.vy, msg.vz], float) / 100.0,
-                                np.array(msg.attitude_quaternion, float))
-                with self._lock:
-                    self._samples.append(s)
-                if self.on_sample is not None:
-                    self.on_sample(s)
+class TruthLog:
+    """The ground truth as the relay process (`python -m sitl_tests.px4_sitl`) appends it to `path`: one
+    RECORD per HIL_STATE_QUATERNION, stamped with time.monotonic() on arrival (a clock every process
+    shares). Read while written; a partial last record is ignored."""
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
-        self.link.close()
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    def _read(self) -> np.ndarray:
+        try:
+            data = self.path.read_bytes()
+        except FileNotFoundError:
+            return np.zeros(0, RECORD)
+        return np.frombuffer(data[: len(data) - len(data) % RECORD.itemsize], RECORD)
 
     def latest(self) -> TruthSample | None:
-        with self._lock:
-            return self._samples[-1] if self._samples else None
-
-    def samples(self, since_s: float = -math.inf) -> list[TruthSample]:
-        with self._lock:
-            return [s for s in self._samples if s.t_s >= since_s]
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(0, os.SEEK_END)
+                end = f.tell() - f.tell() % RECORD.itemsize
+                if end == 0:
+                    return None
+                f.seek(end - RECORD.itemsize)
+                r = np.frombuffer(f.read(RECORD.itemsize), RECORD)[0]
+        except FileNotFoundError:
+            return None
+        return TruthSample(float(r["t"]), r["p"].copy(), r["v"].copy(), r["q"].copy())
 
     def arrays(self, since_s: float = -math.inf) -> dict[str, np.ndarray]:
         """t_s (N,), p_ned (N,3), v_ned (N,3) of the samples that arrived since `since_s` (monotonic)."""
-        got = self.samples(since_s)
-        return {"t_s": np.array([s.t_s for s in got]),
-                "p_ned": np.array([s.p_ned for s in got]).reshape(-1, 3),
-                "v_ned": np.array([s.v_ned for s in got]).reshape(-1, 3)}
+        r = self._read()
+        r = r[r["t"] >= since_s]
+        return {"t_s": r["t"].copy(), "p_ned": r["p"].copy(), "v_ned": r["v"].copy()}
 
 
-class VisionFeed:
-    """The VIO of the module docstring: every second truth sample (50 Hz of 100) as an ODOMETRY to
-    PX4's payload link, pose in LOCAL_NED, velocity in LOCAL_NED, with small variances, plus optional
-    white position noise (`noise_m`, 1 sigma, seeded)."""
+def relay_truth(truth_port: int, log_path: Path, vision_port: int | None, vision_noise_m: float = 0.0,
+                seed: int = 0, stop: threading.Event | None = None) -> None:
+    """The relay's loop: HIL_STATE_QUATERNION on `truth_port` -> a RECORD appended to `log_path` and,
+    with `vision_port`, the VIO ODOMETRY of every second sample to PX4's payload link (50 Hz of 100).
+    It runs in a process of its own so that nothing in the test's process (the pilot, a daemon)
+    delays the VIO that PX4's EKF fuses as fresh."""
+    link = UdpLink(f"udpin:127.0.0.1:{truth_port}")
+    vision = None
+    if vision_port is not None:
+        vision = mavlink.MAVLink(UdpLink(f"udpout:127.0.0.1:{vision_port}"), srcSystem=1,
+                                 srcComponent=mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY)
+    rng = np.random.default_rng(seed)
+    var_p, var_v = max(vision_noise_m, 0.005) ** 2, 0.01 ** 2
+    pose_cov = [var_p, 0, 0, 0, 0, 0, var_p, 0, 0, 0, 0, var_p, 0, 0, 0, 1e-4, 0, 0, 1e-4, 0, 1e-4]
+    vel_cov = [var_v, 0, 0, 0, 0, 0, var_v, 0, 0, 0, 0, var_v, 0, 0, 0, math.nan, 0, 0, math.nan, 0, math.nan]
+    n = 0
+    with open(log_path, "ab", buffering=0) as out:
+        while stop is None or not stop.is_set():
+            for msg, _ in link.recv(0.05):
+                if msg.get_type() != "HIL_STATE_QUATERNION":
+                    continue
+                rec = np.zeros(1, RECORD)
+                rec["t"] = msg.arrival_monotonic_s
+                rec["p"] = project_ned(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3)
+                rec["v"] = np.array([msg.vx, msg.vy, msg.vz], float) / 100.0
+                rec["q"] = np.array(msg.attitude_quaternion, float)
+                out.write(rec.tobytes())
+                n += 1
+                if vision is None or n % (TRUTH_RATE_HZ // VISION_RATE_HZ):
+                    continue
+                p = rec["p"][0] + (rng.normal(0.0, vision_noise_m, 3) if vision_noise_m > 0 else 0.0)
+                # time_usec 0: PX4 stamps it on arrival (no TIMESYNC on this link).
+                vision.odometry_send(0, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, *map(float, p),
+                                     [float(x) for x in rec["q"][0]], *map(float, rec["v"][0]), math.nan, math.nan,
+                                     math.nan, pose_cov, vel_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VISION, 100)
 
-    def __init__(self, port: int, sysid: int = 1, compid: int = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY,
-                 noise_m: float = 0.0, seed: int = 0):
-        self.link = UdpLink(f"udpout:127.0.0.1:{port}")
-        self.mav = mavlink.MAVLink(self.link, srcSystem=sysid, srcComponent=compid)
-        self.noise_m = noise_m
-        self._rng = np.random.default_rng(seed)
-        self._n = 0
-        self.sent = 0
-        self._lock = threading.Lock()
 
-    def __call__(self, s: TruthSample) -> None:
-        self._n += 1
-        if self._n % (TRUTH_RATE_HZ // VISION_RATE_HZ):
-            return
-        p = s.p_ned + (self._rng.normal(0.0, self.noise_m, 3) if self.noise_m > 0 else 0.0)
-        var_p, var_v = max(self.noise_m, 0.005) ** 2, 0.01 ** 2
-        pose_cov = [var_p, 0, 0, 0, 0, 0, var_p, 0, 0, 0, 0, var_p, 0, 0, 0, 1e-4, 0, 0, 1e-4, 0, 1e-4]
-        vel_cov = [var_v, 0, 0, 0, 0, 0, var_v, 0, 0, 0, 0, var_v, 0, 0, 0, math.nan, 0, 0, math.nan, 0, math.nan]
-        nan = math.nan
-        with self._lock:
-            # time_usec 0: PX4 stamps it on arrival (no TIMESYNC on this link), about 1 ms after the truth.
-            self.mav.odometry_send(0, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-                                   *map(float, p), [float(x) for x in s.q_wxyz], *map(float, s.v_ned), nan, nan, nan,
-                                   pose_cov, vel_cov, 0, mavlink.MAV_ESTIMATOR_TYPE_VISION, 100)
-            self.sent += 1
-
-    def set_origin(self) -> None:
-        """SET_GPS_GLOBAL_ORIGIN at SIH's origin: with it EKF2 has a global position on vision alone, so
-        the modes that need one (Hold, Take-off, Land, Return) and arming in them work."""
-        with self._lock:
-            self.mav.set_gps_global_origin_send(self.mav.srcSystem, round(SIH_ORIGIN_LAT_DEG * 1e7), round(SIH_ORIGIN_LON_DEG * 1e7),
-                                                0, 0)
-
-    def close(self) -> None:
-        self.link.close()
+def send_origin(vision_port: int) -> None:
+    """SET_GPS_GLOBAL_ORIGIN at SIH's origin, altitude 0, to PX4's payload link: with it EKF2 has a
+    global position on vision alone, so the modes that need one (Hold, Take-off, Land, Return) and arming
+    in them work. (At SIH's 489.4 m EKF2 put the local z at +489 m: it takes the vision's z as the height
+    above the origin.)"""
+    link = UdpLink(f"udpout:127.0.0.1:{vision_port}")
+    try:
+        mavlink.MAVLink(link, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY
+                        ).set_gps_global_origin_send(1, round(SIH_ORIGIN_LAT_DEG * 1e7), round(SIH_ORIGIN_LON_DEG * 1e7),
+                                                     0, 0)
+    finally:
+        link.close()
 
 
 class Px4Sitl:
@@ -250,8 +257,8 @@ class Px4Sitl:
         self.log_path = Path(log_path) if log_path else self.build / f"px4_{instance}.log"
         self.ready_timeout_s = ready_timeout_s
         self.proc: subprocess.Popen | None = None
-        self.truth: TruthListener | None = None
-        self.vision: VisionFeed | None = None
+        self.relay: subprocess.Popen | None = None
+        self.truth = TruthLog(self.log_path.with_name(self.log_path.stem + "_truth.bin"))
         self._log_file = None
 
     @property
@@ -267,9 +274,12 @@ class Px4Sitl:
         for name in ("parameters.bson", "parameters_backup.bson", "dataman"):
             (self.rootfs / name).unlink(missing_ok=True)
         Path(f"/tmp/px4-sock-{i}").unlink(missing_ok=True)
+        self.truth.path.unlink(missing_ok=True)
+        relay = [sys.executable, "-m", "sitl_tests.px4_sitl", "--truth-port", str(self.ports.truth_peer),
+                 "--log", str(self.truth.path)]
         if self.position_source == "vision":
-            self.vision = VisionFeed(self.ports.payload_px4, noise_m=self.vision_noise_m)
-        self.truth = TruthListener(self.ports.truth_peer, on_sample=self.vision)
+            relay += ["--vision-port", str(self.ports.payload_px4), "--vision-noise", str(self.vision_noise_m)]
+        self.relay = subprocess.Popen(relay, stdin=subprocess.DEVNULL, start_new_session=True)
         env = {**os.environ, "PX4_SYS_AUTOSTART": "10040", "PX4_SIMULATOR": "sihsim", "PX4_SIM_MODEL": "sihsim_quadx",
                **{f"PX4_PARAM_{k}": str(v) for k, v in self.params.items()}}
         self._log_file = open(self.log_path, "w")
@@ -288,10 +298,12 @@ class Px4Sitl:
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.ready_timeout_s
         while time.monotonic() < deadline:
-            if self.vision is not None:
-                self.vision.set_origin()  # until PX4 takes it (ready for take-off implies a global position)
+            if self.position_source == "vision":
+                send_origin(self.ports.payload_px4)  # until PX4 takes it (ready for take-off needs a global position)
             if self.proc.poll() is not None:
                 raise RuntimeError(f"PX4 exited during start-up (code {self.proc.returncode}):\n{self.log_tail()}")
+            if self.relay.poll() is not None:
+                raise RuntimeError(f"the ground-truth relay exited (code {self.relay.returncode})")
             if READY_LINE in self.log_text() and self.truth.latest() is not None:
                 return
             time.sleep(0.2)
@@ -316,19 +328,17 @@ class Px4Sitl:
         return out.stdout
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-                self.proc.wait(10.0)
-            except (ProcessLookupError, subprocess.TimeoutExpired):
+        for proc in (self.proc, self.relay):
+            if proc is not None and proc.poll() is None:
                 try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait(5.0)
-        for part in (self.truth, self.vision):
-            if part is not None:
-                part.close()
+                    os.killpg(proc.pid, signal.SIGTERM)
+                    proc.wait(10.0)
+                except (ProcessLookupError, subprocess.TimeoutExpired):
+                    try:
+                        os.killpg(proc.pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        pass
+                    proc.wait(5.0)
         if self._log_file is not None:
             self._log_file.close()
             self._log_file = None
@@ -340,3 +350,22 @@ class Px4Sitl:
     def __exit__(self, *exc) -> None:
         self.stop()
 
+
+def main(argv: list[str] | None = None) -> int:
+    """The ground-truth relay process (relay_truth), which Px4Sitl starts."""
+    import argparse
+
+    a = argparse.ArgumentParser(prog="python -m sitl_tests.px4_sitl", description=relay_truth.__doc__.split("\n")[0])
+    a.add_argument("--truth-port", type=int, required=True)
+    a.add_argument("--log", type=Path, required=True)
+    a.add_argument("--vision-port", type=int, default=None)
+    a.add_argument("--vision-noise", type=float, default=0.0)
+    args = a.parse_args(argv)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    relay_truth(args.truth_port, args.log, args.vision_port, args.vision_noise, stop=stop)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -15,6 +15,7 @@ import shutil
 import socket
 import struct
 import tempfile
+import threading
 import time
 from contextlib import contextmanager
 
@@ -376,3 +377,30 @@ def test_a_ground_station_hears_the_autopilot_before_the_companion(tmp_path):
             with RawClient(ports["gcs"], sysid=sysid) as late:
                 assert source(late.wait_msg("HEARTBEAT")) == (1, 1)
                 late.wait_msg("HEARTBEAT", lambda m: source(m) == (1, 191))
+
+
+def test_a_filter_stuck_past_its_budget_brakes_the_vehicle_while_relaying_and_heartbeats_go_on(tmp_path):
+    """The filter runs on the control thread with a time budget: while it hangs, the event loop sends
+    u = -k v on every tick, counts the overruns, and keeps relaying and sending heartbeats."""
+    with rig(tmp_path) as (vehicle, daemon, ports), RawClient(ports["gcs"]) as client:
+        client.wait_msg("ATTITUDE", timeout_s=30)
+        _offboard_with(client, daemon, (0.0, 0.5, 0.0))
+        real, stuck = daemon.safety_filter.filter, threading.Event()
+
+        def hanging(*args, **kwargs):
+            if stuck.is_set():
+                time.sleep(0.5)  # far past the 20 ms budget, as the slack QP once was
+            return real(*args, **kwargs)
+
+        daemon.safety_filter.filter = hanging
+        stuck.set()
+        since = client.mark()
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            time.sleep(0.05)
+        stuck.clear()
+        assert daemon.counters.decision_overruns >= 20  # every tick while stuck braked
+        assert len(client.messages("ATTITUDE", since)) > 20  # relaying went on
+        assert any(m.get_srcComponent() == 191 for m in client.messages("HEARTBEAT", since))
+        sp = vehicle.setpoint
+        assert sp is not None and sp.accel_ned[1] <= 0.0  # the vehicle was told to brake, not the +0.5 asked

@@ -1,15 +1,15 @@
 """The push flights of the PX4 SITL suite, on the simulated vehicle calibrated against PX4 (px4_sih), in CI.
 
-The same MAVSDK pilot and daemon as sitl_tests/test_px4_sitl.py (sitl_tests.push_flights), so they fail the
-same way without PX4: on the px4_sih profile the filter's double-integrator barrier lets the robot sphere
-into the obstacle (issue 14), on the ideal vehicle it holds. Judged on the simulator's ground truth.
+The same MAVSDK pilot and daemon as sitl_tests/test_px4_sitl.py (sitl_tests.push_flights), so what fails on
+PX4 for the vehicle's dynamics fails here too without PX4 (the paper's double-integrator filter let the
+robot sphere into every obstacle on this profile). Judged on the simulator's ground truth.
 """
 
 from __future__ import annotations
 
 import pytest
 
-from sitl_tests.push_flights import CASES, ISSUE_14, SimFlightVehicle, fly, fly_without_companion, sim_vehicle
+from sitl_tests.push_flights import CASES, SimFlightVehicle, fly, fly_without_companion, sim_vehicle
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -21,12 +21,23 @@ def px4_like(tmp_path):
     vehicle.stop()
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=ISSUE_14, strict=False))
-                                  for n in CASES])
-def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(px4_like, name, push_report):
-    result = fly(CASES[name], px4_like)
-    push_report(result.line())
-    assert result.safe(), result.line()
+@pytest.fixture(scope="module", params=list(CASES))
+def pushed(request, tmp_path_factory):
+    """One 30 s push of each case on a fresh px4_sih vehicle, the daemon in this process."""
+    vehicle = sim_vehicle(tmp_path_factory.mktemp(request.param), "px4_sih")
+    try:
+        return fly(CASES[request.param], SimFlightVehicle(vehicle, "px4_sih"))
+    finally:
+        vehicle.stop()
+
+
+def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed, push_report):
+    push_report(pushed.line())
+    assert pushed.clear(), pushed.line()
+
+
+def test_the_pushed_vehicle_settles_at_the_obstacle(pushed):
+    assert pushed.settled(), pushed.line()
 
 
 def test_on_the_ideal_vehicle_the_same_push_holds(tmp_path, push_report):

@@ -23,7 +23,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_tests.px4_sitl import ENABLE_HINT, Px4Sitl, build_dir
-from sitl_tests.push_flights import ISSUE_14, CASES, Px4FlightVehicle, daemon_between, fly, fly_without_companion
+from sitl_tests.push_flights import CASES, Px4FlightVehicle, daemon_between, fly, fly_without_companion
 from sitl_tests.vehicle_testing import RawClient, wait_until
 
 if build_dir() is None:
@@ -45,12 +45,35 @@ def _source(m) -> tuple[int, int]:
 
 # -- pushes ---------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=ISSUE_14, strict=False))
-                                  for n in CASES])
-def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(px4, name, push_report):
-    result = fly(CASES[name], Px4FlightVehicle(px4))
-    push_report(result.line())
-    assert result.safe(), result.line()
+#: Push cases known to fail on PX4 SITL, and why, as measured (closing note of issue 14); xfail, not hidden.
+TOUCHES = {
+    "wall_0": "issue 14: on PX4 SITL the robot sphere stays off the wall but uses ~65 % of eps (at most 50 % asked)",
+    "corner": "issue 14: on PX4 SITL the robot sphere touches a wall of the corner (-6 cm) and oscillates",
+    "ceiling": "issue 14: on PX4 SITL the robot sphere stays off the ceiling but uses ~70 % of eps",
+    "floor": "issue 14: on PX4 SITL the robot sphere touches the floor (-2 cm): the push-out skips what it rests on",
+}
+UNSETTLED = ("issue 14: on PX4 SITL the vehicle wanders at ~0.08-0.1 m/s towards and away from the obstacle "
+             "(as it does in free flight under acceleration setpoints), above the 5 cm/s asked")
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def pushed(request, tmp_path_factory):
+    """One 30 s push of each case on a fresh PX4 SITL with `safer-splat run` as the companion."""
+    work = tmp_path_factory.mktemp(request.param)
+    with Px4Sitl(build_dir(), log_path=work / "px4.log") as sitl:
+        return fly(CASES[request.param], Px4FlightVehicle(sitl), workdir=work / "daemon")
+
+
+def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed, push_report, request):
+    if pushed.case in TOUCHES:
+        request.applymarker(pytest.mark.xfail(reason=TOUCHES[pushed.case], strict=False))
+    push_report(pushed.line())
+    assert pushed.clear(), pushed.line()
+
+
+def test_the_pushed_vehicle_settles_at_the_obstacle(pushed, request):
+    request.applymarker(pytest.mark.xfail(reason=UNSETTLED, strict=False))
+    assert pushed.settled(), pushed.line()
 
 
 def test_without_the_companion_the_same_pilot_flies_into_the_wall(px4, push_report):
