@@ -65,8 +65,8 @@ class Sample:
 @contextmanager
 def _prior_map_loopback(out: Path, scene: str, seed: int, record):
     """The vehicle and the daemon with the scene's synthetic splat map loaded at start (no sensors)."""
-    from sitl_tests.dynamics import DynamicsConfig
-    from sitl_tests.online_loopback import free_udp_port
+    from sitl_tests.dynamics import profile
+    from sitl_tests.online_loopback import LOOPBACK_PROFILE, free_udp_port
     from sitl_tests.scenes import load_scene
     from sitl_tests.vehicle import SimVehicle, VehicleConfig
 
@@ -74,7 +74,7 @@ def _prior_map_loopback(out: Path, scene: str, seed: int, record):
     vehicle = SimVehicle(VehicleConfig(
         mavlink_url="udpin:127.0.0.1:0", log_path=str(out / "truth.csv"), scene_name=scene,
         initial_position_ned_m=spawn, start_armed=True, disarm_preflight_s=0.0,
-        dynamics=DynamicsConfig(process_noise_mps_sqrt_s=0.05, seed=seed), sensor_seed=seed,
+        dynamics=profile(LOOPBACK_PROFILE, process_noise_mps_sqrt_s=0.05, seed=seed), sensor_seed=seed,
         pos_noise_m=0.005, vel_noise_mps=0.01,
     )).start()
     gcs_port = free_udp_port()

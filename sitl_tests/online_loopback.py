@@ -29,6 +29,11 @@ from .vehicle_pose import PosedSimVehicle
 from .vehicle_testing import wait_until
 
 
+#: The loopback's vehicle: the simulator calibrated against PX4 SITL (sitl_tests.dynamics); "ideal" is the
+#: double integrator the loopback was first built on.
+LOOPBACK_PROFILE = "px4_sih"
+
+
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -62,7 +67,7 @@ class _Thread:
 
 @contextmanager
 def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: float = 0.01, sensor_hz: float = 5.0,
-                    spawn=None, pos_noise_m: float = 0.005, recorder=None, vehicle_profile: str = "ideal",
+                    spawn=None, pos_noise_m: float = 0.005, recorder=None, vehicle_profile: str = LOOPBACK_PROFILE,
                     **daemon_overrides):
     """Vehicle (dynamics `vehicle_profile`, see sitl_tests.dynamics; logs ground truth to
     out_dir/truth.csv) + sensor server + daemon (empty map, online mapping; `recorder` sees every
