@@ -166,9 +166,11 @@ class ControlCore:
                         d = self.predictor.disturbance
                         if local_setpoint_kind(setpoint.type_mask) != "acceleration_setpoint":
                             # The tracking law is the velocity loop now (PX4 runs none under acceleration
-                            # setpoints): it cancels the vehicle's estimated extra acceleration, as PX4's own
-                            # velocity integrator would, so a zero velocity setpoint holds.
-                            u_des = u_des - d
+                            # setpoints): it cancels the modelled drag and the vehicle's estimated extra
+                            # acceleration, as PX4's own velocity integrator would, so a velocity setpoint
+                            # is reached (gain k and drag c alone reach k / (k + c) of it: 2/3 on PX4 SIH)
+                            # and a zero one holds.
+                            u_des = u_des + self.predictor.model.drag_per_s * vs.velocity_ned - d
                     # Resting (not known to be in the air): no push-out off the surface it rests on.
                     resting = self.intake.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR
                     result = self.filter.filter(p, v, u_des, d, resting)

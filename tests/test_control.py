@@ -298,3 +298,29 @@ def test_a_velocity_setpoint_cancels_the_vehicles_estimated_extra_acceleration()
     np.testing.assert_allclose(cmd.u_des_ned, [0.0, 0.0, 0.0])  # the pilot's demand, as reported
     cmd, _ = core.on_setpoint(accel((0.0, 0.0, 0.0)), 0.02)
     np.testing.assert_allclose(cmd.u_ned, [0.0, 0.0, 0.0])
+
+
+def test_a_velocity_setpoint_is_reached_on_a_vehicle_with_drag():
+    """Closed loop with the vehicle the model describes (dv/dt = u - c v, c = 1 /s): the tracking law
+    cancels the drag, so 1.5 m/s is reached; k (v_sp - v) alone would level off at k / (k + c) of it."""
+    from filter.actuation import ActuationModel, StatePredictor
+
+    drag = 1.0
+    core = ControlCore(SafetyFilter(combine(wall(50.0, (-1, 1), (-2, 0))), FilterConfig()),
+                       SafetyStateMachine(0.5, 0.2, 1.5), StateIntake(),
+                       GAINS, predictor=StatePredictor(ActuationModel(0.0, 0.0, 0.0, drag)))
+    core.map_ready = True
+    mask = 0b1101_1100_0111  # velocity only
+    forward = mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, mask,
+                                                                     0, 0, 0, 1.5, 0, 0, 0, 0, 0, 0, 0)
+    p, v, dt = np.array([0.0, 0.0, -1.0]), np.zeros(3), 0.005
+    for k in range(1200):  # 6 s, the setpoint at 20 Hz, the vehicle integrated finely
+        t = k * dt
+        core.intake.update(odometry(tuple(p), tuple(v)), t)
+        if k % 10 == 0:
+            cmd, _ = core.on_setpoint(forward, t)
+            core.sent(t, cmd.u_ned)
+        p, v = p + v * dt, v + (cmd.u_ned - drag * v) * dt
+    assert v[0] == pytest.approx(1.5, abs=0.02)
+    k_vel = GAINS.velocity_tracking_gain_per_s
+    assert abs(v[0] - 1.5 * k_vel / (k_vel + drag)) > 0.3  # what the uncompensated law reaches
