@@ -31,9 +31,10 @@ acceleration and yaw fields are NED already. The result is handled as a LOCAL_NE
 Frames: MAV_FRAME_LOCAL_NED as is; MAV_FRAME_BODY_NED rotated into NED with the vehicle attitude
 (body -> NED). Any other frame, the force bit, or a non-finite value in a used field is refused.
 Tracking laws (gains from config `control`): velocity u = k_v (v_sp - v) + a_ff; position
-v_cmd = k_p (p_sp - p) + v_ff, then u = k_v (v_cmd - v) + a_ff. Every converted demand goes through
-the filter like an acceleration setpoint; nothing that moves the vehicle is forwarded unfiltered
-unless the config says "pass" for it.
+v_cmd = k_p (p_sp - p) + v_ff, then u = k_v (v_cmd - v) + a_ff. The control core adds the vehicle's
+modelled drag c v and subtracts its estimated extra acceleration d (`ControlCore.tick`). Every
+converted demand goes through the filter like an acceleration setpoint; nothing that moves the
+vehicle is forwarded unfiltered unless the config says "pass" for it.
 """
 
 from __future__ import annotations

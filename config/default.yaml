@@ -150,7 +150,8 @@ control:
   brake_hover_s: 1.5
   # k of the braking command u = -k v used on stale odometry and when braking to hover, 1/s, in (0, 100].
   brake_gain_per_s: 2.0
-  # Velocity setpoints become u = k (v_sp - v) (then filtered). 1/s, in (0, 100].
+  # Velocity setpoints become u = k (v_sp - v) + c v - d (c: actuation_drag_per_s; d: the disturbance
+  # estimate below), then filtered. 1/s, in (0, 100].
   velocity_tracking_gain_per_s: 2.0
   # Position setpoints become a velocity demand k (p_sp - p), then tracked as above. 1/s, in (0, 100].
   position_tracking_gain_per_s: 1.0
