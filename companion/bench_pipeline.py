@@ -24,7 +24,8 @@ daemon process, with no change to the daemon: its `SafetyFilter.filter`, `Contro
 * filter step: the time of each `filter` call (safety tick and setpoint path alike), ms;
 * safety tick: the intervals between successive periodic safety-tick evaluations (`tick` calls other
   than the one a newly accepted setpoint asks for at once) against the configured period; jitter =
-  interval - period;
+  interval - period. A tick whose decision did not come within the budget braked without one and is
+  not among them: those are counted as decision overruns;
 * snapshot age at the filter, at each filter step: seconds since the map it filters against was
   swapped in (`Daemon._map_time`), and for the online map the age of its newest keyframe (vehicle
   clock through the TIMESYNC offset) at that moment;
@@ -204,9 +205,11 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
             if client.set_offboard().result != mavlink.MAV_RESULT_ACCEPTED:
                 raise RuntimeError("the vehicle refused offboard")
             mapping_before = daemon.perception.counters().get("mapping", {})
+            overruns_before = daemon.counters.decision_overruns
             probe.recording = True
             time.sleep(seconds)
             probe.close()
+            overruns = daemon.counters.decision_overruns - overruns_before
             mapping_after = daemon.perception.counters().get("mapping", {})
             map_size = daemon.safety_filter.map_size
             back_off(client, vehicle, (-1.0, 0.0, 0.0), seconds=BACK_OFF_S)
@@ -239,6 +242,7 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
         "tick_interval_ms": _stats(intervals, 1e3),
         "tick_jitter_abs_ms": _stats(np.abs(intervals - period_s), 1e3),
         "ticks_late_over_period": int(np.sum(intervals > 2.0 * period_s)),
+        "decision_overruns": int(overruns),
         "gc_collections": len(probe.gc_pauses),
         "gc_full_collections": sum(1 for g, _ in probe.gc_pauses if g == 2),
         "gc_max_pause_ms": max((ms for _, ms in probe.gc_pauses), default=0.0),
@@ -345,6 +349,7 @@ def format_table(report: dict) -> str:
     for k in ("p50", "p99", "max"):
         row(f"tick |jitter| {k} ms", lambda r, k=k: _f(r["tick_jitter_abs_ms"], k, "{:.2f}"))
     row("ticks > 2 periods apart", lambda r: str(r["ticks_late_over_period"]))
+    row("decision overruns (braked)", lambda r: f"{r['decision_overruns']}")
     row("GC runs / full (gen 2)", lambda r: f"{r['gc_collections']} / {r['gc_full_collections']}")
     row("GC longest pause ms", lambda r: f"{r['gc_max_pause_ms']:.1f}")
     row("GC longest full pause ms", lambda r: f"{r['gc_full_max_pause_ms']:.1f}" if r["gc_full_collections"] else "n/a")
