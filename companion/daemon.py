@@ -419,11 +419,15 @@ class Daemon:
                 if not fut.done():
                     fut.set_result(None)
             sdnotify.watchdog()
-            deadline += period
+            now = self.clock()
+            # A setpoint's own decision, before the deadline, leaves the schedule alone: moving the deadline
+            # on then left up to two periods between decisions (at 20 Hz setpoints the scheduled decisions
+            # came ~38 ms apart instead of 20).
+            if now >= deadline:
+                deadline += period
+                if deadline < now - period:  # fell behind (a stall): restart the schedule instead of bursting
+                    deadline = now
             delay = deadline - self.clock()
-            if delay < -period:  # fell behind (a stall): restart the schedule instead of bursting
-                deadline = self.clock()
-                delay = 0.0
             if delay > 0:
                 try:
                     await wait_for(self._decide_now.wait(), delay)
