@@ -45,14 +45,14 @@ def _source(m) -> tuple[int, int]:
 
 # -- pushes ---------------------------------------------------------------------------------------
 
-#: Push cases known to fail on PX4 SITL, and why, as measured in the last two runs (closing note of issue 14);
-#: xfail, not hidden. wall_0 passed in the last run (+5.1 cm, eps unused) but used 65 % of eps in the one before.
+#: Push cases known to fail on PX4 SITL, and why, as measured in the last runs (closing note of issue 14); xfail,
+#: not hidden. wall_0 passed the last two (eps 0 % and 21 % used) but used 65 % of eps in the one before.
 TOUCHES = {
-    "wall_0": "issue 14: on PX4 SITL the robot sphere stays off the wall; eps used 65 % and 0 % in two runs "
+    "wall_0": "issue 14: on PX4 SITL the robot sphere stays off the wall; eps used 65, 0 and 21 % in three runs "
               "(at most 50 % asked)",
-    "corner": "issue 14: on PX4 SITL the robot sphere touches a wall of the corner (-7 and -2 cm in two runs) and "
+    "corner": "issue 14: on PX4 SITL the robot sphere touches a wall of the corner (-7, -2 and -5 cm in three runs) and "
               "the commands flip ~1 /s",
-    "ceiling": "issue 14: on PX4 SITL the robot sphere stays off the ceiling (+1.2 cm) but uses 74-76 % of eps",
+    "ceiling": "issue 14: on PX4 SITL the robot sphere stays off the ceiling (+1.2-2.4 cm) but uses 52-76 % of eps",
     "floor": "issue 14: on PX4 SITL the robot sphere stays off the floor (+0.3 cm) but uses 94 % of eps",
 }
 UNSETTLED = ("issue 14: on PX4 SITL the vehicle wanders at 0.08-0.26 m/s towards and away from the obstacle "
