@@ -153,7 +153,7 @@ class DaemonCounters:
     setpoints_filtered: int = 0
     setpoints_modified: int = 0  # commands sent that differ from the pilot's demand
     stale_setpoints: int = 0  # setpoints dropped: older than control.setpoint_timeout_s when taken
-    decision_overruns: int = 0  # ticks that braked: no decision within the budget
+    decision_overruns: int = 0  # ticks that braked: no decision within the budget, or it failed
     refused: dict = field(default_factory=dict)
     commands_sent: int = 0
     state_messages: int = 0
@@ -445,6 +445,9 @@ class Daemon:
             return await wait_for(asyncio.wrap_future(future), self._decision_budget_s)
         except asyncio.TimeoutError:
             return self._overrun(now, f"no decision within {self._decision_budget_s * 1e3:.0f} ms")
+        except Exception as exc:  # noqa: BLE001 - a failed decision brakes, never leaves the last command on
+            log.error("decision_failed", error=f"{type(exc).__name__}: {exc}", exc_info=True)
+            return self._overrun(now, f"the decision failed ({type(exc).__name__})")
 
     def _overrun(self, now: float, why: str) -> Command:
         self.counters.decision_overruns += 1

@@ -324,3 +324,25 @@ def test_a_velocity_setpoint_is_reached_on_a_vehicle_with_drag():
     assert v[0] == pytest.approx(1.5, abs=0.02)
     k_vel = GAINS.velocity_tracking_gain_per_s
     assert abs(v[0] - 1.5 * k_vel / (k_vel + drag)) > 0.3  # what the uncompensated law reaches
+
+
+def test_a_decision_that_raises_brakes_the_vehicle_and_is_counted():
+    """core.tick raising on the control thread (a bug, a corrupt state) must not leave the vehicle on its last
+    command: the tick gets the braking command u = -k v, counted as an overrun."""
+    import asyncio
+
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14987"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14986"}]})
+    daemon = Daemon(cfg, None)
+    daemon.core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), daemon.clock())
+
+    def broken(now_s):
+        raise RuntimeError("corrupt state")
+
+    daemon.core.tick = broken
+    cmd = asyncio.run(daemon._decide(daemon.clock()))
+    assert cmd.state is SafetyState.BRAKING and cmd.u_ned[0] < 0  # against the 1 m/s, not the last command
+    assert daemon.counters.decision_overruns == 1
