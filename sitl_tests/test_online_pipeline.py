@@ -47,7 +47,9 @@ VELOCITY_ONLY_MASK = POS_BITS | ACC_BITS | YAW_BIT | YAW_RATE_BIT
 @pytest.mark.parametrize("scene,seed,spawn,velocity,seconds,min_x_m", [
     # Through the 1.2 m gate 3 m ahead, on a line 0.35 m off its centre: the sphere (0.25 m) would
     # graze the hole's edge, the barrier (0.30 m) must steer it in.
-    ("gate", 2, (0.0, 0.35, -1.5), (1.5, 0.0, 0.0), 6.0, 3.6),
+    # 8 s: with keyframes dropped under CI load the speed governor slows the approach (through the gate
+    # but at x 3.52 m after 6 s in one clean-clone run).
+    ("gate", 2, (0.0, 0.35, -1.5), (1.5, 0.0, 0.0), 8.0, 3.6),
     # Straight at a 4 cm pole 2 m ahead (the others, 1.5 - 3 cm radius, stand 2.8 - 4.8 m away): aimed
     # at its axis, the vehicle stops in front of it (the minimally invasive filter removes only the
     # closing part of the command, and none is left), its surface 0.3 m ahead of the pole's face.
