@@ -127,6 +127,17 @@ filter:
   # m/s^2, in [0, accel_limit_mps2]: the barrier keeps tracking_error / (alpha beta) more room, the
   # standoff a constant error that large would carry a held vehicle in by. 0.45 holds PX4 SITL's.
   tracking_error_mps2: 0.45
+  # Bounds on the error of the state estimate the daemon filters on (PX4's EKF2 output): position, m, and
+  # velocity, m/s, each in [0, 1]. The barrier keeps estimate_error + (alpha + beta) / (alpha beta) x
+  # velocity error more room: what errors that large would carry a held vehicle in by. The EKF's own
+  # covariance is no bound (PX4 SITL's said 3 mm). 0 trusts the estimate: PX4 SITL with a VIO and EKF2 set
+  # up for it (README, 'Real PX4 SITL': 20 ms fusion horizon, EKF2_TAU_VEL 0.1) was within 3 cm and 4 cm/s
+  # RMS and needed none. With EKF2's default 200 ms horizon it was 8 cm and 0.1 m/s RMS off, an error that
+  # follows the vehicle's own accelerations: 0.02 and 0.06 here still let the corner push touch (-2 to -3
+  # cm); set EKF2 up for the VIO instead.
+  estimate_error_m: 0.0
+  # (see estimate_error_m)
+  estimate_velocity_error_mps: 0.0
   # A filter step that has not decided within this time brakes instead, s, > 0 (.inf: no budget).
   time_budget_s: 0.02
   # The infeasible fallback's slack QP takes at most this many rows (the most violated), integer >= 1.

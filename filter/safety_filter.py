@@ -95,6 +95,15 @@ class FilterConfig:
         carries a vehicle held by Eq. (11) delta / (alpha beta) into the barrier, so the barrier keeps
         that much more room (`robust_margin_m`), the steady-state form of an input-to-state-safe CBF
         (Kolathaya and Ames, 2018) that keeps the rows of Eq. (11), and with them the certified pruning.
+    estimate_error_m, estimate_velocity_error_mps: bounds on the error of the state estimate the filter is
+        given (m, m/s). The rows hold for the estimate, so the vehicle's true gap to a surface is the gap held
+        in the estimate less the position error, and a velocity error e along the normal acts as a damping
+        term's error: held by Eq. (11) near a surface (g'' + (alpha + beta) g' + alpha beta g = -(alpha +
+        beta) e), the vehicle is carried (alpha + beta) e / (alpha beta) in, and no further for any error
+        bounded by e (the loop's roots are -alpha and -beta: its impulse response is non-negative). The barrier keeps
+        both as room (`robust_margin_m`), the steady state of a measurement-robust CBF (Cosner et al., 2021).
+        An estimator's own covariance is no bound: PX4 SITL's EKF2 reported 3 mm while it was 4 cm and
+        0.2 m/s off the truth.
     """
 
     robot_radius_m: float = 0.25
@@ -115,6 +124,8 @@ class FilterConfig:
     recover_inside_barrier: bool = True
     push_out_limit_mps2: float = 1.0
     tracking_error_mps2: float = 0.45
+    estimate_error_m: float = 0.0
+    estimate_velocity_error_mps: float = 0.0
     time_budget_s: float = 0.02
     slack_max_rows: int = 128
 
@@ -155,18 +166,24 @@ class FilterConfig:
         d = self.tracking_error_mps2
         need(isinstance(d, (int, float)) and math.isfinite(d) and 0 <= d <= self.accel_limit_mps2,
              "tracking_error_mps2", "a finite number in [0, accel_limit_mps2]")
+        for name in ("estimate_error_m", "estimate_velocity_error_mps"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 1, name, "a finite number in [0, 1]")
 
     @classmethod
     def paper(cls, **overrides) -> "FilterConfig":
         """The paper's filter for a double integrator whose acceleration is the command: Eq. (11)'s
         push-out unbounded, no margin for a tracking error, no time budget (the study of issue 7)."""
-        return cls(**{"push_out_limit_mps2": 1e9, "tracking_error_mps2": 0.0, "time_budget_s": math.inf,
+        return cls(**{"push_out_limit_mps2": 1e9, "tracking_error_mps2": 0.0, "estimate_error_m": 0.0,
+                      "estimate_velocity_error_mps": 0.0, "time_budget_s": math.inf,
                       **overrides})
 
     @property
     def robust_margin_m(self) -> float:
-        """The room the barrier keeps for tracking_error_mps2, m (see the field)."""
-        return self.tracking_error_mps2 / (self.alpha * self.beta)
+        """The room the barrier keeps for the tracking and estimate errors, m (see the fields)."""
+        k = self.alpha * self.beta
+        return (self.tracking_error_mps2 + (self.alpha + self.beta) * self.estimate_velocity_error_mps) / k \
+            + self.estimate_error_m
 
 
 @dataclass
@@ -400,6 +417,8 @@ class _Step:
         self.u_box = np.clip(ud, -lim, lim)
         self.box_status = "unchanged" if np.array_equal(self.u_box, ud) else "clipped"
         self.p_f = self.robot.to_filter_frame(p)
+        #: The robot inflated by eps only, filter frame (beyond_recovery).
+        self.hard_rho = self.robot.rho - self.c.robust_margin_m * self.robot.min_stretch
         self.v_f = self.robot.to_filter_frame(v)
         self.cache = _RowCache(m)
         self._balls: list[tuple[np.ndarray, float, np.ndarray]] = []
@@ -607,7 +626,7 @@ class _Step:
         return res
 
     def beyond_recovery(self) -> bool:
-        """True if the robot cannot stop before the barrier of an ellipsoid it is outside the barrier of.
+        """True if the robot cannot stop before the buffer eps of an ellipsoid it is outside of.
 
         Eq. (11) protects states in the invariant set of the second-order barrier; there the closing
         speed c towards an ellipsoid obeys c <= beta (d - rho^2) / (2 sqrt(d)), below the stopping
@@ -618,12 +637,16 @@ class _Step:
 
             gap > 0 and c^2 > 2 a_brake gap + tol^2,
 
-        a_brake being the deceleration the box guarantees in any direction less the disturbance. Inside the
-        barrier (gap <= 0) the rows decide (with the push-out of recover_inside_barrier): braking at the limit
-        there, on and off as the closing speed crossed tol, drove a limit cycle against a wall on PX4, whose
-        acceleration lags the command. Only ellipsoids within
+        a_brake being the deceleration the box guarantees in any direction less the disturbance, and gap the
+        distance to the robot inflated by eps only: the robust margin (FilterConfig.robust_margin_m) is room
+        the tracking and estimate errors may carry the vehicle into, which the rows' push-out takes back
+        (filter frame: margin times the smallest stretch, a lower bound). Measured to the barrier itself,
+        the rule fired on the estimate's velocity noise wherever a pushed vehicle sat at the barrier (c > tol
+        at gap ~ 0) and kicked it off at the limit, a limit cycle on PX4 SITL; inside the barrier the gap and
+        with it the speed that triggers shrink to the buffer's edge. Beyond it (gap <= 0) the rows decide
+        (with the push-out of recover_inside_barrier). Only ellipsoids within
         rho + (|v|^2 - tol^2) / (2 a_brake) can qualify; among those, a bounding-sphere bound
-        (gap >= |p - mu| - R - rho, and the direction to the closest point lies within
+        (gap >= |p - mu| - R - rho + margin, and the direction to the closest point lies within
         asin(R / |p - mu|) of the direction to mu) discards most before the exact test, so every
         variant applies the same exact rule.
         """
@@ -664,7 +687,7 @@ class _Step:
             spread = np.arcsin(np.clip(radii / dist_c, 0.0, 1.0))
         angle = np.where(dist_c > radii, np.maximum(np.arccos(cos_to_centre) - spread, 0.0), 0.0)
         closing_bound = speed * np.cos(angle)
-        gap_bound = np.maximum(dist_c - radii - robot.rho, 0.0)
+        gap_bound = np.maximum(dist_c - radii - self.hard_rho, 0.0)
         excess = closing_bound * closing_bound - 2.0 * a_brake * gap_bound - tol * tol
         qualify = np.flatnonzero(excess > 0)
         maybe = idx[qualify[np.argsort(-excess[qualify], kind="stable")]]  # the likeliest first
@@ -674,7 +697,7 @@ class _Step:
             a_f = self.cache.a_filter[pos][outside]  # 2 (p - y*) in the filter frame
             dist = 0.5 * qp.row_norms(a_f)
             closing = -(a_f @ self.v_f) / np.maximum(2.0 * dist, 1e-300)
-            gap = dist - robot.rho
+            gap = dist - self.hard_rho
             if np.any((gap > 0) & (closing > 0) & (closing * closing > 2.0 * a_brake * gap + tol * tol)):
                 return True
         return False

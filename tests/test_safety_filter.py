@@ -428,6 +428,48 @@ def test_the_tracking_error_margin_holds_a_pushed_vehicle_farther_out_by_delta_o
         assert (gap >= -1e-3) == outside, (margin, gap)
 
 
+def test_the_estimate_error_margin_holds_a_vehicle_whose_estimate_lags_outside_the_buffer():
+    """The filter sees a state estimate e_p behind and e_v slower towards a wall than the vehicle is: held at
+    the box push by Eq. (11), the vehicle settles e_p + (alpha + beta) e_v / (alpha beta) inside the barrier
+    of r + eps (the closed form); with those bounds as the margin it stays outside."""
+    x_wall = 2.0 - 0.002  # the wall's splats are 4 mm thick
+    emap = combine(wall(2.0, (-1.5, 1.5), (-2.5, -0.5), spacing=0.04))
+    e_p, e_v = 0.03, 0.06
+    cfg0 = FilterConfig(tracking_error_mps2=0.0, time_budget_s=math.inf)
+    expected_in = e_p + (cfg0.alpha + cfg0.beta) * e_v / (cfg0.alpha * cfg0.beta)
+    for cfg in (cfg0, FilterConfig(tracking_error_mps2=0.0, estimate_error_m=e_p, estimate_velocity_error_mps=e_v,
+                                   time_budget_s=math.inf)):
+        assert cfg.robust_margin_m == pytest.approx(0.0 if cfg is cfg0 else expected_in)
+        sf = SafetyFilter(emap, cfg)
+        p, v, dt = np.array([0.5, 0.0, -1.5]), np.zeros(3), 0.005
+        for _ in range(3000):
+            u = sf.filter(p - [e_p, 0, 0], v - [e_v, 0, 0], np.array([5.0, 0.0, 0.0])).u
+            p, v = p + v * dt + 0.5 * u * dt * dt, v + u * dt
+        gap = x_wall - p[0] - (cfg.robot_radius_m + cfg.epsilon_m)
+        if cfg is cfg0:
+            assert gap == pytest.approx(-expected_in, abs=0.004), gap
+        else:
+            assert gap >= -1e-3, gap
+
+
+def test_braking_at_the_limit_waits_for_the_buffer_not_the_margin():
+    """The robust margin is room errors may carry the vehicle into: at the barrier a closing speed above the
+    tolerance is left to the rows; 1 cm from the buffer eps the same rule brakes at the limit (the stopping
+    bound sqrt(2 a gap) is below the speed)."""
+    x_wall = 1.0 - 0.002
+    emap = combine(wall(1.0, (-1, 1), (-2, 0)))
+    cfg = FilterConfig()
+    assert cfg.robust_margin_m == pytest.approx(0.05)
+    at_barrier = x_wall - (cfg.robot_radius_m + cfg.epsilon_m + cfg.robust_margin_m)
+    res = SafetyFilter(emap, cfg).filter([at_barrier, 0.0, -1.0], [0.3, 0.0, 0.0], [2.0, 0.0, 0.0])
+    assert res.status == "filtered" and res.u[0] < 0, res
+    near_buffer = x_wall - (cfg.robot_radius_m + cfg.epsilon_m + 0.01)
+    res = SafetyFilter(emap, cfg).filter([near_buffer, 0.0, -1.0], [0.5, 0.0, 0.0], [2.0, 0.0, 0.0])
+    assert res.status == "braking: cannot stop before the barrier", res
+    slow = SafetyFilter(emap, cfg).filter([near_buffer, 0.0, -1.0], [0.3, 0.0, 0.0], [2.0, 0.0, 0.0])
+    assert not slow.status.startswith("braking"), slow  # 0.3^2 < 2 * 5 * 0.01 + 0.1^2
+
+
 @pytest.mark.parametrize("height_m", [0.0, 0.001, -0.01])
 def test_a_vehicle_resting_in_the_floor_splats_takes_off_on_a_climb_command(height_m):
     """Landed, its centre in the floor's (2 mm thick) splats, give or take its estimate: a zero command
