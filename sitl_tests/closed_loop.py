@@ -2,8 +2,9 @@
 
 `fly_case(case, profile)` flies a push case (sitl_tests.push_flights) with no sockets and no wall clock:
 the vehicle's dynamics (sitl_tests.dynamics, any profile) step at their physics rate; the state reaches
-the daemon's `ControlCore` as ODOMETRY at `odometry_hz` with `odometry_latency_s` of age and white
-position / velocity noise (what PX4's EKF gave with the harness's VIO: about 1-2 cm, 12 ms); the pilot's
+the daemon's `ControlCore` as ODOMETRY at `odometry_hz` with `odometry_latency_s` of age and the errors of
+an estimator's output (`estimate`: by default what PX4's EKF2 got wrong with the harness's VIO,
+px4_telemetry.PX4_SIH_ESTIMATE_ERROR, correlated over tenths of a second); the pilot's
 law (`push_flights.pilot_accel`, from the odometry) sends acceleration setpoints at 20 Hz; the control
 core's safety tick runs at `tick_hz`; each command reaches the vehicle the next physics step. It uses the
 filter, the control core and the daemon's configuration as `safer-splat run` does, and judges the flight
@@ -28,6 +29,7 @@ from companion.state_intake import StateIntake
 from filter import SafetyFilter
 
 from .dynamics import Dynamics, profile
+from .px4_telemetry import PX4_SIH_ESTIMATE_ERROR, EstimateError, GaussMarkov
 from .push_flights import (ALTITUDE_M, CASES, CLIMB_MPS, HOVER_S, PILOT_RATE_HZ, PUSH_S, PilotLog, PushCase,
                            PushResult, Trace, judge, pilot_accel)
 
@@ -36,12 +38,11 @@ _NAN21 = [math.nan] * 21
 
 @dataclass(frozen=True)
 class LoopTiming:
-    """Rates (Hz), the odometry's age (s) and its white noise (1 sigma: m, m/s)."""
+    """Rates (Hz), the odometry's age (s) and its error."""
 
     odometry_hz: float = 50.0
     odometry_latency_s: float = 0.012
-    position_noise_m: float = 0.01
-    velocity_noise_mps: float = 0.02
+    estimate: EstimateError = PX4_SIH_ESTIMATE_ERROR
     tick_hz: float = 50.0
 
 
@@ -79,6 +80,9 @@ def fly_case(case: PushCase, profile_name: str = "px4_sih", seed: int = 0, push_
     core = control_core(cfg, case)
     dyn = Dynamics(profile(profile_name, seed=seed))
     rng = np.random.default_rng(seed + 1000)
+    e = timing.estimate
+    position_error = GaussMarkov(e.position_m, e.position_correlation_s, rng)
+    velocity_error = GaussMarkov(e.velocity_mps, e.velocity_correlation_s, rng)
     dt = dyn.config.dt_s
     odo_every = max(1, round(1.0 / (timing.odometry_hz * dt)))
     tick_every = max(1, round(1.0 / (timing.tick_hz * dt)))
@@ -99,8 +103,9 @@ def fly_case(case: PushCase, profile_name: str = "px4_sih", seed: int = 0, push_
         history.append((dyn.state.p_ned.copy(), dyn.state.v_ned.copy()))
         if k % odo_every == 0 and len(history) > lag_steps:
             p_old, v_old = history[-1 - lag_steps]
-            est["p"] = p_old + rng.normal(0.0, timing.position_noise_m, 3)
-            est["v"] = v_old + rng.normal(0.0, timing.velocity_noise_mps, 3)
+            est["p"] = p_old + position_error.at(t)
+            est["v"] = v_old + velocity_error.at(t)
+            log.estimates.append((t, est["p"], est["v"]))
             core.intake.update(_odometry(est["p"], est["v"]), t)
             # PX4's land detector, as EXTENDED_SYS_STATE tells the daemon.
             core.intake.landed_state = (mavlink.MAV_LANDED_STATE_IN_AIR if dyn.state.p_ned[2] < -0.05

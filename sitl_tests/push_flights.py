@@ -20,15 +20,23 @@ offboard (PX4 holds). The cases (`CASES`):
 
 The incidence cases fly at 2 m/s so that 30 s of sliding stays on a wall of reasonable size.
 
-`fly(case, vehicle)` returns a `PushResult`: the minimum ground-truth clearance of the robot sphere
-(FilterConfig.robot_radius_m) to the true scene from the end of the take-off to the end of the push, the share of the margin eps
-used, the worst speed toward or away from the obstacle once at it (the normal velocity averaged over 0.5 s,
-from 3 s after first coming within 0.2 m of it, or within 0.1 m of the push's closest approach, to the end
-of the push; the instantaneous peak is reported beside it: PX4's attitude jitter moves a hovering vehicle at
-up to ~0.1 m/s for a few tenths of a second, while a limit cycle against a wall shows in the average), the sign changes per second of the command sent along the push (a filter that
-brakes and lets go in turn flips it), and
-whether the body centre ever reached the obstacle's surface. `result.safe()` is the safety case of
-SPEC section 8: clearance >= 0, at most half of eps used, settled below 5 cm/s.
+`fly(case, vehicle)` returns a `PushResult`:
+- the minimum ground-truth clearance of the robot sphere (FilterConfig.robot_radius_m) to the true scene from
+  the end of the take-off to the end of the push, and the share of the margin eps used;
+- the worst speed toward or away from the obstacle once at it: the normal velocity averaged over 0.5 s, from
+  3 s after first coming within 0.2 m of it (or within 0.1 m of the push's closest approach) to the end of the
+  push. The instantaneous peak is reported beside it (PX4's attitude jitter moves a hovering vehicle at up to
+  ~0.1 m/s for a few tenths of a second, while a limit cycle against a wall shows in the average), and so is
+  the same figure on the axes the pilot holds: how much the vehicle wanders with nothing in the way, the
+  floor that acceleration setpoints and the estimate's error leave;
+- the sign changes per second of the command sent along the push (a filter that brakes and lets go in turn
+  flips it), and whether the body centre ever reached the obstacle's surface;
+- how far the vehicle's own estimate (which the daemon filters on) was from the truth during the push: the
+  largest position error and the RMS velocity error, from the estimates the pilot received (a few ms later
+  than the daemon: at 5 m/s^2 a 10 ms skew reads as 5 cm/s).
+
+`result.safe()` is the safety case of SPEC section 8: clearance >= 0, at most half of eps used, settled
+below 5 cm/s.
 """
 
 from __future__ import annotations
@@ -61,6 +69,11 @@ SETTLE_AFTER_S = 3.0
 SETTLED_MPS = 0.05
 SPEED_WINDOW_S = 0.5
 SIGN_DEADBAND_MPS2 = 1.0  # a swing across +-1 m/s^2 (a fifth of the box): braking and letting go, not noise
+# A limit cycle against the obstacle, as the filter drove on PX4 SITL before (0.2-0.3 m/s at the wall, command
+# flips at ~1 /s), as opposed to the wander the estimate's error leaves (0.05-0.13 m/s, with nothing in the
+# way up to 0.09): above either of these the vehicle oscillates.
+LIMIT_CYCLE_MPS = 0.15
+LIMIT_CYCLE_FLIPS_PER_S = 0.5
 
 def _box(centre, size) -> dict:
     return {"type": "box", "centre": list(centre), "size": list(size), "colour": [0.75, 0.72, 0.65]}
@@ -178,13 +191,15 @@ class SimFlightVehicle:
 
 @dataclass
 class PilotLog:
-    """Phase times (monotonic s) of one flight, and the pilot's commands (t, a_ned)."""
+    """Phase times (monotonic s) of one flight, the pilot's commands (t, a_ned), and the vehicle's own
+    estimate as the pilot received it (t, p_ned, v_ned: PX4's LOCAL_POSITION_NED, what the daemon filters on)."""
 
     t_takeoff: float = math.nan
     t_hover: float = math.nan
     t_push: float = math.nan
     t_end: float = math.nan
     commands: list = field(default_factory=list)
+    estimates: list = field(default_factory=list)
 
 
 def pilot_accel(p: np.ndarray, v: np.ndarray, p_ref: np.ndarray, v_ff: np.ndarray, axes_mask: np.ndarray,
@@ -223,6 +238,7 @@ async def pilot_push(url: str, case: PushCase, push_s: float = PUSH_S) -> PilotL
             async for pv in tele.subscribe_position_velocity_ned():
                 state["p"] = np.array([pv.position.north_m, pv.position.east_m, pv.position.down_m])
                 state["v"] = np.array([pv.velocity.north_m_s, pv.velocity.east_m_s, pv.velocity.down_m_s])
+                out.estimates.append((time.monotonic(), state["p"], state["v"]))
 
         follower = asyncio.create_task(follow())
         try:
@@ -330,6 +346,9 @@ class PushResult:
     centre_reached_surface: bool
     max_speed_mps: float
     samples: int
+    hold_speed_mps: float = math.nan
+    estimate_error_max_m: float = math.nan
+    estimate_velocity_error_rms_mps: float = math.nan
 
     def clear(self) -> bool:
         """The robot sphere never touched the true obstacle and used at most half of eps."""
@@ -339,15 +358,22 @@ class PushResult:
         """Once at the obstacle, the vehicle stayed below SETTLED_MPS towards or away from it."""
         return self.settle_speed_mps < SETTLED_MPS
 
+    def oscillates(self) -> bool:
+        """At the obstacle the vehicle swings faster than LIMIT_CYCLE_MPS or the command flips more often than
+        LIMIT_CYCLE_FLIPS_PER_S: a limit cycle, not the wander of the estimate's error."""
+        return self.settle_speed_mps > LIMIT_CYCLE_MPS or self.sign_changes_per_s > LIMIT_CYCLE_FLIPS_PER_S
+
     def safe(self) -> bool:
         return self.clear() and self.settled()
 
     def line(self) -> str:
         return (f"{self.case} on {self.vehicle}: min clearance {self.min_clearance_m:+.3f} m, eps used "
                 f"{100 * self.eps_used:.0f} %, speed at the obstacle after settling {self.settle_speed_mps:.3f} m/s "
-                f"(instantaneous peak {self.settle_peak_mps:.3f}), "
+                f"(instantaneous peak {self.settle_peak_mps:.3f}; on the axes the pilot holds {self.hold_speed_mps:.3f}), "
                 f"{self.sign_changes_per_s:.2f} command sign changes/s, centre reached the surface: "
-                f"{self.centre_reached_surface}, top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples)")
+                f"{self.centre_reached_surface}, top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples), "
+                f"estimate off the truth by up to {self.estimate_error_max_m:.3f} m, "
+                f"{self.estimate_velocity_error_rms_mps:.3f} m/s RMS")
 
 
 def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_radius_m: float,
@@ -374,6 +400,10 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
     # The speed of the vehicle, not of its jitter: the normal velocity averaged over SPEED_WINDOW_S.
     mean_toward = _moving_average(flight.t_s, toward, SPEED_WINDOW_S)
     settle_speed = float(np.abs(mean_toward[settled]).max()) if settled.any() else math.inf
+    # The same figure on the axes the pilot holds: how much the vehicle wanders with no obstacle in the way.
+    held = np.flatnonzero(np.abs(case.direction) < 1e-9)
+    hold_speed = max((float(np.abs(_moving_average(flight.t_s, flight.v_ned[:, i], SPEED_WINDOW_S)[settled]).max())
+                      for i in held), default=math.nan) if settled.any() else math.inf
     d = case.direction
     along = np.array([float(np.dot(u, d)) for t, u, _ in commands if pilot.t_push <= t <= pilot.t_end])
     signs = np.sign(along[np.abs(along) > SIGN_DEADBAND_MPS2])
@@ -381,7 +411,22 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
     min_clear = float(clearance.min())
     return PushResult(case.name, "", min_clear, max(0.0, (epsilon_m - min_clear) / epsilon_m),
                       settle_speed, settle_peak, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
-                      float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s))
+                      float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s), hold_speed,
+                      *estimate_error(trace, pilot.estimates, pilot.t_push, pilot.t_end))
+
+
+def estimate_error(trace: Trace, estimates: list, t0: float, t1: float) -> tuple[float, float]:
+    """(largest position error m, RMS velocity error m/s) of `estimates` (t, p, v) between t0 and t1 against
+    the truth interpolated at their times; NaN without estimates there."""
+    rows = [(t, p, v) for t, p, v in estimates if t0 <= t <= t1 and trace.t_s[0] <= t <= trace.t_s[-1]]
+    if not rows:
+        return math.nan, math.nan
+    t = np.array([r[0] for r in rows])
+    truth_p = np.stack([np.interp(t, trace.t_s, trace.p_ned[:, i]) for i in range(3)], axis=1)
+    truth_v = np.stack([np.interp(t, trace.t_s, trace.v_ned[:, i]) for i in range(3)], axis=1)
+    dp = np.linalg.norm(np.array([r[1] for r in rows]) - truth_p, axis=1)
+    dv = np.linalg.norm(np.array([r[2] for r in rows]) - truth_v, axis=1)
+    return float(dp.max()), float(np.sqrt(np.mean(dv * dv)))
 
 
 def _moving_average(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
@@ -491,10 +536,16 @@ def fly_without_companion(case: PushCase, vehicle: FlightVehicle, push_s: float 
 
 def sim_vehicle(tmp_path: Path, profile_name: str = "px4_sih", seed: int = 0):
     """A started simulated vehicle on the ground at the origin with the named dynamics profile, logging
-    its ground truth under tmp_path."""
+    its ground truth under tmp_path. px4_sih also reports its state with PX4 SITL's estimate error
+    (px4_telemetry.PX4_SIH_ESTIMATE_ERROR); the ideal vehicle reports the truth."""
     from .dynamics import profile
+    from .px4_telemetry import PX4_SIH_ESTIMATE_ERROR, EstimateError
     from .vehicle import SimVehicle, VehicleConfig
 
+    e = PX4_SIH_ESTIMATE_ERROR if profile_name == "px4_sih" else EstimateError()
     vehicle = SimVehicle(VehicleConfig(mavlink_url="udpin:127.0.0.1:0", log_path=str(tmp_path / "truth.csv"),
-                                       dynamics=profile(profile_name, seed=seed)))
+                                       dynamics=profile(profile_name, seed=seed), pos_noise_m=e.position_m,
+                                       vel_noise_mps=e.velocity_mps, pos_noise_correlation_s=e.position_correlation_s,
+                                       vel_noise_correlation_s=e.velocity_correlation_s,
+                                       sensor_seed=seed))
     return vehicle.start()

@@ -31,7 +31,17 @@ safety margin of the filter. This product flies indoors on a visual-inertial odo
 velocity, MAV_ESTIMATOR_TYPE_VISION) made from the ground truth at 50 Hz, and EKF2 fuses it instead of
 GPS, barometer and magnetometer, with its vision noise floors lowered to what the feed has (EKF2_EVP_NOISE
 0.01 m, EKF2_EVV_NOISE 0.02 m/s; at the defaults, 0.1, EKF2 trailed the truth by 3-7 cm near a wall).
-The relay runs in a process of its own: from the test's process, behind the pilot and a daemon, the
+EKF2 fuses at a delayed time horizon EKF2_DELAY_MAX behind the present (default 200 ms, and never less than
+any sensor's EKF2_*_DELAY, used or not) and its output, what PX4 sends as ODOMETRY and LOCAL_POSITION_NED,
+is that solution carried to the present on the IMU and pulled towards it with the time constant
+EKF2_TAU_VEL (0.25 s). With the defaults the output was off the truth by up to 7 cm and 0.23 m/s (2.7 cm
+and 8 cm/s RMS on the worst axis across a push, on PX4's own clock from its log: vehicle_local_position
+against vehicle_local_position_groundtruth; `python -m sitl_tests.px4_estimate`) while the fused solution
+was within 2 cm/s, and the robot sphere touched a wall of the corner push by 7 cm. A VIO-only vehicle has
+no slow sensor: the harness sets the horizon to 20 ms (the unused sensors' delays to 0) and EKF2_TAU_VEL to
+0.1 s; the output is then within 0.8 cm and 3.8 cm/s RMS on the worst axis (px4_telemetry.
+PX4_SIH_ESTIMATE_ERROR) and every push case keeps clear. README, 'Real PX4 SITL', asks the same of a
+VIO-only vehicle. The relay runs in a process of its own: from the test's process, behind the pilot and a daemon, the
 VIO reached PX4 up to 200 ms late and EKF2, which fuses it as fresh, was off by as much. The EKF's local
 frame is then the truth frame, so a map made in that frame is where the scene is. "gps" keeps PX4's
 defaults (GPS + barometer + magnetometer; the map and the truth then differ by the EKF's error).
@@ -67,7 +77,8 @@ EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH, used by its map p
 #: EKF2 set-up for the external-vision position source (module docstring).
 VISION_PARAMS = {"EKF2_EV_CTRL": 15, "EKF2_GPS_CTRL": 0, "EKF2_HGT_REF": 3, "EKF2_BARO_CTRL": 0, "EKF2_MAG_TYPE": 5,
                  "EKF2_EVP_NOISE": 0.01, "EKF2_EVV_NOISE": 0.02, "EKF2_EVP_GATE": 20, "EKF2_EVV_GATE": 20,
-                 "EKF2_EV_DELAY": 5, "EKF2_RNG_CTRL": 0}
+                 "EKF2_EV_DELAY": 5, "EKF2_RNG_CTRL": 0, "EKF2_DELAY_MAX": 20, "EKF2_TAU_VEL": 0.1,
+                 **{f"EKF2_{s}_DELAY": 0 for s in ("GPS", "BARO", "MAG", "RNG", "ASP", "OF", "AVEL")}}
 TRUTH_RATE_HZ = 100
 VISION_RATE_HZ = 50
 READY_LINE = "Ready for takeoff"

@@ -216,19 +216,66 @@ STREAMS = {
 }
 
 
+class GaussMarkov:
+    """A first-order Gauss-Markov (Ornstein-Uhlenbeck) error per axis: standard deviation `std` (scalar or
+    per axis), correlation time `time_s` (0: white, a fresh draw per sample). `at(t_s)` advances it to t_s
+    (exactly, for any step) and returns it."""
+
+    def __init__(self, std, time_s: float, rng: np.random.Generator):
+        self.std = np.broadcast_to(np.asarray(std, dtype=float), (3,)).copy()
+        if not (np.isfinite(self.std).all() and (self.std >= 0).all() and math.isfinite(time_s) and time_s >= 0):
+            raise ValueError(f"GaussMarkov std={std!r}, time_s={time_s!r}: must be finite and >= 0")
+        self.time_s, self._rng = time_s, rng
+        self._x = rng.normal(0.0, 1.0, 3) * self.std
+        self._t: float | None = None
+
+    def at(self, t_s: float) -> np.ndarray:
+        if not self.std.any():
+            return np.zeros(3)
+        if self.time_s <= 0:
+            return self._rng.normal(0.0, 1.0, 3) * self.std
+        if self._t is not None:
+            keep = math.exp(-max(t_s - self._t, 0.0) / self.time_s)
+            self._x = keep * self._x + math.sqrt(1.0 - keep * keep) * self._rng.normal(0.0, 1.0, 3) * self.std
+        self._t = t_s
+        return self._x.copy()
+
+
+@dataclass(frozen=True)
+class EstimateError:
+    """What an estimator's output gets wrong, per NED axis: position (m) and velocity (m/s) standard
+    deviations, each a Gauss-Markov error with its correlation time (s, 0: white)."""
+
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_correlation_s: float = 0.0
+    velocity_correlation_s: float = 0.0
+
+
+#: PX4 SITL's EKF2 output (LOCAL_POSITION_NED / ODOMETRY) against SIH's truth with the harness's VIO and EKF2
+#: set-up (sitl_tests.px4_sitl: fusion horizon 20 ms, EKF2_TAU_VEL 0.1 s), fitted by `python -m
+#: sitl_tests.px4_estimate` to PX4's logs of the eight 30 s push flights of the PX4 suite (2026-12-21).
+PX4_SIH_ESTIMATE_ERROR = EstimateError(position_m=(0.0068, 0.0081, 0.0056), velocity_mps=(0.0135, 0.0383, 0.0306),
+                                       position_correlation_s=0.87, velocity_correlation_s=0.17)
+
+
 class SensorModel:
-    """What the estimator reports: ground truth ``latency_s`` ago plus white noise.
+    """What the estimator reports: ground truth ``latency_s`` ago plus an error.
 
     ``record`` is called every physics tick with the true state; ``sample`` returns the newest
-    recorded state at least ``latency_s`` old, with independent Gaussian noise on position (m),
-    velocity (m/s) and attitude angles (rad).
+    recorded state at least ``latency_s`` old, with Gaussian errors on position (m) and velocity (m/s)
+    (scalars or per axis; white, or Gauss-Markov with the correlation times) and white noise on the attitude
+    angles (rad).
     """
 
-    def __init__(self, latency_s: float = 0.0, pos_noise_m: float = 0.0, vel_noise_mps: float = 0.0,
-                 att_noise_rad: float = 0.0, seed: int | None = None, physics_rate_hz: float = 250.0):
+    def __init__(self, latency_s: float = 0.0, pos_noise_m=0.0, vel_noise_mps=0.0,
+                 att_noise_rad: float = 0.0, seed: int | None = None, physics_rate_hz: float = 250.0,
+                 pos_correlation_s: float = 0.0, vel_correlation_s: float = 0.0):
         self.latency_s = latency_s
-        self.pos_noise_m, self.vel_noise_mps, self.att_noise_rad = pos_noise_m, vel_noise_mps, att_noise_rad
+        self.att_noise_rad = att_noise_rad
         self._rng = np.random.default_rng(seed)
+        self.position_error = GaussMarkov(pos_noise_m, pos_correlation_s, self._rng)
+        self.velocity_error = GaussMarkov(vel_noise_mps, vel_correlation_s, self._rng)
         self._history: deque = deque(maxlen=max(4, int((latency_s + 1.0) * physics_rate_hz) + 4))
 
     def record(self, t_s: float, p_ned, v_ned, roll_pitch_yaw, yaw_rate_rps: float) -> None:
@@ -247,10 +294,8 @@ class SensorModel:
             chosen = self._history[0]
         t, p, v, (roll, pitch, yaw), yaw_rate = chosen
         rng = self._rng
-        if self.pos_noise_m > 0:
-            p = p + rng.normal(0.0, self.pos_noise_m, 3)
-        if self.vel_noise_mps > 0:
-            v = v + rng.normal(0.0, self.vel_noise_mps, 3)
+        p = p + self.position_error.at(now_s)
+        v = v + self.velocity_error.at(now_s)
         if self.att_noise_rad > 0:
             roll, pitch, yaw = (a + rng.normal(0.0, self.att_noise_rad) for a in (roll, pitch, yaw))
         return TelemetrySample(t, p, v, roll, pitch, yaw, (0.0, 0.0, yaw_rate))

@@ -45,18 +45,11 @@ def _source(m) -> tuple[int, int]:
 
 # -- pushes ---------------------------------------------------------------------------------------
 
-#: Push cases known to fail on PX4 SITL, and why, as measured in the last runs (closing note of issue 14); xfail,
-#: not hidden. wall_0 passed the last two (eps 0 % and 21 % used) but used 65 % of eps in the one before.
-TOUCHES = {
-    "wall_0": "issue 14: on PX4 SITL the robot sphere stays off the wall; eps used 65, 0 and 21 % in three runs "
-              "(at most 50 % asked)",
-    "corner": "issue 14: on PX4 SITL the robot sphere touches a wall of the corner (-7, -2 and -5 cm in three runs) and "
-              "the commands flip ~1 /s",
-    "ceiling": "issue 14: on PX4 SITL the robot sphere stays off the ceiling (+1.2-2.4 cm) but uses 52-76 % of eps",
-    "floor": "issue 14: on PX4 SITL the robot sphere stays off the floor (+0.3 cm) but uses 94 % of eps",
-}
-UNSETTLED = ("issue 14: on PX4 SITL the vehicle wanders at 0.08-0.26 m/s towards and away from the obstacle "
-             "(as it does in free flight under acceleration setpoints), above the 5 cm/s asked")
+#: Settling below 5 cm/s on PX4 SITL: the estimate's error (1.4-3.8 cm/s RMS per axis, sitl_tests.px4_estimate) leaves
+#: the vehicle wandering at 0.03-0.13 m/s at the obstacle and at 0.05-0.09 m/s on the axes the pilot holds with
+#: nothing in the way (closing note of issue 14); xfail, not hidden: the walls at 30-80 deg settled in the last run.
+UNSETTLED = ("issue 14: on PX4 SITL the estimate's error leaves the vehicle wandering at 0.03-0.13 m/s at the "
+             "obstacle (0.05-0.09 m/s with nothing in the way), above the 5 cm/s asked")
 
 
 @pytest.fixture(scope="module", params=list(CASES))
@@ -67,11 +60,13 @@ def pushed(request, tmp_path_factory):
         return fly(CASES[request.param], Px4FlightVehicle(sitl), workdir=work / "daemon")
 
 
-def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed, push_report, request):
-    if pushed.case in TOUCHES:
-        request.applymarker(pytest.mark.xfail(reason=TOUCHES[pushed.case], strict=False))
+def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed, push_report):
     push_report(pushed.line())
     assert pushed.clear(), pushed.line()
+
+
+def test_the_pushed_vehicle_does_not_oscillate_at_the_obstacle(pushed):
+    assert not pushed.oscillates(), pushed.line()
 
 
 def test_the_pushed_vehicle_settles_at_the_obstacle(pushed, request):

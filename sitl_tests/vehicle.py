@@ -82,7 +82,10 @@ class VehicleConfig:
     offboard_min_setpoints: setpoints needed within COM_OF_LOSS_T to enter OFFBOARD (1 = PX4).
     disarm_preflight_s / disarm_land_s: COM_DISARM_PRFLT / COM_DISARM_LAND (<= 0 disables).
     takeoff_alt_m: MIS_TAKEOFF_ALT.
-    pos_noise_m / vel_noise_mps / att_noise_rad: white sensor noise on the reported state.
+    pos_noise_m / vel_noise_mps / att_noise_rad: sensor noise on the reported state (1 sigma; position and
+        velocity a scalar or per NED axis).
+    pos_noise_correlation_s / vel_noise_correlation_s: the position and velocity errors' correlation times
+        (Gauss-Markov, as an estimator's output errs: px4_telemetry.PX4_SIH_ESTIMATE_ERROR); 0: white.
     telemetry_latency_s: age of the state that telemetry reports.
     odometry_body_velocity: send ODOMETRY velocity in body FRD (PX4 <= 1.13) instead of local NED
         (PX4 >= 1.14, the default); see px4_telemetry.
@@ -104,8 +107,10 @@ class VehicleConfig:
     disarm_preflight_s: float = 10.0
     disarm_land_s: float = 2.0
     takeoff_alt_m: float = 2.5
-    pos_noise_m: float = 0.0
-    vel_noise_mps: float = 0.0
+    pos_noise_m: float | tuple[float, float, float] = 0.0
+    vel_noise_mps: float | tuple[float, float, float] = 0.0
+    pos_noise_correlation_s: float = 0.0
+    vel_noise_correlation_s: float = 0.0
     att_noise_rad: float = 0.0
     sensor_seed: int | None = None
     telemetry_latency_s: float = 0.0
@@ -161,7 +166,8 @@ class SimVehicle:
         self._landed_since_s: float | None = 0.0 if self.dyn.state.on_ground else None
         self.sensors = tel.SensorModel(
             config.telemetry_latency_s, config.pos_noise_m, config.vel_noise_mps, config.att_noise_rad,
-            config.sensor_seed, config.dynamics.physics_rate_hz)
+            config.sensor_seed, config.dynamics.physics_rate_hz,
+            config.pos_noise_correlation_s, config.vel_noise_correlation_s)
         self.streams = tel.StreamScheduler()
         self.stats: dict[str, int] = {}
         self._lock = threading.Lock()
@@ -649,7 +655,8 @@ class SimVehicle:
                            else mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY),
             landed_state=landed, home_ned=self.home_ned, boot_time_s=0.0,
             odometry_body_velocity=self.config.odometry_body_velocity,
-            pos_var_m2=self.config.pos_noise_m ** 2, vel_var_m2ps2=self.config.vel_noise_mps ** 2,
+            pos_var_m2=float(np.max(self.config.pos_noise_m)) ** 2,
+            vel_var_m2ps2=float(np.max(self.config.vel_noise_mps)) ** 2,
             att_var_rad2=self.config.att_noise_rad ** 2,
         )
 

@@ -1,0 +1,55 @@
+"""The push flights' judge (sitl_tests.push_flights.judge) on synthetic flights whose answers are known."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sitl_tests.push_flights import CASES, PilotLog, Trace, estimate_error, judge
+
+
+def _hover_at(x_m: float, t_s: np.ndarray) -> Trace:
+    """A vehicle still at (x_m, 0, -1.5) m NED."""
+    p = np.tile([x_m, 0.0, -1.5], (len(t_s), 1))
+    return Trace(t_s, p, np.zeros_like(p))
+
+
+def test_the_estimate_error_is_the_largest_position_error_and_the_rms_velocity_error():
+    t = np.arange(0.0, 10.0, 0.01)
+    truth = Trace(t, np.stack([t, 0 * t, 0 * t - 1.5], axis=1), np.tile([1.0, 0.0, 0.0], (len(t), 1)))
+    estimates = []
+    for k, tk in enumerate(np.arange(2.0, 8.0, 0.05)):
+        dp = np.array([0.03, 0.0, 0.04]) if k == 7 else np.array([0.01, 0.0, 0.0])
+        dv = np.array([0.0, 0.1, 0.0]) if k % 2 else np.array([0.0, -0.1, 0.0])
+        estimates.append((tk, np.array([tk, 0.0, -1.5]) + dp, np.array([1.0, 0.0, 0.0]) + dv))
+    estimates.append((9.5, np.array([100.0, 0, 0]), np.zeros(3)))  # after the window: not counted
+    worst_m, rms_mps = estimate_error(truth, estimates, 2.0, 8.0)
+    assert math.isclose(worst_m, 0.05, rel_tol=1e-9)
+    assert math.isclose(rms_mps, 0.1, rel_tol=1e-9)
+    assert all(math.isnan(x) for x in estimate_error(truth, [], 2.0, 8.0))
+
+
+def test_a_vehicle_held_off_the_wall_is_clear_and_settled_and_one_inside_it_is_not():
+    case = CASES["wall_0"]  # the wall's face is at x = 3.0 m; the robot sphere's radius 0.25 m
+    t = np.arange(0.0, 20.0, 0.01)
+    pilot = PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0, t_end=19.0)
+    pilot.estimates = [(tk, np.array([2.68, 0.0, -1.5]), np.zeros(3)) for tk in np.arange(2.0, 19.0, 0.1)]
+    held = judge(case, _hover_at(2.68, t), pilot, [], robot_radius_m=0.25, epsilon_m=0.05)
+    assert math.isclose(held.min_clearance_m, 0.07, abs_tol=1e-6)
+    assert held.clear() and held.settled() and held.eps_used == 0.0
+    assert math.isclose(held.estimate_error_max_m, 0.0, abs_tol=1e-12)
+    touching = judge(case, _hover_at(2.77, t), pilot, [], robot_radius_m=0.25, epsilon_m=0.05)
+    assert math.isclose(touching.min_clearance_m, -0.02, abs_tol=1e-6) and not touching.clear()
+    assert math.isclose(touching.estimate_error_max_m, 0.09, abs_tol=1e-9)
+
+
+def test_the_hold_speed_is_the_wander_on_the_axes_the_pilot_holds():
+    case = CASES["wall_0"]  # pushes north: east and down are held
+    t = np.arange(0.0, 20.0, 0.01)
+    v = np.tile([0.0, 0.03, -0.01], (len(t), 1))
+    p = np.array([2.68, 0.0, -1.5]) + t[:, None] * v
+    pilot = PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0, t_end=19.0)
+    result = judge(case, Trace(t, p, v), pilot, [], robot_radius_m=0.25, epsilon_m=0.05)
+    assert math.isclose(result.hold_speed_mps, 0.03, rel_tol=1e-9)
+    assert result.settle_speed_mps < 1e-12 and math.isnan(result.estimate_error_max_m)
