@@ -49,6 +49,7 @@ def adversarial_sweep(sf: SafetyFilter, accel_limit: float) -> tuple[list[float]
                 heading = goal - np.array([0.0, 0.0, -1.0])
                 heading /= np.linalg.norm(heading)
                 p = goal - rng * heading
+                sf.forget_sides()  # each state is a flight of its own, not the continuation of the last
                 t = time.perf_counter()
                 res = sf.filter(p, speed * heading, accel_limit * heading)
                 times.append(time.perf_counter() - t)

@@ -142,6 +142,11 @@ filter:
   time_budget_s: 0.02
   # The infeasible fallback's slack QP takes at most this many rows (the most violated), integer >= 1.
   slack_max_rows: 128
+  # Never through a thin surface: remember which side of each nearby flat splat's plane the vehicle was on
+  # while clearly outside its barrier; a vehicle whose centre is found past that plane inside the barrier
+  # (carried there by a gust or an error; Eq. (11) would push it on through) brakes and is pushed back to
+  # its side at push_out_limit_mps2. The record starts empty with every map. true or false.
+  remember_sides: true
 
 # The control loop.
 control:

@@ -19,6 +19,10 @@ Outcomes, in order (status field):
   * "filtered": the QP modified the command.
   * "relaxed": the bounded QP is infeasible (braking needs more than the acceleration limit, or the
     robot is already inside the barrier); the slack QP's least-violating command is returned.
+  * "recovering: back through a surface it crossed": the robot's centre is past the mid-plane of a flat
+    ellipsoid it was on the other side of when last outside its barrier (see `_Step.crossed`); the
+    command brakes and pushes it back to that side. Eq. (11) is symmetric about a thin surface and would
+    push it on through.
   * "braking: cannot stop before the barrier": the state has left the barrier's invariant set (see
     `_beyond_recovery`); the command is full braking against the velocity, at the box limit.
   * "braking: <why>": the filter could not decide (non-finite input, solver failure); the command
@@ -49,6 +53,9 @@ VARIANTS = ("safer_splat", "full", "ball", "means")
 SUPPORT_COS = 0.5
 FLAT_RATIO = 0.5
 RESTING_TOLERANCE_M = 0.02
+#: How far beyond the barrier (m, filter frame) the side of a flat ellipsoid is recorded (_Step.crossed): more
+#: than a step's travel at any speed the filter holds (6 m/s x 20 ms = 0.12 m).
+SIDE_RECORD_M = 0.15
 #: A row binds at u if a u - b is below this many row tolerances (qp.row_slack units).
 _BINDING_SLACK = 1e3
 
@@ -75,6 +82,9 @@ class FilterConfig:
     rows_per_round: most-violated rows added to the active set per round.
     eval_batch: candidates evaluated at a time, deepest into the ball of (P1) first.
     min_opacity: ellipsoids below this opacity are ignored (0 keeps every ellipsoid).
+    remember_sides: keep, per flat ellipsoid of the map, the side of its plane the robot's centre was on when
+        last clearly outside its barrier, and bring a robot whose centre has crossed to the other side back
+        (module docstring, "recovering"). The record starts empty with every map (update_map).
     stop_speed_tolerance_mps: closing speed allowed beyond the stopping bound before the
         "cannot stop before the barrier" braking takes over (absorbs discretisation at the barrier).
     recover_inside_barrier: inside the barrier (h < 0: carried in by a tracking error or a gust, or a
@@ -128,6 +138,7 @@ class FilterConfig:
     estimate_velocity_error_mps: float = 0.0
     time_budget_s: float = 0.02
     slack_max_rows: int = 128
+    remember_sides: bool = True
 
     def __post_init__(self):
         def need(ok: bool, name: str, allowed: str):
@@ -163,6 +174,7 @@ class FilterConfig:
              "a number > 0 (inf: no budget, for offline replays)")
         need(0.0 <= self.min_opacity <= 1.0, "min_opacity", "in [0, 1]")
         need(isinstance(self.recover_inside_barrier, bool), "recover_inside_barrier", "true or false")
+        need(isinstance(self.remember_sides, bool), "remember_sides", "true or false")
         d = self.tracking_error_mps2
         need(isinstance(d, (int, float)) and math.isfinite(d) and 0 <= d <= self.accel_limit_mps2,
              "tracking_error_mps2", "a finite number in [0, accel_limit_mps2]")
@@ -173,9 +185,10 @@ class FilterConfig:
     @classmethod
     def paper(cls, **overrides) -> "FilterConfig":
         """The paper's filter for a double integrator whose acceleration is the command: Eq. (11)'s
-        push-out unbounded, no margin for a tracking error, no time budget (the study of issue 7)."""
+        push-out unbounded, no margins for tracking or estimate errors, no time budget, no memory of sides
+        (the study of issue 7)."""
         return cls(**{"push_out_limit_mps2": 1e9, "tracking_error_mps2": 0.0, "estimate_error_m": 0.0,
-                      "estimate_velocity_error_mps": 0.0, "time_budget_s": math.inf,
+                      "estimate_velocity_error_mps": 0.0, "time_budget_s": math.inf, "remember_sides": False,
                       **overrides})
 
     @property
@@ -254,6 +267,14 @@ class _PreparedMap:
         else:
             self.extent = (np.zeros(3), np.zeros(3))
         self.stamps = np.zeros(self.n, dtype=np.int32)
+        # Flat ellipsoids (FLAT_RATIO), their thin axis (filter frame), and the side of its plane the robot's
+        # centre was last on while clearly outside their barrier: +1, -1, 0 unknown (_Step.crossed).
+        if self.points_only or not self.n:
+            self.flat = np.zeros(self.n, dtype=bool)
+        else:
+            self.flat = self.axes[:, 2] < FLAT_RATIO * self.axes[:, 1]
+        self.any_flat = bool(self.flat.any())
+        self.sides = np.zeros(self.n, dtype=np.int8)
         self.slots = np.zeros(self.n, dtype=np.int32)
         self._stamp = 0
 
@@ -342,6 +363,11 @@ class SafetyFilter:
     @property
     def map_size(self) -> int:
         return self._map.n
+
+    def forget_sides(self) -> None:
+        """Drop the record of which side of each flat ellipsoid the robot was on (FilterConfig.remember_sides):
+        for a state that does not continue the last one (a new flight, a jump of the position estimate)."""
+        self._map.sides[:] = 0
 
     def update_map(self, ellipsoids: EllipsoidSet) -> None:
         """Build the new map's index, then swap it in with one reference assignment."""
@@ -456,6 +482,10 @@ class _Step:
         m, c, robot = self.m, self.c, self.robot
         if m.n == 0:
             return self.result(self.u_box, False, np.zeros(0, np.int64), 0)
+        if c.remember_sides and m.any_flat:
+            back = self.crossed()
+            if back is not None:
+                return self.back_to_side(back)
         if self.beyond_recovery():  # decided before any QP: a state no command in the box can save
             return self.braking_at_limit()
         every = np.arange(m.n) if m.index is None else None
@@ -624,6 +654,57 @@ class _Step:
         res = self.sf.brake(self.v, "braking: cannot stop before the barrier", at_limit=True)
         res.h_min, res.n_candidates = self.cache.h_min(), self.cache.count
         return res
+
+    def crossed(self) -> np.ndarray | None:
+        """Record which side of each nearby flat ellipsoid's plane the robot's centre is on, and return the
+        direction back (filter frame, unit) if it has crossed one it must not have.
+
+        The flat ellipsoids whose bounding spheres come within rho + SIDE_RECORD_M of the centre are looked
+        at. One whose slab (|n (p - mu)| <= its thin semi-axis c) is at least rho away from the centre is
+        clearly outside the barrier: its side sign(n (p - mu)) is recorded. One whose record is the other
+        side, whose barrier the robot is inside (h < 0, exact) and which is not the surface a resting robot
+        rests on has been crossed; the direction back is the sum of their recorded normals."""
+        m, robot = self.m, self.robot
+        reach = robot.rho + SIDE_RECORD_M
+        if m.index is not None:
+            idx = self.near(self.p_f, reach)
+        else:
+            d = m.means - self.p_f
+            idx = np.flatnonzero(np.einsum("ki,ki->k", d, d) <= (reach + m.radii) ** 2)
+        idx = idx[m.flat[idx]]
+        if not idx.size:
+            return None
+        normal = m.rot[idx, :, 2]
+        offset = np.einsum("ki,ki->k", normal, self.p_f - m.means[idx])
+        side = np.where(offset >= 0, 1, -1).astype(np.int8)
+        clear = np.abs(offset) - m.axes[idx, 2] >= robot.rho
+        m.sides[idx[clear]] = side[clear]
+        recorded = m.sides[idx]
+        suspect = ~clear & (recorded != 0) & (recorded != side)
+        if not suspect.any():
+            return None
+        cand, back = idx[suspect], normal[suspect] * recorded[suspect, None].astype(np.float64)
+        pos = self.evaluate(cand)
+        inside = self.cache.h[pos] < 0
+        if self.resting:
+            inside &= ~self.supports(cand, self.cache.a[pos])
+        if not inside.any():
+            return None
+        direction = back[inside].sum(axis=0)
+        n = float(np.linalg.norm(direction))
+        return direction / n if n > 1e-9 else back[inside][0]
+
+    def back_to_side(self, direction_f: np.ndarray) -> FilterResult:
+        """Braking (u = -k v) plus push_out_limit towards `direction_f` (filter frame), in the box."""
+        c = self.c
+        gain = c.brake_gain_per_s if c.brake_gain_per_s is not None else c.alpha + c.beta
+        world = self.robot.to_world(direction_f)
+        u = -gain * self.v + c.push_out_limit_mps2 * world / float(np.linalg.norm(world))
+        peak = float(np.abs(u).max())
+        if peak > c.accel_limit_mps2:
+            u = u * (c.accel_limit_mps2 / peak)
+        return FilterResult(u, True, self.cache.h_min(), self.cache.count, 0,
+                            "recovering: back through a surface it crossed")
 
     def beyond_recovery(self) -> bool:
         """True if the robot cannot stop before the buffer eps of an ellipsoid it is outside of.

@@ -491,3 +491,51 @@ def test_in_the_air_the_floor_pushes_out_like_any_surface():
     assert sf.filter(p, v, np.zeros(3), resting=True).status == "unchanged"
     flying = sf.filter(p, v, np.zeros(3), resting=False)
     assert flying.status == "filtered" and flying.u[2] < -0.5  # NED: up, about the push-out limit
+
+
+def test_a_robot_carried_past_a_thin_wall_is_brought_back_to_its_side():
+    """Past the mid-plane of a 4 mm wall of flat splats, Eq. (11)'s push-out points on through (the barrier is
+    symmetric); the filter remembers the side the robot came from and brakes it back there."""
+    emap = combine(wall(1.0, (-1.5, 1.5), (-2.5, -0.5), spacing=0.04))
+    cfg = FilterConfig()
+    sf = SafetyFilter(emap, cfg)
+    assert sf.filter([0.5, 0.0, -1.5], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]).status == "unchanged"  # clear: side -x
+    past, v = [1.03, 0.0, -1.5], [0.3, 0.0, 0.0]  # 3 cm through its plane, still moving on
+    back = sf.filter(past, v, [2.0, 0.0, 0.0])
+    assert back.status == "recovering: back through a surface it crossed", back
+    gain = cfg.alpha + cfg.beta
+    np.testing.assert_allclose(back.u, [-gain * 0.3 - cfg.push_out_limit_mps2, 0.0, 0.0], atol=1e-9)
+    # Without the memory (a fresh filter, the paper's form) the same state is pushed on through the wall.
+    for forgetful in (SafetyFilter(emap, cfg), SafetyFilter(emap, FilterConfig.paper())):
+        through = forgetful.filter(past, v, [2.0, 0.0, 0.0])
+        assert not through.status.startswith("recovering") and through.u[0] > 0, through
+    # A new map starts with no record.
+    sf.update_map(emap)
+    assert not sf.filter(past, v, [2.0, 0.0, 0.0]).status.startswith("recovering")
+
+
+def test_a_robot_that_flies_round_a_wall_takes_its_new_side():
+    """Round the end of a short wall, clear of its barrier all the way: inside the barrier on the far side it
+    is not 'recovering', and carried back through the wall from there it is brought back to the far side."""
+    emap = combine(wall(1.0, (-0.5, 0.5), (-2.5, -0.5), spacing=0.04))
+    sf = SafetyFilter(emap, FilterConfig())
+    for x, y in [(0.55, 0.0), (0.55, 1.0), (1.0, 1.0), (1.45, 1.0), (1.45, 0.0)]:
+        res = sf.filter([x, y, -1.5], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+        assert res.status == "unchanged", (x, y, res)
+    near = sf.filter([1.3, 0.0, -1.5], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0])  # inside the barrier from +x
+    assert not near.status.startswith("recovering") and near.u[0] >= 0, near
+    back = sf.filter([0.97, 0.0, -1.5], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    assert back.status.startswith("recovering") and back.u[0] > 0, back
+
+
+def test_a_landed_robot_below_the_floor_splats_is_not_pushed_up_but_one_in_the_air_is():
+    """Hovering clear of the floor records its upper side. Landed (resting) with the estimate a centimetre under
+    the floor's splats, the floor is what it rests on: no recovery, a zero command stays zero. In the air (PX4
+    says so) the same state is below a surface it came from above: it is pushed back up."""
+    sf = SafetyFilter(_ground(), FilterConfig())
+    assert sf.filter([0.0, 0.0, -0.45], np.zeros(3), np.zeros(3), resting=False).status == "unchanged"
+    below = [0.0, 0.0, 0.01]
+    landed = sf.filter(below, np.zeros(3), np.zeros(3), resting=True)
+    assert not landed.status.startswith("recovering") and np.allclose(landed.u, 0.0), landed
+    flying = sf.filter(below, np.zeros(3), np.zeros(3), resting=False)
+    assert flying.status.startswith("recovering") and flying.u[2] < 0, flying
