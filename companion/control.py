@@ -96,6 +96,7 @@ class ControlCore:
         self.predictor = predictor
         self.odometry_latency_s = odometry_latency_s
         self._observed_s = -math.inf  # arrival time of the last state the predictor's observer took
+        self._resets_seen = 0  # intake.estimator_resets the filter's record of sides was kept across
         self.map_ready = False
         self._latest_setpoint = (None, -math.inf)  # (message, time received)
         self.refusals: dict[str, int] = {}
@@ -173,6 +174,10 @@ class ControlCore:
                             u_des = u_des + self.predictor.model.drag_per_s * vs.velocity_ned - d
                     # Resting (not known to be in the air): no push-out off the surface it rests on.
                     resting = self.intake.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR
+                    if self.intake.estimator_resets != self._resets_seen:
+                        # The estimate jumped: which side of each surface it was on is not known any more.
+                        self._resets_seen = self.intake.estimator_resets
+                        self.filter.forget_sides()
                     result = self.filter.filter(p, v, u_des, d, resting)
             # The filter braking for "cannot stop before the barrier" is a decision, not an error.
             error = result is None or (result.status.startswith("braking") and "cannot stop" not in result.status)

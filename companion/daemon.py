@@ -154,6 +154,7 @@ class DaemonCounters:
     setpoints_modified: int = 0  # commands sent that differ from the pilot's demand
     stale_setpoints: int = 0  # setpoints dropped: older than control.setpoint_timeout_s when taken
     decision_overruns: int = 0  # ticks that braked: no decision within the budget, or it failed
+    recoveries: int = 0  # commands that brought the vehicle back through a surface it had crossed (filter)
     refused: dict = field(default_factory=dict)
     commands_sent: int = 0
     state_messages: int = 0
@@ -385,6 +386,8 @@ class Daemon:
         if cmd.u_ned is None:
             return
         self.counters.setpoints_modified += cmd.changed
+        if cmd.result is not None and cmd.result.status.startswith("recovering"):
+            self._recovering(cmd.result.status)
         sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target_autopilot())
         self._send_own(sp, VEHICLE)
         self.counters.commands_sent += 1
@@ -448,6 +451,15 @@ class Daemon:
         except Exception as exc:  # noqa: BLE001 - a failed decision brakes, never leaves the last command on
             log.error("decision_failed", error=f"{type(exc).__name__}: {exc}", exc_info=True)
             return self._overrun(now, f"the decision failed ({type(exc).__name__})")
+
+    def _recovering(self, status: str) -> None:
+        """Count a command that brings the vehicle back through a surface it crossed; say so (throttled)."""
+        self.counters.recoveries += 1
+        now = self.clock()
+        if now - self._last_refusal_text.get("recovering", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
+            self._last_refusal_text["recovering"] = now
+            log.warning("recovering", status=status, count=self.counters.recoveries)
+            self.say("SafeSplat: crossed a surface, bringing it back", "critical")
 
     def _overrun(self, now: float, why: str) -> Command:
         self.counters.decision_overruns += 1

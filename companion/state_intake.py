@@ -45,6 +45,9 @@ class StateIntake:
     received_s: float = -math.inf
     latest: tuple = (None, -math.inf)  # (state, received_s), replaced as one
     landed_state: int = 0  # EXTENDED_SYS_STATE.landed_state of the autopilot (0: not known)
+    #: Changes of ODOMETRY.reset_counter seen: each is a jump of the estimate (an estimator reset).
+    estimator_resets: int = 0
+    _reset_counter: int | None = None
     source: str = ""
     rejected: dict = field(default_factory=dict)
     _odometry_s: float = -math.inf
@@ -94,6 +97,9 @@ class StateIntake:
         elif msg.child_frame_id not in _LOCAL_FRAMES:
             return self._reject(f"odometry_child_frame_{msg.child_frame_id}")
         self._odometry_s = now_s
+        if self._reset_counter is not None and msg.reset_counter != self._reset_counter:
+            self.estimator_resets += 1
+        self._reset_counter = msg.reset_counter
         return self._store(VehicleState(p, v, q), now_s, "odometry")
 
     def _store(self, state: VehicleState, now_s: float, source: str) -> bool:

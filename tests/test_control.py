@@ -346,3 +346,45 @@ def test_a_decision_that_raises_brakes_the_vehicle_and_is_counted():
     cmd = asyncio.run(daemon._decide(daemon.clock()))
     assert cmd.state is SafetyState.BRAKING and cmd.u_ned[0] < 0  # against the 1 m/s, not the last command
     assert daemon.counters.decision_overruns == 1
+
+
+def _odometry_reset(p, v, reset_counter):
+    msg = odometry(p, v)
+    msg.reset_counter = reset_counter
+    return msg
+
+
+def test_an_estimator_reset_drops_the_record_of_sides():
+    """Clear of a thin wall on its -x side, then past its plane inside the barrier: brought back (the record).
+    The same jump with ODOMETRY's reset_counter changed is the estimate jumping, not the vehicle: no record."""
+    for reset_counter, recovers in ((0, True), (1, False)):
+        core = _core()
+        core.intake.update(_odometry_reset((1.5, 0, -1), (0, 0, 0), 0), 0.0)
+        core.on_setpoint(accel((0.0, 0, 0)), 0.0)
+        core.intake.update(_odometry_reset((2.03, 0, -1), (0.3, 0, 0), reset_counter), 0.02)
+        cmd = core.tick(0.02)
+        assert cmd.result.status.startswith("recovering") == recovers, cmd.result
+        assert core.intake.estimator_resets == reset_counter
+
+
+def test_the_daemon_counts_a_recovery_and_tells_the_ground_station():
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14985"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14984"}]})
+    daemon = Daemon(cfg, combine(wall(2.0, (-1, 1), (-2, 0))))
+    daemon.core.map_ready = True
+    sent = []
+    daemon._send_own = lambda msg, name: sent.append((msg, name))
+    t = daemon.clock()
+    daemon.core.intake.update(odometry((1.5, 0, -1), (0, 0, 0)), t)
+    daemon.core.on_setpoint(accel((0.0, 0, 0)), t)
+    for k in (1, 2):  # past the wall's plane, inside its barrier
+        daemon.core.intake.update(odometry((2.03, 0, -1), (0.3, 0, 0)), t + 0.02 * k)
+        cmd = daemon.core.tick(t + 0.02 * k)
+        assert cmd.result.status.startswith("recovering")
+        daemon._apply(cmd)
+    assert daemon.counters.recoveries == 2
+    texts = [m.text for m, name in sent if m.get_type() == "STATUSTEXT" and "crossed a surface" in m.text]
+    assert len(texts) == 1 and all(name == "gcs" for m, name in sent if m.get_type() == "STATUSTEXT")
