@@ -409,12 +409,13 @@ class SafetyFilter:
         except Exception as exc:  # noqa: BLE001 - the vehicle brakes; the raw command never passes
             return self.brake(v, f"braking: filter error {type(exc).__name__}: {exc}")
 
-    def brake(self, velocity_ned, status: str, at_limit: bool = False) -> FilterResult:
-        """Braking command: u = -k v scaled into the box, or (at_limit) the box's full deceleration."""
+    def brake(self, velocity_ned, status: str, at_limit: bool = False, push_ned=None) -> FilterResult:
+        """Braking command: u = -k v (plus push_ned, m/s^2, if given) scaled into the box, or (at_limit) the
+        box's full deceleration."""
         c = self.config
         v = np.asarray(velocity_ned, dtype=np.float64)
         gain = c.brake_gain_per_s if c.brake_gain_per_s is not None else c.alpha + c.beta
-        u = -gain * v
+        u = -gain * v if push_ned is None else -gain * v + push_ned
         peak = float(np.abs(u).max())
         if peak > c.accel_limit_mps2 or (at_limit and peak > 0):
             u = u * (c.accel_limit_mps2 / peak)
@@ -696,15 +697,11 @@ class _Step:
 
     def back_to_side(self, direction_f: np.ndarray) -> FilterResult:
         """Braking (u = -k v) plus push_out_limit towards `direction_f` (filter frame), in the box."""
-        c = self.c
-        gain = c.brake_gain_per_s if c.brake_gain_per_s is not None else c.alpha + c.beta
         world = self.robot.to_world(direction_f)
-        u = -gain * self.v + c.push_out_limit_mps2 * world / float(np.linalg.norm(world))
-        peak = float(np.abs(u).max())
-        if peak > c.accel_limit_mps2:
-            u = u * (c.accel_limit_mps2 / peak)
-        return FilterResult(u, True, self.cache.h_min(), self.cache.count, 0,
-                            "recovering: back through a surface it crossed")
+        res = self.sf.brake(self.v, "recovering: back through a surface it crossed",
+                            push_ned=self.c.push_out_limit_mps2 * world / float(np.linalg.norm(world)))
+        res.h_min, res.n_candidates = self.cache.h_min(), self.cache.count
+        return res
 
     def beyond_recovery(self) -> bool:
         """True if the robot cannot stop before the buffer eps of an ellipsoid it is outside of.

@@ -53,3 +53,25 @@ def test_the_hold_speed_is_the_wander_on_the_axes_the_pilot_holds():
     result = judge(case, Trace(t, p, v), pilot, [], robot_radius_m=0.25, epsilon_m=0.05)
     assert math.isclose(result.hold_speed_mps, 0.03, rel_tol=1e-9)
     assert result.settle_speed_mps < 1e-12 and math.isnan(result.estimate_error_max_m)
+
+
+def test_a_swing_at_the_wall_or_a_flipping_command_is_a_limit_cycle_and_a_held_vehicle_is_not():
+    case = CASES["wall_0"]
+    t = np.arange(0.0, 20.0, 0.01)
+    pilot = PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0, t_end=19.0)
+    steady = [(tk, np.array([-0.3, 0.0, 0.0]), np.array([9.0, 0.0, 0.0])) for tk in np.arange(2.0, 19.0, 0.05)]
+    held = judge(case, _hover_at(2.68, t), pilot, steady, robot_radius_m=0.25, epsilon_m=0.05)
+    assert not held.oscillates(), held.line()
+    # +-8 cm at 0.5 Hz: +-0.25 m/s, 0.23 m/s averaged over 0.5 s.
+    w = 2 * np.pi * 0.5
+    p = np.tile([2.6, 0.0, -1.5], (len(t), 1))
+    p[:, 0] += 0.08 * np.sin(w * t)
+    v = np.zeros_like(p)
+    v[:, 0] = 0.08 * w * np.cos(w * t)
+    swinging = judge(case, Trace(t, p, v), pilot, steady, robot_radius_m=0.25, epsilon_m=0.05)
+    assert swinging.settle_speed_mps > 0.2 and swinging.oscillates(), swinging.line()
+    # Still, but the command along the push swings between +-2 m/s^2 twice a second.
+    flipping = [(tk, np.array([2.0 if int(tk * 4) % 2 else -2.0, 0.0, 0.0]), np.array([9.0, 0.0, 0.0]))
+                for tk in np.arange(2.0, 19.0, 0.05)]
+    flips = judge(case, _hover_at(2.68, t), pilot, flipping, robot_radius_m=0.25, epsilon_m=0.05)
+    assert flips.sign_changes_per_s > 1.5 and flips.oscillates(), flips.line()
