@@ -95,8 +95,10 @@ class FilterConfig:
         closing in, for every surface.
     push_out_limit_mps2: the most acceleration the push-out asks for, m/s^2.
     time_budget_s: a filter step that has not decided within this wall time (s) brakes instead
-        ("braking: over the time budget"): checked between the steps of the work (each batch of rows,
-        each QP), so the worst step ends within the budget plus one batch or one QP. inf: no budget
+        ("braking: over the time budget"): checked between the pieces of the work (each batch of rows,
+        each QP), and a piece is begun only while the longest piece of the step so far still fits before
+        the deadline, so a step ends within the budget unless its last piece runs longer than every
+        piece before it. inf: no budget
         (offline replays that compare variants, where a late answer is still the answer).
     slack_max_rows: the infeasible fallback's slack QP takes the rows most violated at the desired
         command, at most this many (with thousands of rows piqp took seconds to give up).
@@ -437,6 +439,8 @@ class _Step:
                  d: np.ndarray, deadline_s: float = math.inf, resting: bool = True):
         self.sf, self.m, self.c, self.robot = sf, m, sf.config, sf.robot
         self.deadline_s = deadline_s
+        self._last_check_s = time.perf_counter()
+        self._longest_piece_s = 0.0  # the longest work between two deadline checks so far, s
         self.resting = resting
         self.v, self.ud, self.d = v, ud, d
         self.d_f = self.robot.to_filter_frame(d)
@@ -562,7 +566,11 @@ class _Step:
         return result.active[slack < _BINDING_SLACK]
 
     def check_time(self) -> None:
-        if time.perf_counter() > self.deadline_s:
+        """Raise _OverBudget unless the next piece of work, as long as the longest so far, fits."""
+        now = time.perf_counter()
+        self._longest_piece_s = max(self._longest_piece_s, now - self._last_check_s)
+        self._last_check_s = now
+        if now + self._longest_piece_s > self.deadline_s:
             raise _OverBudget()
 
     def evaluate(self, idx: np.ndarray) -> np.ndarray:

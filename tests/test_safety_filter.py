@@ -382,6 +382,27 @@ def test_a_step_past_its_time_budget_brakes_and_never_passes_the_command():
     assert SafetyFilter(emap, FilterConfig()).filter(p, v, u_des).status == "filtered"  # in time: decided
 
 
+def test_a_step_ends_within_its_budget_not_one_piece_of_work_after_it(monkeypatch):
+    """On a clock where every reading advances 3 ms, a long step stops while the next piece still fits:
+    it brakes at most the budget after it began (looking only at the deadline ran a piece past it)."""
+    import filter.safety_filter as sfm
+
+    emap = combine(wall(3.0, (-3.0, 3.0), (-3.0, 0.0), spacing=0.03))
+    sf = SafetyFilter(emap, FilterConfig(time_budget_s=0.02, eval_batch=16))  # ~200 pieces to decide
+    clock = {"t": 0.0}
+
+    def perf_counter():
+        clock["t"] += 3e-3
+        return clock["t"]
+
+    monkeypatch.setattr(sfm, "time", type("FakeTime", (), {"perf_counter": staticmethod(perf_counter)}))
+    res = sf.filter(np.array([1.5, 0.0, -1.5]), np.array([2.0, 0.0, 0.0]), np.array([5.0, 0.0, 0.0]))
+    assert res.status == "braking: over the time budget"
+    # Readings: the deadline's (at 3 ms: deadline 23 ms), then one per check (pieces of 3 ms): the step
+    # must stop at 21 ms; looking only at the deadline, it stopped at 24.
+    assert clock["t"] <= 0.023, clock["t"]
+
+
 @pytest.mark.parametrize("speed", [5.0, 8.0, 20.0, 1e3, 1e6, 1e30])
 def test_states_that_once_stalled_the_filter_are_decided_by_braking(speed):
     """5 m/s at a wall 3 m ahead once took 4-7 s (the slack QP ran to piqp's iteration limit); huge but
