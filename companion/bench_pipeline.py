@@ -34,6 +34,9 @@ daemon process, with no change to the daemon: its `SafetyFilter.filter`, `Contro
   keyframe of their map, so between keyframes this figure grows with the keyframe interval);
 * per keyframe submitted during the flight: captured (its time, vehicle clock) -> the filter holds the
   first snapshot that includes it, and where that time goes (`companion.online_map.STAGES`);
+* the daemon's own loop watch (`Daemon._watch_loop`): the latest its 5 ms timer fired during the flight (a
+  block of the event loop of B ms shows as B - 5 .. B) and how many timers were 15 ms or more late (a
+  block of up to 20 ms);
 * Python's garbage collections in the daemon's process (`gc.callbacks`): how many, how many of the
   full (generation 2) kind, and the longest pause. A collection stops every thread of the process,
   the safety tick included; the long tick intervals line up with the full collections.
@@ -206,10 +209,14 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
                 raise RuntimeError("the vehicle refused offboard")
             mapping_before = daemon.perception.counters().get("mapping", {})
             overruns_before = daemon.counters.decision_overruns
+            loop_blocks_before = daemon.counters.loop_blocks
+            daemon.counters.loop_late_max_ms = 0.0  # the flight's own worst, not the start-up's
             probe.recording = True
             time.sleep(seconds)
             probe.close()
             overruns = daemon.counters.decision_overruns - overruns_before
+            loop_blocks = daemon.counters.loop_blocks - loop_blocks_before
+            loop_late_max_ms = daemon.counters.loop_late_max_ms
             mapping_after = daemon.perception.counters().get("mapping", {})
             map_size = daemon.safety_filter.map_size
             back_off(client, vehicle, (-1.0, 0.0, 0.0), seconds=BACK_OFF_S)
@@ -243,6 +250,8 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
         "tick_jitter_abs_ms": _stats(np.abs(intervals - period_s), 1e3),
         "ticks_late_over_period": int(np.sum(intervals > 2.0 * period_s)),
         "decision_overruns": int(overruns),
+        "loop_late_max_ms": float(loop_late_max_ms),
+        "loop_blocks": int(loop_blocks),
         "gc_collections": len(probe.gc_pauses),
         "gc_full_collections": sum(1 for g, _ in probe.gc_pauses if g == 2),
         "gc_max_pause_ms": max((ms for _, ms in probe.gc_pauses), default=0.0),
@@ -350,6 +359,8 @@ def format_table(report: dict) -> str:
         row(f"tick |jitter| {k} ms", lambda r, k=k: _f(r["tick_jitter_abs_ms"], k, "{:.2f}"))
     row("ticks > 2 periods apart", lambda r: str(r["ticks_late_over_period"]))
     row("decision overruns (braked)", lambda r: f"{r['decision_overruns']}")
+    row("loop timer late max ms", lambda r: f"{r['loop_late_max_ms']:.1f}")
+    row("loop timers >= 15 ms late", lambda r: f"{r['loop_blocks']}")
     row("GC runs / full (gen 2)", lambda r: f"{r['gc_collections']} / {r['gc_full_collections']}")
     row("GC longest pause ms", lambda r: f"{r['gc_max_pause_ms']:.1f}")
     row("GC longest full pause ms", lambda r: f"{r['gc_full_max_pause_ms']:.1f}" if r["gc_full_collections"] else "n/a")

@@ -93,6 +93,10 @@ DECISION_HANDOFF_S = 0.005  # the control thread's hand-off, on top of the filte
 # that decodes frames or relays: in the online loopback (vehicle, renderer and daemon in one process on
 # 2 cores) 18 % of the decisions overran the budget in a run at 5 ms, 3-12 % in five runs at 1 ms.
 GIL_SWITCH_INTERVAL_S = 0.001
+# The loop watch (Daemon._watch_loop) arms a timer of LOOP_PROBE_S and measures how late it fires: for
+# that long the loop ran something else. A block of B s shows as B - LOOP_PROBE_S .. B late.
+LOOP_PROBE_S = 0.005
+LOOP_BLOCK_S = 0.015  # a timer this late: the loop may have been blocked for LOOP_BLOCK_S + LOOP_PROBE_S (20 ms)
 
 
 def write_status(path: str, snapshot: dict) -> None:
@@ -155,6 +159,8 @@ class DaemonCounters:
     stale_setpoints: int = 0  # setpoints dropped: older than control.setpoint_timeout_s when taken
     decision_overruns: int = 0  # ticks that braked: no decision within the budget, or it failed
     recoveries: int = 0  # commands that brought the vehicle back through a surface it had crossed (filter)
+    loop_late_max_ms: float = 0.0  # the latest the loop watch's timer fired (LOOP_PROBE_S), ms
+    loop_blocks: int = 0  # loop watch timers that fired LOOP_BLOCK_S late or later
     refused: dict = field(default_factory=dict)
     commands_sent: int = 0
     state_messages: int = 0
@@ -468,6 +474,22 @@ class Daemon:
             log.warning("decision_overrun", why=why, count=self.counters.decision_overruns)
         return self.core.braking(now, why)
 
+    async def _watch_loop(self) -> None:
+        """Measure how long the event loop is kept from its timers (LOOP_PROBE_S): counted, the worst kept,
+        and a block of LOOP_BLOCK_S or more logged (throttled)."""
+        while True:
+            due = time.perf_counter() + LOOP_PROBE_S
+            await asyncio.sleep(LOOP_PROBE_S)
+            late_s = max(time.perf_counter() - due, 0.0)
+            c = self.counters
+            c.loop_late_max_ms = max(c.loop_late_max_ms, late_s * 1e3)
+            if late_s >= LOOP_BLOCK_S:
+                c.loop_blocks += 1
+                now = self.clock()
+                if now - self._last_refusal_text.get("loop_block", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
+                    self._last_refusal_text["loop_block"] = now
+                    log.warning("event_loop_blocked", late_ms=round(late_s * 1e3, 1), count=c.loop_blocks)
+
     def say(self, text: str, severity: str = "info") -> None:
         """A STATUSTEXT to every ground station (severity "info", "warning" or "critical")."""
         level = {"info": mavlink.MAV_SEVERITY_INFO, "warning": mavlink.MAV_SEVERITY_WARNING,
@@ -557,7 +579,7 @@ class Daemon:
         gc.freeze()
         loops = [("safety_tick", self._safety_tick), ("heartbeat_vehicle", self._heartbeat_to_vehicle),
                  ("heartbeat_gcs", self._heartbeat_to_ground_stations), ("telemetry", self._telemetry),
-                 ("log_counters", self._log_counters)]
+                 ("log_counters", self._log_counters), ("loop_watch", self._watch_loop)]
         if self.cfg.control.enabled and self.cfg.policy.global_setpoints == "convert":
             loops.append(("global_reference", self._request_global_reference))
         if self.perception.enabled:

@@ -78,6 +78,7 @@ def test_stats_and_table_cover_every_mode_and_missing_figures():
         some = _stats([1.0, 2.0])
         return {"mode": name, "seconds": 1.0, "filter_step_ms": some, "candidates_mean": 3.0, "tick_period_ms": 20.0,
                 "tick_interval_ms": some, "tick_jitter_abs_ms": some, "ticks_late_over_period": 0, "decision_overruns": 4,
+                "loop_late_max_ms": 7.5, "loop_blocks": 0,
                 "gc_collections": 3, "gc_full_collections": 1 if online else 0, "gc_max_pause_ms": 2.0,
                 "gc_full_max_pause_ms": 2.0 if online else 0.0,
                 "map_age_s": some, "keyframe_age_s": some if online else _stats([]),
@@ -98,7 +99,7 @@ def test_stats_and_table_cover_every_mode_and_missing_figures():
     assert "online" in text and "prior_ply" in text and "prior_scene" in text
     assert "filter step p99 ms" in text and "tick |jitter| p99 ms" in text and "n/a" in text
     assert "GC longest pause ms" in text
-    assert "decision overruns (braked)" in text
+    assert "decision overruns (braked)" in text and "loop timer late max ms" in text
     assert "kf captured->filter p50 s" in text and all(name in text for name, _, _ in STAGES)
 
 
