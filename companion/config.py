@@ -491,7 +491,8 @@ REFUSE_OR_PASS = ("refuse", "pass")
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """What happens to each vehicle-moving message while the filter is enabled.
+    """The configurable rows of the ground-station policy table (companion.gcs_policy), while the filter
+    is enabled.
 
     convert: turned into an acceleration demand by the tracking law, then filtered; refuse: dropped
     (and counted); pass: forwarded unfiltered (the filter cannot protect against it).
@@ -505,8 +506,11 @@ class PolicyConfig:
     manual_control: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     rc_override: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     reposition_commands: str = _setting("refuse", choice(*REFUSE_OR_PASS))
-    mission_start: str = _setting("refuse", choice(*REFUSE_OR_PASS))
+    autonomous_flight: str = _setting("refuse", choice(*REFUSE_OR_PASS))
+    manual_modes: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     land_and_takeoff_commands: str = _setting("pass", choice("pass", "refuse"))
+    emergency_commands: str = _setting("pass", choice("pass", "refuse"))
+    rtk_corrections: str = _setting("pass", choice("pass", "refuse"))
 
 
 def _known_scenes() -> list[str] | None:

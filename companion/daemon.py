@@ -1,9 +1,11 @@
 """The companion daemon: links, relay, setpoint interception, safety tick, telemetry, systemd.
 
 Data flows one way: link -> frame -> (signing check) -> relay -> (intercept -> policy -> control
-core -> filter -> pack -> sign) -> vehicle link. Every other frame is relayed unchanged by the routing
-rules of `router`. Telemetry from the vehicle feeds the state intake on the way through (it is still
-relayed).
+core -> filter -> pack -> sign) -> vehicle link. Every frame of a ground station that the router would
+deliver to the vehicle is looked up in the policy table (`companion.gcs_policy`, fail closed): relayed
+unchanged, filtered, or refused. The vehicle's frames, and frames routed only between ground stations,
+are relayed unchanged by the routing rules of `router`. Telemetry from the vehicle feeds the state
+intake on the way through (it is still relayed); the autopilot's HEARTBEAT says whether it is armed.
 
 MAVLink 2 signing is optional per endpoint (config `signing`; rules in `companion.signing`): a frame
 refused by its endpoint's signing never reaches the intercept, so nothing unsigned or wrongly signed
@@ -60,9 +62,10 @@ from .global_frame import GlobalReference, local_from_global
 from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
 from .mavlink_frames import _default_dialect as frame_dialect
 from .perception import Perception
-from .router import Relay
+from .gcs_policy import Action, Context, undecoded_verdict, verdict
+from .router import Relay, destinations
 from .safety_state import SafetyStateMachine
-from .setpoints import Action, acceleration_setpoint, classify
+from .setpoints import acceleration_setpoint
 from .signing import LinkSigning, SigningClock, StreamTable, strip_signature
 from .speed_governor import SpeedGovernor
 from .state_intake import StateIntake
@@ -73,11 +76,6 @@ log = structlog.get_logger("safer_splat")
 
 VEHICLE = "vehicle"
 #: Message ids of everything in the policy table (setpoints, attitude, sticks, RC override, commands).
-VEHICLE_MOVING_IDS = frozenset({
-    mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT,
-    mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL,
-    mavlink.MAVLINK_MSG_ID_RC_CHANNELS_OVERRIDE, mavlink.MAVLINK_MSG_ID_COMMAND_LONG, mavlink.MAVLINK_MSG_ID_COMMAND_INT,
-})
 _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
 _GLOBAL_REFERENCE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION")
 #: How often the daemon asks the vehicle for GPS_GLOBAL_ORIGIN and HOME_POSITION: while unknown, once known.
@@ -97,6 +95,23 @@ GIL_SWITCH_INTERVAL_S = 0.001
 # that long the loop ran something else. A block of B s shows as B - LOOP_PROBE_S .. B late.
 LOOP_PROBE_S = 0.005
 LOOP_BLOCK_S = 0.015  # a timer this late: the loop may have been blocked for LOOP_BLOCK_S + LOOP_PROBE_S (20 ms)
+
+
+def _raw(text) -> bytes:
+    """A decoded char[] field (pymavlink gives str) back as the bytes a message constructor takes."""
+    return text.encode("latin-1", "replace") if isinstance(text, str) else bytes(text)
+
+
+FTP_NAK, FTP_ERR_FILE_PROTECTED = 129, 9  # MAVLink FTP: the NAK opcode, the "file protected" error
+
+
+def ftp_nak(request: bytes) -> list[int]:
+    """The 251-byte payload of an FTP NAK ("file protected") to `request`'s payload: its sequence + 1, its
+    session and its opcode as the request opcode."""
+    req = request.ljust(12, b"\0")
+    seq = (int.from_bytes(req[0:2], "little") + 1) & 0xFFFF
+    head = seq.to_bytes(2, "little") + bytes([req[2], FTP_NAK, 1, req[3], 0, 0]) + bytes(4)
+    return list((head + bytes([FTP_ERR_FILE_PROTECTED])).ljust(251, b"\0"))
 
 
 def write_status(path: str, snapshot: dict) -> None:
@@ -203,6 +218,7 @@ class Daemon:
         self._encoders: dict[tuple[str, int, int], mavlink.MAVLink] = {}  # per (endpoint, system, component)
         self.counters = DaemonCounters()
         self.vehicle_seen = asyncio.Event()
+        self.vehicle_armed: bool | None = None  # the autopilot's HEARTBEAT; None: not heard yet
         self._autopilot_heartbeat = asyncio.Event()  # set by each autopilot HEARTBEAT from the vehicle
         self._decide_now = asyncio.Event()  # a setpoint arrived: decide before the next tick
         # The decisions setpoints asked for, resolved once one has been sent; per ground station, the one
@@ -262,51 +278,57 @@ class Daemon:
         if self.tlog is not None:
             self.tlog.write(strip_signature(frame.raw) if frame.signed else frame.raw)
         msg = frame.message()
-        if msg is None:
-            # A vehicle-moving message that does not decode must not slip through unfiltered.
-            if from_endpoint != VEHICLE and self.cfg.control.enabled and frame.msgid in VEHICLE_MOVING_IDS:
-                self.counters.refused["undecodable"] = self.counters.refused.get("undecodable", 0) + 1
-                return True
-            return False
         now = self.clock()
         if from_endpoint == VEHICLE:
-            # Only the autopilot speaks for the vehicle: PX4 forwards other components' messages (a VIO's
-            # own ODOMETRY, in the VIO's frame; a camera's TIMESYNC) on links with forwarding on, and
-            # taking those as the state mixed two frames (seen with PX4 SITL: the filter jumped between
-            # the two every few samples and let the pilot through a wall).
-            if (frame.src_system, frame.src_component) == self._target_autopilot():
-                kind = msg.get_type()
-                if kind in _STATE_MESSAGES:
-                    self.counters.state_messages += 1
-                    self.intake.update(msg, now)
-                elif kind in _GLOBAL_REFERENCE_MESSAGES:
-                    self.global_ref.update(msg)
-                elif kind == "EXTENDED_SYS_STATE":
-                    self.intake.landed_state = int(msg.landed_state)
-                elif kind == "HEARTBEAT":
-                    self.vehicle_seen.set()
-                    self._autopilot_heartbeat.set()
-                if kind in ("ODOMETRY", "TIMESYNC"):
-                    reply = self.perception.on_vehicle_message(msg, now)
-                    if reply is not None:
-                        self._send_own(reply, VEHICLE)
+            if msg is not None:
+                self._from_vehicle(msg, frame, now)
             return False
-        if not self.cfg.control.enabled:
+        if not self.cfg.control.enabled or VEHICLE not in destinations(
+                self.relay.table, from_endpoint, frame.src_system, frame.src_component, frame.target_system,
+                frame.target_component, self.relay.endpoints):
+            return False  # the filter is off (a plain relay), or it goes to other ground stations only
+        row = undecoded_verdict(frame.msgid) if msg is None else verdict(msg, Context(self.cfg.policy,
+                                                                                      self.vehicle_armed))
+        if row.action is Action.PASS:
             return False
-        if frame.target_system not in (0, self.cfg.vehicle.system_id):
-            return False
-        verdict = classify(msg, self.cfg.policy)
-        if verdict.action is Action.PASS:
-            return False
-        if verdict.action is Action.REFUSE:
-            self._refuse(msg, frame, from_endpoint, verdict.kind, verdict.reason)
+        if row.action is Action.REFUSE:
+            self._refuse(msg, frame, from_endpoint, row.kind, row.reason)
             return True
+        return self._take_setpoint(msg, frame, from_endpoint, row.kind, now)
+
+    def _from_vehicle(self, msg, frame, now: float) -> None:
+        """Telemetry from the vehicle feeds the state intake (it is relayed as well)."""
+        # Only the autopilot speaks for the vehicle: PX4 forwards other components' messages (a VIO's
+        # own ODOMETRY, in the VIO's frame; a camera's TIMESYNC) on links with forwarding on, and
+        # taking those as the state mixed two frames (seen with PX4 SITL: the filter jumped between
+        # the two every few samples and let the pilot through a wall).
+        if (frame.src_system, frame.src_component) != self._target_autopilot():
+            return
+        kind = msg.get_type()
+        if kind in _STATE_MESSAGES:
+            self.counters.state_messages += 1
+            self.intake.update(msg, now)
+        elif kind in _GLOBAL_REFERENCE_MESSAGES:
+            self.global_ref.update(msg)
+        elif kind == "EXTENDED_SYS_STATE":
+            self.intake.landed_state = int(msg.landed_state)
+        elif kind == "HEARTBEAT":
+            self.vehicle_seen.set()
+            self._autopilot_heartbeat.set()
+            self.vehicle_armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        if kind in ("ODOMETRY", "TIMESYNC"):
+            reply = self.perception.on_vehicle_message(msg, now)
+            if reply is not None:
+                self._send_own(reply, VEHICLE)
+
+    def _take_setpoint(self, msg, frame, from_endpoint: str, kind: str, now: float) -> bool:
+        """A setpoint the policy table filters: checked and stored, decided at once on the control thread."""
         local = msg
-        if verdict.kind == "global_setpoint":
+        if kind == "global_setpoint":
             local, why = local_from_global(msg, self.global_ref)
             if local is None:
                 self.core.refusals[why] = self.core.refusals.get(why, 0) + 1
-                self._refuse(msg, frame, from_endpoint, verdict.kind, why)
+                self._refuse(msg, frame, from_endpoint, kind, why)
                 return True
         age_s = now - frame.received_s
         if age_s > self.cfg.control.setpoint_timeout_s:
@@ -319,7 +341,7 @@ class Daemon:
             return True
         why = self.core.accept(local, frame.received_s)
         if why:
-            self._refuse(msg, frame, from_endpoint, verdict.kind, why)
+            self._refuse(msg, frame, from_endpoint, kind, why)
             return True
         self.counters.setpoints_filtered += 1
         self._decide_now.set()  # the safety tick decides on it at once, off the event loop
@@ -333,12 +355,11 @@ class Daemon:
         return self._awaiting_decision.pop(endpoint, None)
 
     def _refuse(self, msg, frame, from_endpoint: str, kind: str, reason: str) -> None:
-        """Count it; deny a command; log and tell the GCS at most once a second per kind."""
+        """Count it; answer it as its protocol expects a refusal (`_answer_refusal`); log and tell the GCS at
+        most once a second per kind."""
         self.counters.refused[kind] = self.counters.refused.get(kind, 0) + 1
-        if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
-            ack = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0,
-                                                      frame.src_system, frame.src_component)
-            self._send_own(ack, from_endpoint, self.answering_identity(frame))
+        if msg is not None:
+            self._answer_refusal(msg, frame, from_endpoint)
         now = self.clock()
         if now - self._last_refusal_text.get(kind, -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
             self._last_refusal_text[kind] = now
@@ -346,6 +367,28 @@ class Daemon:
                         src_system=frame.src_system, count=self.counters.refused[kind])
             text = telemetry.statustext(f"SafeSplat refused {kind}", mavlink.MAV_SEVERITY_WARNING)
             self._send_own(text, from_endpoint)
+
+    def _answer_refusal(self, msg, frame, from_endpoint: str) -> None:
+        """A command: COMMAND_ACK DENIED. A PARAM_SET: the vehicle is asked for the parameter, so the GCS
+        hears its unchanged value (that is how the parameter protocol reports a failed write). A
+        PARAM_EXT_SET: PARAM_EXT_ACK FAILED. An FTP request: NAK, "file protected". Answers come in the
+        name of the component addressed (module docstring)."""
+        kind = msg.get_type()
+        to_sender = (frame.src_system, frame.src_component)
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
+            answer = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0, *to_sender)
+        elif kind == "PARAM_SET":
+            ask = mavlink.MAVLink_param_request_read_message(*self.answering_identity(frame), _raw(msg.param_id), -1)
+            self._send_own(ask, VEHICLE)
+            return
+        elif kind == "PARAM_EXT_SET":
+            answer = mavlink.MAVLink_param_ext_ack_message(_raw(msg.param_id), _raw(msg.param_value), msg.param_type,
+                                                           mavlink.PARAM_ACK_FAILED)
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            answer = mavlink.MAVLink_file_transfer_protocol_message(0, *to_sender, ftp_nak(bytes(msg.payload)))
+        else:
+            return
+        self._send_own(answer, from_endpoint, self.answering_identity(frame))
 
     def answering_identity(self, frame) -> tuple[int, int]:
         """(system, component) a refusal ack comes from: the command's target, the vehicle's system and

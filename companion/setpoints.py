@@ -1,35 +1,14 @@
-"""Vehicle-moving MAVLink messages: which ones the daemon takes, and the demand each one means.
+"""Setpoints a ground station sends: the demand each one means, and the setpoint the daemon sends.
 
-The policy table (config section `policy`; "filter" rows are not configurable while the filter is on):
-
-| message                                              | default  | allowed          | what happens                                   |
-| ---------------------------------------------------- | -------- | ---------------- | ---------------------------------------------- |
-| SET_POSITION_TARGET_LOCAL_NED, acceleration only     | filter   | filter           | filtered, re-sent as an acceleration setpoint  |
-| SET_POSITION_TARGET_LOCAL_NED, velocity              | convert  | convert, refuse  | tracking law -> acceleration demand, filtered  |
-| SET_POSITION_TARGET_LOCAL_NED, position              | convert  | convert, refuse  | tracking law -> acceleration demand, filtered  |
-| SET_POSITION_TARGET_GLOBAL_INT                       | convert  | convert, refuse  | projected into the local frame about the       |
-|   (GLOBAL_INT, GLOBAL_RELATIVE_ALT_INT frames)       |          |                  | vehicle's GPS_GLOBAL_ORIGIN, then as the local |
-|                                                      |          |                  | setpoint above; refused while the origin (or,  |
-|                                                      |          |                  | for altitude above home, home) is unknown      |
-| SET_ATTITUDE_TARGET                                  | refuse   | refuse, pass     | dropped (attitude bypasses the filter)         |
-| MANUAL_CONTROL                                       | refuse   | refuse, pass     | dropped (stick modes bypass the filter)        |
-| RC_CHANNELS_OVERRIDE                                 | refuse   | refuse, pass     | dropped                                        |
-| COMMAND_LONG/INT DO_REPOSITION, OVERRIDE_GOTO        | refuse   | refuse, pass     | COMMAND_ACK denied                             |
-| COMMAND_LONG/INT MISSION_START, DO_SET_MODE to AUTO  | refuse   | refuse, pass     | COMMAND_ACK denied (missions are not filtered) |
-|   mission / loiter / RTL sub-modes                   |          |                  |                                                |
-| COMMAND_LONG/INT NAV_LAND, NAV_TAKEOFF, DO_SET_MODE  | pass     | pass, refuse     | forwarded: PX4's own land / takeoff / hold     |
-|   to LAND / TAKEOFF / LOITER                         |          |                  |                                                |
-
-"COMMAND_ACK denied" is sent in the name of the component the command was addressed to (the autopilot
-for a broadcast component 0), because MAVSDK and QGroundControl accept an ack only from that component;
-the STATUSTEXT that says the daemon refused comes from the daemon's own component 191.
+Which messages are taken, refused or relayed is the policy table's business (companion.gcs_policy).
 
 Global setpoints (companion.global_frame): the position is projected about GPS_GLOBAL_ORIGIN as PX4 does it
 (terrain-relative altitude, a partly ignored position and unknown origin / home are refused); velocity,
 acceleration and yaw fields are NED already. The result is handled as a LOCAL_NED setpoint.
 
 Frames: MAV_FRAME_LOCAL_NED as is; MAV_FRAME_BODY_NED rotated into NED with the vehicle attitude
-(body -> NED). Any other frame, the force bit, or a non-finite value in a used field is refused.
+(body -> NED). Any other frame, the force bit, a non-finite value in a used position, velocity or
+acceleration field, or a used yaw or yaw rate out of range (MAX_YAW_RAD, MAX_YAW_RATE_RPS) is refused.
 Tracking laws (gains from config `control`): velocity u = k_v (v_sp - v) + a_ff; position
 v_cmd = k_p (p_sp - p) + v_ff, then u = k_v (v_cmd - v) + a_ff. The control core adds the vehicle's
 modelled drag c v and subtracts its estimated extra acceleration d (`ControlCore.tick`). Every
@@ -39,7 +18,6 @@ vehicle is forwarded unfiltered unless the config says "pass" for it.
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 
@@ -57,54 +35,10 @@ YAW_BIT = 0b0100_0000_0000
 YAW_RATE_BIT = 0b1000_0000_0000
 #: Acceleration-only mask as MAVSDK's set_acceleration_ned sends it (yaw and yaw rate ignored).
 ACCEL_ONLY_MASK = POS_BITS | VEL_BITS | YAW_BIT | YAW_RATE_BIT  # 3135
-
-# PX4 custom main modes (px4_custom_mode.h) and AUTO sub modes.
-PX4_MAIN_AUTO = 4
-PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER, PX4_AUTO_MISSION, PX4_AUTO_RTL, PX4_AUTO_LAND = 2, 3, 4, 5, 6
-
-REPOSITION_COMMANDS = (mavlink.MAV_CMD_DO_REPOSITION, mavlink.MAV_CMD_OVERRIDE_GOTO)
-MISSION_COMMANDS = (mavlink.MAV_CMD_MISSION_START,)
-LAND_TAKEOFF_COMMANDS = (mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF)
-
-
-class Action(str, enum.Enum):
-    FILTER = "filter"  # take it, turn it into an acceleration demand, filter, send
-    REFUSE = "refuse"  # take it, drop it, tell the GCS
-    PASS = "pass"  # not the daemon's business (or the config lets it through)
-
-
-@dataclass(frozen=True)
-class Verdict:
-    action: Action
-    kind: str  # the policy-table row, e.g. "velocity_setpoint"
-    reason: str = ""
-
-
-def classify(msg, policy) -> Verdict:
-    """The policy-table row of a decoded pymavlink message; `policy` has the config's policy keys."""
-    mtype = msg.get_type()
-    if mtype == "SET_POSITION_TARGET_LOCAL_NED":
-        kind = local_setpoint_kind(msg.type_mask)
-        if kind == "acceleration_setpoint":
-            return Verdict(Action.FILTER, kind)
-        if kind == "velocity_setpoint":
-            return Verdict(Action.FILTER if policy.velocity_setpoints == "convert" else Action.REFUSE, kind)
-        if kind == "position_setpoint":
-            return Verdict(Action.FILTER if policy.position_setpoints == "convert" else Action.REFUSE, kind)
-        return Verdict(Action.REFUSE, kind, "type mask asks for nothing the filter can check")
-    if mtype == "SET_POSITION_TARGET_GLOBAL_INT":
-        if policy.global_setpoints == "convert":
-            return Verdict(Action.FILTER, "global_setpoint")
-        return Verdict(Action.REFUSE, "global_setpoint", "global setpoints are refused by the policy")
-    if mtype == "SET_ATTITUDE_TARGET":
-        return _configurable(policy.attitude_targets, "attitude_target")
-    if mtype == "MANUAL_CONTROL":
-        return _configurable(policy.manual_control, "manual_control")
-    if mtype == "RC_CHANNELS_OVERRIDE":
-        return _configurable(policy.rc_override, "rc_override")
-    if mtype in ("COMMAND_LONG", "COMMAND_INT"):
-        return _classify_command(msg, policy)
-    return Verdict(Action.PASS, "other")
+#: A used yaw beyond one turn either way, or a yaw rate beyond PX4's largest (MC_YAWRATE_MAX is at most
+#: 1800 deg/s), refuses the setpoint: it is a broken sender, not a heading.
+MAX_YAW_RAD = 2.0 * math.pi
+MAX_YAW_RATE_RPS = math.radians(1800.0)
 
 
 def local_setpoint_kind(type_mask: int) -> str:
@@ -116,26 +50,6 @@ def local_setpoint_kind(type_mask: int) -> str:
     if type_mask & ACC_BITS != ACC_BITS:
         return "acceleration_setpoint"
     return "empty_setpoint"
-
-
-def _configurable(setting: str, kind: str) -> Verdict:
-    return Verdict(Action.PASS if setting == "pass" else Action.REFUSE, kind)
-
-
-def _classify_command(msg, policy) -> Verdict:
-    cmd = msg.command
-    if cmd in REPOSITION_COMMANDS:
-        return _configurable(policy.reposition_commands, "reposition_command")
-    if cmd in MISSION_COMMANDS:
-        return _configurable(policy.mission_start, "mission_start")
-    if cmd in LAND_TAKEOFF_COMMANDS:
-        return _configurable(policy.land_and_takeoff_commands, "land_takeoff_command")
-    if cmd == mavlink.MAV_CMD_DO_SET_MODE and int(msg.param2) == PX4_MAIN_AUTO:
-        sub = int(msg.param3)
-        if sub in (PX4_AUTO_LAND, PX4_AUTO_TAKEOFF, PX4_AUTO_LOITER):
-            return _configurable(policy.land_and_takeoff_commands, "land_takeoff_mode")
-        return _configurable(policy.mission_start, "auto_mode")
-    return Verdict(Action.PASS, "other_command")
 
 
 @dataclass(frozen=True)
@@ -209,6 +123,10 @@ def demand_from_local_setpoint(msg, state: VehicleState | None, k_vel_per_s: flo
     # forwarded as ignored. Yaw turns the vehicle on the spot; it never moves it.
     yaw = None if mask & YAW_BIT or not math.isfinite(msg.yaw) else float(msg.yaw)
     yaw_rate = None if mask & YAW_RATE_BIT or not math.isfinite(msg.yaw_rate) else float(msg.yaw_rate)
+    if yaw is not None and abs(yaw) > MAX_YAW_RAD:
+        return None, f"yaw {yaw:.3g} rad is beyond +-{MAX_YAW_RAD:.2f}"
+    if yaw_rate is not None and abs(yaw_rate) > MAX_YAW_RATE_RPS:
+        return None, f"yaw rate {yaw_rate:.3g} rad/s is beyond +-{MAX_YAW_RATE_RPS:.2f}"
     return Demand(u, yaw, yaw_rate), ""
 
 

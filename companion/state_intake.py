@@ -3,8 +3,9 @@
 ODOMETRY: position in `frame_id` (MAV_FRAME_LOCAL_NED, or LOCAL_FRD which PX4 uses for its local
 frame), attitude q (w,x,y,z) of the body in that frame, and velocity in `child_frame_id`: body FRD
 (PX4 <= 1.13, rotated into NED here with q) or local NED (PX4 >= 1.14). LOCAL_POSITION_NED and
-ATTITUDE are used only while no ODOMETRY has been fresh for `prefer_odometry_s`. Non-finite or
-unsupported messages are rejected and counted, never stored.
+ATTITUDE are used only while no ODOMETRY has been fresh for `prefer_odometry_s`. Non-finite,
+implausible (a position beyond MAX_POSITION_M of the origin on an axis, a speed above MAX_SPEED_MPS) or
+unsupported messages are rejected and counted, never stored: the state goes stale and the vehicle brakes.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from filter.ellipsoids import quat_to_matrix
 from .setpoints import VehicleState
 
 _LOCAL_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD)
+MAX_POSITION_M = 1.0e4  # per axis, from the local origin: past it the estimate is broken, not the vehicle far
+MAX_SPEED_MPS = 60.0  # faster than any multirotor flies
 _BODY_FRAMES = (mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_BODY_NED)
 
 
@@ -34,6 +37,10 @@ def euler_to_quat_wxyz(roll: float, pitch: float, yaw: float) -> np.ndarray:
         cr * sp * cy + sr * cp * sy,
         cr * cp * sy - sr * sp * cy,
     ])
+
+
+def _plausible(p: np.ndarray, v: np.ndarray) -> bool:
+    return bool(np.abs(p).max() <= MAX_POSITION_M and np.linalg.norm(v) <= MAX_SPEED_MPS)
 
 
 @dataclass
@@ -75,6 +82,8 @@ class StateIntake:
             v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
             if not (np.isfinite(p).all() and np.isfinite(v).all()):
                 return self._reject("local_position_non_finite")
+            if not _plausible(p, v):
+                return self._reject("local_position_implausible")
             if self._attitude is None:
                 return self._reject("local_position_without_attitude")
             return self._store(VehicleState(p, v, self._attitude), now_s, "local_position_ned")
@@ -96,6 +105,8 @@ class StateIntake:
             v = quat_to_matrix(q[None])[0] @ v
         elif msg.child_frame_id not in _LOCAL_FRAMES:
             return self._reject(f"odometry_child_frame_{msg.child_frame_id}")
+        if not _plausible(p, v):
+            return self._reject("odometry_implausible")
         self._odometry_s = now_s
         if self._reset_counter is not None and msg.reset_counter != self._reset_counter:
             self.estimator_resets += 1

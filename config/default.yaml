@@ -229,12 +229,25 @@ policy:
   manual_control: refuse
   # RC_CHANNELS_OVERRIDE: refuse or pass.
   rc_override: refuse
-  # MAV_CMD_DO_REPOSITION, MAV_CMD_NAV_WAYPOINT as a command, and other goto commands: refuse or pass.
+  # The rows below are in the table of companion/gcs_policy.py (python -m companion.gcs_policy prints it);
+  # whatever it has no row for is refused.
+  # Goto commands PX4 flies unfiltered: DO_REPOSITION, OVERRIDE_GOTO, NAV_WAYPOINT, DO_CHANGE_ALTITUDE,
+  # DO_ORBIT, NAV_LOITER_*, DO_FOLLOW*: refuse or pass.
   reposition_commands: refuse
-  # MAV_CMD_MISSION_START (and switching to mission mode): refuse or pass.
-  mission_start: refuse
-  # MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_RETURN_TO_LAUNCH: pass or refuse.
+  # PX4 flying a path of its own: MISSION_START, NAV_RETURN_TO_LAUNCH, DO_LAND_START, DO_AUTOTUNE_ENABLE,
+  # ..., and the modes AUTO.MISSION, AUTO.RTL, follow-target, precision landing, external modes: refuse or pass.
+  autonomous_flight: refuse
+  # Switching to a stick mode (MANUAL, ALTCTL, POSCTL, STABILIZED, ACRO) from a ground station: it leaves the
+  # filter. The RC transmitter's own mode switch does not pass through the daemon. refuse or pass.
+  manual_modes: refuse
+  # PX4's own land, take-off and hold: NAV_LAND, NAV_TAKEOFF, DO_PAUSE_CONTINUE pause, and the modes
+  # AUTO.LAND, AUTO.TAKEOFF, AUTO.LOITER: pass or refuse.
   land_and_takeoff_commands: pass
+  # The operator's emergency stops: DO_FLIGHTTERMINATION and the forced disarm (COMPONENT_ARM_DISARM with
+  # 21196). They stop the motors and move nothing towards anything; pass or refuse.
+  emergency_commands: pass
+  # GPS_RTCM_DATA / GPS_INJECT_DATA (RTK corrections): pass or refuse.
+  rtk_corrections: pass
 
 # The map the filter starts from.
 map:

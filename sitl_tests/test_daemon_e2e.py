@@ -262,10 +262,10 @@ REFUSED_ROWS = {
     # converted by default, but never with a terrain-relative altitude (the daemon knows no terrain)
     "global_setpoint": (lambda m: m.set_position_target_global_int_send(
         0, 1, 1, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, 3135, 0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0), "setpoints"),
-    "mission_start": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0),
-                      "command_300"),
-    "auto_mode": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 4, 0, 0, 0, 0),
-                  "command_176"),
+    "autonomous_command": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0,
+                                                         0), "command_300"),
+    "mode_autonomous": (lambda m: m.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 4, 4, 0, 0, 0, 0),
+                        "command_176"),
 }
 
 
@@ -282,6 +282,22 @@ def test_every_refused_row_of_the_policy_table_never_reaches_the_vehicle(tmp_pat
             assert vehicle.counters().get(vehicle_counter, 0) == before, kind
         land = client.command(mavlink.MAV_CMD_NAV_LAND)  # PX4's own land passes
         assert land.result == mavlink.MAV_RESULT_ACCEPTED
+
+
+def test_a_qgc_like_client_cannot_write_a_protected_parameter_and_hears_it_failed(tmp_path):
+    """PARAM_SET of COM_OF_LOSS_T (the offboard-loss failsafe the daemon relies on) never reaches the vehicle;
+    the client hears the unchanged value, as the parameter protocol reports a failed write, and a parameter
+    that is not protected is written as usual."""
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        mark = client.mark()
+        client.send(lambda m: m.param_set_send(1, 1, b"COM_OF_LOSS_T", 60.0, mavlink.MAV_PARAM_TYPE_REAL32))
+        answer = client.wait_msg("PARAM_VALUE", lambda m: m.param_id == "COM_OF_LOSS_T", since=mark, timeout_s=10)
+        assert answer.param_value == pytest.approx(1.0)  # unchanged
+        assert vehicle.params.value("COM_OF_LOSS_T") == pytest.approx(1.0)
+        assert daemon.counters.refused.get("protected_parameter") == 1
+        client.send(lambda m: m.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 1.5, mavlink.MAV_PARAM_TYPE_REAL32))
+        written = client.wait_msg("PARAM_VALUE", lambda m: m.param_id == "MIS_TAKEOFF_ALT", since=mark, timeout_s=10)
+        assert written.param_value == pytest.approx(1.5) and vehicle.params.value("MIS_TAKEOFF_ALT") == pytest.approx(1.5)
 
 
 POS_ONLY_MASK = 0b1101_1111_1000  # position used; velocity, acceleration, yaw ignored

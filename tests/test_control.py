@@ -43,12 +43,24 @@ def test_odometry_velocity_frames():
         (odometry((NAN, 0, 0), (0, 0, 0)), "odometry_non_finite"),
         (odometry((0, 0, 0), (0, 0, 0), q=(0, 0, 0, 0)), "odometry_zero_quaternion"),
         (odometry((0, 0, 0), (0, 0, 0), frame=mavlink.MAV_FRAME_GLOBAL), "odometry_frame_0"),
+        (odometry((3.4e38, 0, 0), (0, 0, 0)), "odometry_implausible"),  # finite, and a broken estimate
+        (odometry((0, 0, -1e4 - 1), (0, 0, 0)), "odometry_implausible"),
+        (odometry((0, 0, 0), (0, 3.4e38, 0)), "odometry_implausible"),
+        (odometry((0, 0, 0), (50.0, 40.0, 0)), "odometry_implausible"),  # 64 m/s
     ],
 )
 def test_bad_odometry_is_rejected_and_counted(msg, reason):
     intake = StateIntake()
     assert not intake.update(msg, 0.0)
     assert intake.state is None and intake.rejected == {reason: 1}
+
+
+def test_implausible_local_position_is_rejected_like_a_non_finite_one():
+    intake = StateIntake()
+    intake.update(mavlink.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0, 0, 0), 0.0)
+    assert not intake.update(mavlink.MAVLink_local_position_ned_message(0, 1, 2, -1, 0, 3e38, 0), 0.0)
+    assert intake.state is None and intake.rejected == {"local_position_implausible": 1}
+    assert intake.update(mavlink.MAVLink_local_position_ned_message(0, 9999, 2, -1, 0, 59.0, 0), 0.1)  # at the bounds
 
 
 def test_local_position_and_attitude_are_the_fallback_only():
@@ -184,7 +196,7 @@ def test_daemon_counter_snapshot_has_every_link_and_stage():
     assert "forwarded" in snap["relay"] and "setpoints_filtered" in snap["daemon"]
 
 
-def test_a_vehicle_moving_frame_that_does_not_decode_is_dropped_not_relayed(monkeypatch):
+def test_a_frame_that_does_not_decode_is_dropped_unless_the_table_relays_its_id_undecoded(monkeypatch):
     from companion.config import config_from_dict
     from companion.daemon import Daemon
     from companion.mavlink_frames import FrameSplitter
@@ -203,8 +215,12 @@ def test_a_vehicle_moving_frame_that_does_not_decode_is_dropped_not_relayed(monk
     monkeypatch.setattr("companion.mavlink_frames._decoder", lambda dialect: Broken())
     assert frame.message() is None and hb.message() is None
     assert daemon._intercept(frame, "gcs") is True
-    assert daemon.counters.refused == {"undecodable": 1}
-    assert daemon._intercept(hb, "gcs") is False  # anything else is relayed as a router would
+    assert daemon._intercept(hb, "gcs") is True  # fail closed: what does not decode is not relayed
+    assert daemon.counters.refused == {"undecodable": 2}
+    # REQUEST_EVENT (412) is outside the daemon's dialect: relayed by its id, undecoded.
+    event = bytearray(hb.raw)
+    event[7:10] = (412).to_bytes(3, "little")
+    assert daemon._intercept(FrameSplitter().feed(bytes(event), final=True)[0], "gcs") is False
 
 
 def test_status_file_round_trip_through_safer_splat_status(tmp_path, capsys):
