@@ -105,8 +105,8 @@ def configure_logging(level: str = "info", stream: TextIO | None = None) -> None
 
     formatter = structlog.stdlib.ProcessorFormatter(
         foreign_pre_chain=[*shared, structlog.stdlib.add_logger_name, structlog.stdlib.ExtraAdder()],
-        processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, _strict_json_values,
-                    structlog.processors.JSONRenderer(serializer=_dumps)],
+        processors=[structlog.stdlib.ProcessorFormatter.remove_processors_meta, structlog.processors.format_exc_info,
+                    _strict_json_values, structlog.processors.JSONRenderer(serializer=_dumps)],
     )
     handler = logging.StreamHandler(stream)
     handler.setFormatter(formatter)

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Protocol
@@ -37,6 +39,7 @@ from companion.mavlink_frames import Frame, parse_frame
 from companion.signing import LinkSigning, relay_bytes
 
 log = logging.getLogger(__name__)
+INTERCEPT_ERROR_LOG_S = 1.0  # an intercept that raises is logged at most this often (every one is counted)
 events = structlog.get_logger("safer_splat")
 
 
@@ -190,6 +193,7 @@ class Relay:
         self.trusted = frozenset(trusted)
         self.settle = settle
         self._tasks: list[asyncio.Task[None]] = []
+        self._intercept_error_logged_s = -math.inf
 
     async def start(self) -> None:
         for ep in self.endpoints.values():
@@ -243,9 +247,13 @@ class Relay:
         self.table.learn(from_endpoint, frame.src_system, frame.src_component)
         try:
             taken = self.intercept(frame, from_endpoint)
-        except Exception:
+        except Exception:  # the frame goes nowhere; logged with its traceback at most once a second
             c.intercept_errors += 1
-            log.exception("intercept_failed endpoint=%s frame=%r", from_endpoint, frame)
+            now = time.monotonic()
+            if now - self._intercept_error_logged_s >= INTERCEPT_ERROR_LOG_S:
+                self._intercept_error_logged_s = now
+                log.exception("intercept_failed endpoint=%s frame=%r count=%d", from_endpoint, frame,
+                              c.intercept_errors)
             return []
         if taken:
             c.intercepted += 1

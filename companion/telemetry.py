@@ -50,6 +50,11 @@ def named_values(time_boot_ms: int, h_min: float, intervention: float, map_size:
             for name, v in values]
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+
+
 def _float32(v: float) -> float:
-    """Infinities become the largest float32 of their sign, so the field packs; NaN stays NaN."""
-    return math.copysign(3.4e38, v) if math.isinf(v) else float(v)
+    """Values beyond float32's range (infinities included) become its largest of their sign, so the field
+    packs; NaN stays NaN."""
+    v = float(v)
+    return v if math.isnan(v) or abs(v) <= FLOAT32_MAX else math.copysign(FLOAT32_MAX, v)

@@ -66,6 +66,17 @@ def test_exceptions_are_inside_the_json_line(stream):
     assert len(lines) == 1 and "RuntimeError: boom" in _strict(lines[0])["exception"]
 
 
+def test_a_stdlib_exception_carries_its_traceback_not_the_traceback_objects_repr(stream):
+    configure_logging("info", stream)
+    try:
+        raise ValueError("cannot convert float NaN to integer")
+    except ValueError:
+        logging.getLogger("companion.router").exception("intercept_failed endpoint=%s", "gcs")
+    rec = _strict(stream.getvalue().splitlines()[-1])
+    assert "Traceback (most recent call last)" in rec["exception"] and "ValueError: cannot convert" in rec["exception"]
+    assert "<traceback object" not in stream.getvalue()
+
+
 def test_unknown_level_is_rejected():
     with pytest.raises(ValueError, match="verbose"):
         configure_logging("verbose")

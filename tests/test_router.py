@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import random
 import struct
 
@@ -370,6 +371,19 @@ def test_frame_is_dropped_when_the_intercept_raises():
     relay.handle(GCS1, parse_frame(accel_setpoint(encoder(255, 190))))
     assert all(link.sent == [] for link in links.values())
     assert relay.counters.intercept_errors == 1
+
+
+def test_an_intercept_that_keeps_raising_is_counted_every_time_and_logged_once_a_second(caplog):
+    def broken(frame, endpoint):
+        raise RuntimeError("filter crashed")
+
+    relay, _ = fake_relay(broken)
+    with caplog.at_level(logging.ERROR, logger="companion.router"):
+        for _ in range(100):
+            relay.handle(GCS1, parse_frame(accel_setpoint(encoder(255, 190))))
+    assert relay.counters.intercept_errors == 100
+    failed = [r for r in caplog.records if r.getMessage().startswith("intercept_failed")]
+    assert len(failed) == 1 and failed[0].exc_info is not None
 
 
 def test_own_messages_go_by_target_or_to_one_endpoint():

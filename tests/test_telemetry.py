@@ -32,3 +32,10 @@ def test_named_values_are_at_most_ten_characters_and_keep_infinities_packable():
     msgs = [_roundtrip(m) for m in named_values(1000, math.inf, 0.5, 1234, 2.0)]
     assert [m.name for m in msgs] == ["ss_hmin", "ss_du", "ss_map_n", "ss_map_age"]
     assert msgs[0].value > 1e38 and msgs[2].value == 1234.0
+
+
+def test_named_values_beyond_float32s_range_pack_as_its_largest_value():
+    """A finite |u - u_des| of 1e39 once raised OverflowError in the telemetry task, again every tick."""
+    msgs = [_roundtrip(m) for m in named_values(1000, -1e39, 1e39, 0, math.nan)]
+    assert msgs[0].value == -3.4028234663852886e38 and msgs[1].value == 3.4028234663852886e38
+    assert math.isnan(msgs[3].value)
