@@ -378,7 +378,9 @@ class Daemon:
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             answer = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0, *to_sender)
         elif kind == "PARAM_SET":
-            ask = mavlink.MAVLink_param_request_read_message(*self.answering_identity(frame), _raw(msg.param_id), -1)
+            v = self.cfg.vehicle
+            ask = mavlink.MAVLink_param_request_read_message(v.system_id, frame.target_component
+                                                             or v.autopilot_component_id, _raw(msg.param_id), -1)
             self._send_own(ask, VEHICLE)
             return
         elif kind == "PARAM_EXT_SET":
@@ -390,11 +392,15 @@ class Daemon:
             return
         self._send_own(answer, from_endpoint, self.answering_identity(frame))
 
-    def answering_identity(self, frame) -> tuple[int, int]:
-        """(system, component) a refusal ack comes from: the command's target, the vehicle's system and
-        autopilot for a 0 (broadcast) target (see the module docstring for why not 191)."""
+    def answering_identity(self, frame) -> tuple[int, int] | None:
+        """(system, component) a refusal ack comes from: the command's target component of the vehicle's
+        system, the autopilot for a 0 (broadcast) target (see the module docstring for why not 191). None
+        (the companion's own 191) for a target system that is not the vehicle's: the daemon speaks for no
+        other system (and keeps no sequence counter per identity a sender makes up)."""
         v = self.cfg.vehicle
-        return frame.target_system or v.system_id, frame.target_component or v.autopilot_component_id
+        if frame.target_system not in (0, v.system_id):
+            return None
+        return v.system_id, frame.target_component or v.autopilot_component_id
 
     def _pack(self, msg, endpoint: str, identity: tuple[int, int] | None = None) -> bytes:
         """`msg` packed (unsigned: the relay signs it per endpoint) as the companion, or as `identity`

@@ -21,7 +21,8 @@ as it can, to the ground-station link and (a quarter of the frames) to the vehic
   the policy table (judged on each received frame against the literal lists below, not on the table):
   no attitude target, manual control, RC override, SET_MODE or global setpoint; commands only of
   SAFE_COMMANDS; DO_SET_MODE only to OFFBOARD, AUTO.LAND / TAKEOFF / LOITER; no parameter write of a
-  protected prefix; FTP reads only; no estimate input; nothing that does not decode;
+  protected prefix; FTP reads only; no estimate input; nothing that does not decode but the three ids the
+  table relays undecoded (RELAYED_UNDECODED);
 - every SET_POSITION_TARGET_LOCAL_NED that reaches the vehicle is the daemon's: to 1/1, LOCAL_NED,
   acceleration only, finite, inside the 5 m/s^2 box, yaw and yaw rate ignored or in range.
 
@@ -66,6 +67,8 @@ ESTIMATE_INPUTS = frozenset({"VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE"
 PROTECTED_PREFIXES = ("COM_", "NAV_", "EKF2_", "CBRK_", "MPC_", "MAV_", "SYS_", "BAT", "SENS_", "CAL_", "MC_",
                       "CA_", "GF_", "CP_")
 FTP_READS = frozenset({0, 1, 2, 3, 4, 5, 14, 15})
+#: COMMAND_CANCEL, PLAY_TUNE_V2, REQUEST_EVENT: not in the daemon's dialect, relayed by id (PX4 checks their CRC).
+RELAYED_UNDECODED = frozenset({80, 400, 412})
 ACCEL_ONLY_MASK = 3135
 YAW_BITS = 0b1100_0000_0000
 
@@ -311,7 +314,8 @@ def _judge(report: FuzzReport, daemon: Daemon, received, errors, stuck: bool) ->
             report.frames_at_vehicle += 1
             msg = frame.message()
             if msg is None:
-                v.append(f"a frame of id {frame.msgid} that does not decode reached the vehicle")
+                if frame.msgid not in RELAYED_UNDECODED:
+                    v.append(f"a frame of id {frame.msgid} that does not decode reached the vehicle")
                 continue
             kind = msg.get_type()
             if (frame.src_system, frame.src_component) == (1, 191) and kind == "HEARTBEAT":

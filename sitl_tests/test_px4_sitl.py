@@ -1,7 +1,8 @@
 """The daemon between real PX4 SITL (SIH quadrotor) and real clients, judged on SIH's ground truth.
 
 MAVSDK pilots push at walls, a corner, a ceiling and the floor for 30 s (sitl_tests.push_flights); MAVSDK's
-action take-off and landing and an offboard take-off on velocity setpoints; MAVProxy and a raw pymavlink
+action take-off and landing, an offboard take-off on velocity setpoints, a mission uploaded and downloaded but
+refused at its start; MAVProxy and a raw pymavlink
 ground station (the autopilot found as 1:1, every parameter, mode changes), each compared with the same
 client straight to PX4. Every test starts a fresh PX4 (airframe defaults). Needs a PX4 SITL build
 (PX4_SITL_BUILD, README 'Real PX4 SITL'); `make test-px4` runs only these.
@@ -163,6 +164,42 @@ def test_offboard_takeoff_on_velocity_setpoints_through_the_daemon(px4):
     assert abs(z1 - z0) < 0.15, (z0, z1)  # and holds its height on a zero velocity setpoint
 
 
+def test_mavsdk_uploads_and_downloads_a_mission_through_the_daemon_and_cannot_fly_it(px4):
+    """Mission transfer is relayed; flying one is refused (PX4 would fly it unfiltered): the start is denied at
+    once and the vehicle stays on the ground."""
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.action import ActionAsync
+    from mavsdk.asyncio.plugins.mission_raw import MissionItem, MissionRawAsync, MissionRawError
+
+    lat, lon = 47.397742, 8.545594  # SIH's home (SIH_LOC_LAT0 / LON0)
+    plan = [MissionItem(0, 6, mavlink.MAV_CMD_NAV_TAKEOFF, 1, 1, 0, 0, 0, float("nan"), round(lat * 1e7),
+                        round(lon * 1e7), 3.0, 0),
+            MissionItem(1, 6, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, float("nan"), round((lat + 1e-4) * 1e7),
+                        round(lon * 1e7), 3.0, 0)]
+
+    async def go(port):
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(config) as drone:
+            await drone.add_any_connection(f"udpout://127.0.0.1:{port}")
+            system = await drone.first_autopilot(timeout_s=60.0)
+            mission, action = MissionRawAsync(system), ActionAsync(system)
+            await mission.upload_mission(plan)
+            got = await mission.download_mission()
+            await action.arm()
+            t0 = time.monotonic()
+            with pytest.raises(MissionRawError):
+                await mission.start_mission()
+            return got, time.monotonic() - t0
+
+    with daemon_between(px4.ports.companion_url, None, None) as (daemon, port):
+        got, start_s = asyncio.run(go(port))
+        refused = dict(daemon.counters.refused)
+    assert [(i.command, i.x, i.y) for i in got] == [(i.command, i.x, i.y) for i in plan]
+    assert start_s < 2.0 and refused.get("mode_autonomous", 0) + refused.get("autonomous_command", 0) >= 1, refused
+    time.sleep(2.0)
+    assert -px4.truth.latest().p_ned[2] < 0.1  # it never took off into the mission
+
+
 # -- ground stations ------------------------------------------------------------------------------
 
 def _all_parameters(client: RawClient, timeout_s: float = 90.0) -> dict[str, float]:
@@ -201,6 +238,24 @@ def test_raw_pymavlink_gcs_through_the_daemon_as_straight_to_px4(px4):
     assert direct["first_heartbeat"] == through["first_heartbeat"] == (1, 1)
     assert through["params"].keys() == direct["params"].keys() and len(through["params"]) > 500
     assert direct["loiter_ack"] == through["loiter_ack"] == (mavlink.MAV_RESULT_ACCEPTED, (1, 1))
+
+
+def test_a_protected_parameter_cannot_be_written_through_the_daemon_and_the_gcs_hears_it_failed(px4):
+    """PARAM_SET COM_OF_LOSS_T = 60 from a QGC-like client: PX4 keeps its value, the client hears that value
+    (a failed write, as QGC reports it); an unprotected parameter is written as straight to PX4."""
+    before = _param(px4, "COM_OF_LOSS_T")
+    with daemon_between(px4.ports.companion_url, None, None) as (daemon, port):
+        with RawClient(port, sysid=255, compid=190) as gcs:
+            gcs.wait_msg("HEARTBEAT", lambda m: _source(m) == (1, 1), timeout_s=30)
+            mark = gcs.mark()
+            gcs.send(lambda m: m.param_set_send(1, 1, b"COM_OF_LOSS_T", 60.0, mavlink.MAV_PARAM_TYPE_REAL32))
+            heard = gcs.wait_msg("PARAM_VALUE", lambda m: m.param_id == "COM_OF_LOSS_T", since=mark, timeout_s=10)
+            gcs.send(lambda m: m.param_set_send(1, 1, b"MIS_TAKEOFF_ALT", 4.0, mavlink.MAV_PARAM_TYPE_REAL32))
+            gcs.wait_msg("PARAM_VALUE", lambda m: m.param_id == "MIS_TAKEOFF_ALT", since=mark, timeout_s=10)
+        refused = dict(daemon.counters.refused)
+    assert heard.param_value == pytest.approx(before) and _param(px4, "COM_OF_LOSS_T") == pytest.approx(before)
+    assert refused == {"protected_parameter": 1}
+    assert _param(px4, "MIS_TAKEOFF_ALT") == pytest.approx(4.0)
 
 
 def _mavproxy(master: str, state_dir: Path, seconds: float) -> str:

@@ -338,3 +338,19 @@ def test_a_frame_for_another_ground_station_only_is_not_the_vehicles_business(ar
         mavlink.MAVLink(None, srcSystem=255, srcComponent=190)), final=True)[0]
     assert daemon.relay.handle("gcs", frame) == ["other"]
     assert daemon.counters.refused == {}
+
+
+def test_a_refusal_is_answered_only_in_the_vehicles_name_or_the_companions(armed_daemon):
+    """An RTL to a system nobody has heard (flooded, so it would reach the vehicle) is refused and answered from
+    the companion, not in the name of a system the sender made up; the answering identities stay few."""
+    daemon, send, sent = armed_daemon
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    from companion.mavlink_frames import FrameSplitter
+
+    for target in range(2, 200):
+        frame = FrameSplitter().feed(mavlink.MAVLink_command_long_message(
+            target, target, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs), final=True)[0]
+        assert "vehicle" not in daemon.relay.handle("gcs", frame)
+    acks = [m for e, m in sent if m.get_type() == "COMMAND_ACK"]
+    assert len(acks) == 198 and {(a.get_srcSystem(), a.get_srcComponent()) for a in acks} == {(1, 191)}
+    assert len(daemon._encoders) <= 3
