@@ -1,0 +1,128 @@
+"""Observed free space (mapping.free_space): carving against a fine traversal, a keyframe at a wall,
+invalid, max-range and flying pixels, storage."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mapping.camera import Intrinsics, Keyframe, SensorMount
+from mapping.free_space import FreeSpace, FreeSpaceConfig
+
+TOF = Intrinsics(fx=40.0, fy=40.0, cx=39.5, cy=29.5, width=80, height=60)
+
+
+def keyframe(depth, p=(0.0, 0.0, -1.5)):
+    """A level body at p looking north (the forward camera of mapping.camera)."""
+    return Keyframe(0.0, np.array(p, float), np.array([1.0, 0, 0, 0]), None, None,
+                    np.asarray(depth, np.float32), SensorMount(TOF))
+
+
+def fine_voxels(origin, d, t0, t1, voxel, step=1e-4):
+    """Every voxel the segment crosses, by sampling 500x finer than the carving (independent reference),
+    with the length of the segment inside each."""
+    t = np.arange(t0, t1, step)
+    v = np.floor((origin + d * t[:, None]) / voxel).astype(np.int64)
+    keys, counts = np.unique(v, axis=0, return_counts=True)
+    return {tuple(k): c * step for k, c in zip(keys, counts)}
+
+
+def test_carved_voxels_are_exactly_the_crossed_ones_a_half_voxel_step_can_see():
+    rng = np.random.default_rng(3)
+    fs = FreeSpace(0.1)
+    for _ in range(30):
+        origin = rng.uniform(-1, 1, 3)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        fs = FreeSpace(0.1)
+        fs.carve_rays(origin, d[None], np.array([0.05]), np.array([1.3]))
+        crossed = fine_voxels(origin, d, 0.05, 1.3, 0.1)
+        centres = (np.array(list(crossed)) + 0.5) * 0.1
+        carved = {k for k, inside in zip(crossed, fs.contains(centres)) if inside}
+        assert len(fs) == len(carved)  # nothing outside the crossed voxels is free
+        # every voxel the ray is inside for at least one step length is free
+        assert {k for k, length in crossed.items() if length >= 0.05 + 1e-3} <= carved
+
+
+def test_negative_coordinates_and_block_edges_address_the_right_voxel():
+    fs = FreeSpace(0.1)
+    pts = np.array([[-0.05, -0.75, -3.15], [0.79, 0.81, -0.01], [-12.3, 45.6, 7.8]])
+    assert fs.mark(pts) == 3 and len(fs) == 3
+    assert fs.contains(pts).all()
+    assert not fs.contains(pts + np.array([0.1, 0, 0])).any()  # the next voxel along x
+    assert fs.mark(pts) == 0  # already free
+    expected = (np.floor(pts / 0.1) + 0.5) * 0.1
+    np.testing.assert_allclose(np.sort(fs.centres(), axis=0), np.sort(expected, axis=0), atol=1e-9)
+    assert not fs.contains(np.array([[math.nan, 0, 0]])).any() and fs.mark(np.array([[math.inf, 0, 0]])) == 0
+
+
+def test_a_keyframe_at_a_wall_frees_the_space_before_it_and_nothing_at_or_behind_it():
+    fs = FreeSpace(0.1)
+    assert fs.carve_keyframe(keyframe(np.full((60, 80), 2.0))) > 0
+    ys = np.linspace(-0.5, 0.5, 11)
+    before = np.array([[x, y, -1.5] for x in np.arange(0.8, 1.8, 0.1) for y in ys])  # inside the 90 deg view
+    assert fs.contains(before).all()
+    behind = np.array([[x, y, z] for x in np.arange(2.0, 3.0, 0.05) for y in np.linspace(-2, 2, 41)
+                       for z in np.linspace(-3, 0, 31)])
+    assert not fs.contains(behind).any()
+    assert not fs.contains(np.array([[-0.5, 0, -1.5], [0.5, 0, 0.5]])).any()  # behind the sensor, outside the view
+
+
+def test_no_return_frees_nothing_unless_the_sensor_model_says_so_and_range_is_capped():
+    depth = np.full((60, 80), 2.0)
+    depth[:, :40] = 0.0  # the left half (west) returned nothing
+    west = np.array([[1.0, -0.6, -1.5]])
+    fs = FreeSpace(0.1)
+    fs.carve_keyframe(keyframe(depth))
+    assert not fs.contains(west).any() and fs.contains(np.array([[1.0, 0.6, -1.5]])).all()
+    fs = FreeSpace(0.1)
+    fs.carve_keyframe(keyframe(depth), FreeSpaceConfig(no_return_free_m=1.5))
+    assert fs.contains(west).all() and not fs.contains(np.array([[1.8, -1.2, -1.5]])).any()
+    fs = FreeSpace(0.1)
+    fs.carve_keyframe(keyframe(np.full((60, 80), 10.0)), FreeSpaceConfig(max_range_m=3.0))
+    assert fs.contains(np.array([[2.8, 0, -1.5]])).all() and not fs.contains(np.array([[3.2, 0, -1.5]])).any()
+
+
+def test_flying_pixels_free_nothing():
+    """A column of mixed pixels between a 1 m box (east half) and a 3 m wall: carving them would free the box's
+    edge. They add no free voxel to what the same image with them invalid frees (their neighbours at the image's
+    corners may fail the flying-pixel test too, so it can be less)."""
+    depth = np.full((60, 80), 3.0)
+    depth[:, 41:] = 1.0
+    mixed = depth.copy()
+    mixed[:, 40] = 2.0
+    dropped = depth.copy()
+    dropped[:, 40] = 0.0
+    with_mixed, without = FreeSpace(0.1), FreeSpace(0.1)
+    cfg = FreeSpaceConfig(pixel_step=1)
+    with_mixed.carve_keyframe(keyframe(mixed), cfg)
+    without.carve_keyframe(keyframe(dropped), cfg)
+    assert 0 < len(with_mixed) <= len(without)
+    assert without.contains(with_mixed.centres()).all()
+    # carving the mixed column as if it were a surface would have freed voxels the image never saw free
+    naive = FreeSpace(0.1)
+    naive.carve_keyframe(keyframe(mixed), FreeSpaceConfig(pixel_step=1, edge_sigmas=1e9))
+    assert not without.contains(naive.centres()).all()
+
+
+def test_storage_round_trip_and_corrupt_records_are_refused():
+    fs = FreeSpace(0.1)
+    fs.carve_keyframe(keyframe(np.full((60, 80), 2.0)))
+    back = FreeSpace.from_arrays(fs.to_arrays())
+    assert len(back) == len(fs) and back.voxel_m == fs.voxel_m
+    np.testing.assert_array_equal(back.masks, fs.masks)
+    bad = fs.to_arrays()
+    bad["block_keys"] = bad["block_keys"][::-1].copy()
+    with pytest.raises(ValueError, match="not sorted"):
+        FreeSpace.from_arrays(bad)
+    with pytest.raises(ValueError, match="not a free-space record"):
+        FreeSpace.from_arrays({"voxel_m": 0.1})
+    with pytest.raises(ValueError, match="wrong type or shape"):
+        FreeSpace.from_arrays({**fs.to_arrays(), "masks": np.zeros((1, 8))})
+
+
+@pytest.mark.parametrize("bad", [{"voxel_m": 0.0}, {"max_range_m": math.nan}, {"min_range_m": 5.0},
+                                 {"surface_margin_m": -0.1}, {"pixel_step": 0}])
+def test_bad_config_names_its_field(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        FreeSpaceConfig(**bad)
