@@ -4,7 +4,8 @@
 2. Refinement iterations per second at 160x120 with 20K and 100K Gaussians on the CPU rasterizer:
    a synthetic room's seeded map is padded (or cut) to the size, and Adam steps on one of its views
    are timed after a warm-up (which includes numba's first compilation).
-3. Snapshot publish -> visible latency at 300K Gaussians across processes, and the filter holding
+3. Free-space carving per 224x172 ToF keyframe of the same room, and the record's size (`mapping.free_space.bench`).
+4. Snapshot publish -> visible latency at 300K Gaussians across processes, and the filter holding
    the new map, while a control-loop thread keeps filtering (`mapping.snapshot.bench`).
 """
 
@@ -52,18 +53,21 @@ def refinement_rate(n_gaussians: int, iterations: int = 10, threads: int = 2) ->
 
 
 def run(as_json: bool, refine_sizes=(20_000, 100_000), snapshot_gaussians: int = 300_000) -> dict:
+    from mapping.free_space import bench as bench_free_space
     from mapping.seeding import bench as bench_seeding
     from mapping.snapshot import bench as bench_snapshot
 
     print("bench mapping: seeding ...", file=sys.stderr, flush=True)
     seeding = bench_seeding()
+    print("bench mapping: free-space carving ...", file=sys.stderr, flush=True)
+    free_space = bench_free_space()
     refine = []
     for n in refine_sizes:
         print(f"bench mapping: refinement at {n} Gaussians ...", file=sys.stderr, flush=True)
         refine.append(refinement_rate(n))
     print(f"bench mapping: snapshots at {snapshot_gaussians} Gaussians ...", file=sys.stderr, flush=True)
     snapshot = bench_snapshot(snapshot_gaussians)
-    report = {"seeding": seeding, "refinement": refine, "snapshot": snapshot}
+    report = {"seeding": seeding, "free_space": free_space, "refinement": refine, "snapshot": snapshot}
     if as_json:
         print(json.dumps(report, default=float))
     else:
@@ -77,6 +81,10 @@ def format_report(r: dict) -> str:
     for s in r["seeding"]:
         lines.append(f"  {s['map_size']:>10} {s['median_ms']:>10.1f} {s['p90_ms']:>8.1f} {s['max_ms']:>8.1f} "
                      f"{s['mean_new']:>10.0f}")
+    f = r["free_space"]
+    lines.append(f"free-space carving per ToF keyframe (224x172, {f['voxel_m'] * 100:.0f} cm voxels, {f['frames']} frames): "
+                 f"median {f['median_ms']:.1f} ms, max {f['max_ms']:.1f} ms; record {f['voxels']} voxels in "
+                 f"{f['blocks']} blocks, {f['bytes'] / 1e3:.0f} KB")
     lines.append("refinement on the CPU rasterizer (160x120, Adam step incl. forward + backward):")
     for f in r["refinement"]:
         lines.append(f"  {f['gaussians']:>10} Gaussians: {f['iterations_per_s']:.2f} it/s "

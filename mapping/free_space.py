@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Keyframe
+from .camera import Keyframe, SensorMount
 from .seeding import consistent_pixels
 
 _BLOCK = 8  # voxels per block edge
@@ -215,3 +215,23 @@ class FreeSpace:
             raise ValueError("not a free-space record: block keys not sorted, repeated or out of range")
         out.block_keys, out.masks = keys.copy(), masks.copy()
         return out
+
+
+def bench(n_frames: int = 24, config: FreeSpaceConfig = FreeSpaceConfig(), seed: int = 0) -> dict:
+    """Carving time per 224x172 ToF keyframe of seeding's benchmark room (6 x 5 x 3 m, 1 cm noise), flown on
+    its loop; the record's size at the end. Wall time per keyframe: median_ms, max_ms; voxels, blocks, bytes."""
+    import time
+
+    from .seeding import _bench_keyframe, _pinhole
+
+    rng = np.random.default_rng(seed)
+    tof, rgb = SensorMount(_pinhole(224, 172, 100.0)), SensorMount(_pinhole(320, 240, 90.0))
+    fs = FreeSpace(config.voxel_m)
+    times = []
+    for i in range(n_frames):
+        kf = _bench_keyframe(i, n_frames, tof, rgb, rng)
+        t0 = time.perf_counter()
+        fs.carve_keyframe(kf, config)
+        times.append(time.perf_counter() - t0)
+    return {"frames": n_frames, "median_ms": 1e3 * float(np.median(times)), "max_ms": 1e3 * max(times),
+            "voxels": len(fs), "blocks": len(fs.block_keys), "bytes": fs.nbytes, "voxel_m": config.voxel_m}

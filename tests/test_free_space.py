@@ -126,3 +126,23 @@ def test_storage_round_trip_and_corrupt_records_are_refused():
 def test_bad_config_names_its_field(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         FreeSpaceConfig(**bad)
+
+
+def test_carving_the_benchmark_room_frees_most_of_it_and_no_voxel_centred_in_a_wall_or_the_box():
+    """Seeding's benchmark room (6 x 5 x 3 m with a box, 1 cm depth noise), 24 keyframes on its loop, against
+    the room's exact geometry."""
+    from mapping.free_space import bench
+    from mapping.seeding import _BENCH_BOX, _BENCH_ROOM, _bench_keyframe, _pinhole
+
+    rng = np.random.default_rng(0)
+    tof, rgb = SensorMount(_pinhole(224, 172, 100.0)), SensorMount(_pinhole(320, 240, 90.0))
+    fs = FreeSpace(0.1)
+    for i in range(24):
+        fs.carve_keyframe(_bench_keyframe(i, 24, tof, rgb, rng))
+    c = fs.centres()
+    (lo, hi), (blo, bhi) = _BENCH_ROOM, _BENCH_BOX
+    assert np.maximum(lo - c, c - hi).max() < 0  # every centre inside the room
+    assert np.maximum(blo - c, c - bhi).max(axis=1).min() > 0  # none inside the box
+    assert len(fs) * 0.1 ** 3 > 0.8 * np.prod(hi - lo)
+    report = bench(n_frames=3)
+    assert report["voxels"] > 0 and report["bytes"] == report["blocks"] * 72
