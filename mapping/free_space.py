@@ -134,6 +134,23 @@ class FreeSpace:
         local = np.stack([bit // (_BLOCK * _BLOCK), (bit // _BLOCK) % _BLOCK, bit % _BLOCK], axis=1)
         return (block * _BLOCK + local + 0.5) * self.voxel_m
 
+    def frontier(self) -> tuple[np.ndarray, np.ndarray]:
+        """The faces between a free voxel and one that is not: centres (n, 3) NED and outward unit normals
+        (n, 3), along the axes. The boundary of what was observed free: beyond each face, space is unknown
+        (or a surface the splat map holds)."""
+        c = self.centres()
+        if not len(c):
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        centres, normals = [], []
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                step = np.zeros(3)
+                step[axis] = sign * self.voxel_m
+                open_face = ~self.contains(c + step)
+                centres.append(c[open_face] + step / 2)
+                normals.append(np.broadcast_to(step / self.voxel_m, (int(open_face.sum()), 3)))
+        return np.concatenate(centres), np.concatenate(normals)
+
     def mark(self, points: np.ndarray) -> int:
         """Mark the voxels of points (n, 3) NED free; returns how many were not free before."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -215,6 +232,19 @@ class FreeSpace:
             raise ValueError("not a free-space record: block keys not sorted, repeated or out of range")
         out.block_keys, out.masks = keys.copy(), masks.copy()
         return out
+
+
+def frontier_ellipsoids(free_space: FreeSpace, thickness_m: float = 0.01):
+    """The frontier (`FreeSpace.frontier`) as flat ellipsoids the safety filter avoids like surfaces: one disc
+    per face, `thickness_m` thin along its normal, with a radius of half the face's diagonal, so the discs of
+    a flat frontier overlap and leave no gap (a grid of squares is covered by their circumscribed circles)."""
+    from filter import EllipsoidSet
+
+    centres, normals = free_space.frontier()
+    radius = free_space.voxel_m / math.sqrt(2.0)
+    scales = np.where(np.abs(normals) > 0.5, thickness_m, radius)
+    quats = np.tile([1.0, 0.0, 0.0, 0.0], (len(centres), 1))
+    return EllipsoidSet(centres, quats, scales, np.ones(len(centres)))
 
 
 def bench(n_frames: int = 24, config: FreeSpaceConfig = FreeSpaceConfig(), seed: int = 0) -> dict:

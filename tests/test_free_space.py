@@ -146,3 +146,47 @@ def test_carving_the_benchmark_room_frees_most_of_it_and_no_voxel_centred_in_a_w
     assert len(fs) * 0.1 ** 3 > 0.8 * np.prod(hi - lo)
     report = bench(n_frames=3)
     assert report["voxels"] > 0 and report["bytes"] == report["blocks"] * 72
+
+
+def test_the_frontier_is_every_face_between_free_and_not_free_by_brute_force():
+    fs = FreeSpace(0.1)
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-0.4, 0.4, (60, 3))
+    fs.mark(pts)
+    free = {tuple(v) for v in np.floor(pts / 0.1).astype(int)}
+    expected = set()
+    for v in free:
+        for axis in range(3):
+            for sign in (1, -1):
+                n = list(v)
+                n[axis] += sign
+                if tuple(n) not in free:
+                    centre = (np.array(v) + 0.5) * 0.1
+                    centre[axis] += sign * 0.05
+                    expected.add((tuple(np.round(centre, 6)), axis, sign))
+    centres, normals = fs.frontier()
+    got = {(tuple(np.round(c, 6)), int(np.argmax(np.abs(n))), int(np.sign(n[np.argmax(np.abs(n))])))
+           for c, n in zip(centres, normals)}
+    assert got == expected and len(centres) == len(expected)
+
+
+def test_the_filter_holds_a_vehicle_inside_observed_free_space():
+    """A 3 m cube of observed free space and a pilot pushing at 5 m/s^2 towards unknown space: the robot
+    sphere stops inside the cube (the frontier as flat ellipsoids, the filter as it is)."""
+    from filter import FilterConfig, SafetyFilter
+    from mapping.free_space import frontier_ellipsoids
+
+    fs = FreeSpace(0.1)
+    g = np.arange(-1.45, 1.5, 0.1)
+    fs.mark(np.stack(np.meshgrid(g, g, g - 1.5), axis=-1).reshape(-1, 3))
+    emap = frontier_ellipsoids(fs)
+    assert len(emap.means) == 6 * 30 * 30
+    sf = SafetyFilter(emap, FilterConfig())
+    p, v, dt = np.array([0.0, 0.0, -1.5]), np.zeros(3), 0.02
+    worst = 0.0
+    for _ in range(500):
+        u = sf.filter(p, v, np.array([5.0, 2.0, 0.0])).u
+        p, v = p + v * dt + 0.5 * u * dt * dt, v + u * dt
+        worst = max(worst, p[0], p[1])
+    assert worst <= 1.5 - 0.25  # the sphere (r = 0.25) never left the observed cube
+    assert p[0] > 1.0  # and it got close: the frontier is where it stops, not far before
