@@ -23,7 +23,8 @@ Queues: keyframes wait in a bounded deque in the parent (drop-oldest, counted), 
 child through a multiprocessing queue of size 1, with put_nowait only, so `submit` and `poll` never
 block on the child. A feeder thread of the parent hands the next waiting keyframe over as soon as the
 child has taken the previous one (it retries every FEED_POLL_S while one waits, and sleeps otherwise),
-so a keyframe does not wait for the next submit or poll. Each worker incarnation gets fresh queues: a process killed while using a
+so a keyframe does not wait for the next submit or poll. On stop, the child first maps every keyframe that was
+handed over (the stop command, on its own queue, can overtake one still in the keyframe queue's pipe). Each worker incarnation gets fresh queues: a process killed while using a
 multiprocessing queue can leave it locked or holding a partial message, so the parent never reads a
 dead worker's keyframe queue, and the child's events are kept below PIPE_BUF (4096 bytes) so that
 every event is one atomic pipe write and the parent never sees half of one.
@@ -53,6 +54,7 @@ import structlog
 
 from .snapshot import SnapshotCapacityError, SnapshotError, SnapshotReader, SnapshotWriter, to_gaussians
 
+STOP_DRAIN_S = 2.0  # on stop, the child waits at most this for a keyframe handed over before the stop command
 #: Child exit codes (anything else: a crash, or a signal as -signum).
 EXIT_OK = 0
 EXIT_FATAL = 2  # could not start: the mapper factory failed to import or construct, segment missing
@@ -202,6 +204,8 @@ class MappingWorker:
         self._c = dict(submitted=0, dropped=0, sent=0, restarts=0, snapshots_published=0, mapper_errors=0,
                        publish_errors=0, log_setup_errors=0, saves_ok=0, saves_failed=0, keyframes_mapped=0, gaussians=0)
         self._keyframes_before = 0  # keyframes mapped by earlier incarnations
+        self._sent_incarnation = 0  # keyframes handed to this incarnation's queue
+        self._closing = False  # stop() under way: no more keyframes handed over
         # Stage times (monotonic s, system-wide) of the recent keyframes by t_s: `keyframe_stages`.
         self._stages: collections.OrderedDict[float, dict] = collections.OrderedDict()
         self._keyframes_now = 0
@@ -231,6 +235,7 @@ class MappingWorker:
         proc.start()
         with self._lock:  # submit() on another thread pumps into the new queue from now on
             self._proc, self._wire, self._commands, self._events = proc, wire, commands, events
+            self._sent_incarnation = 0
         self._started_at = time.monotonic()
         self._restart_at = None
         if self._feeder is None:
@@ -271,7 +276,7 @@ class MappingWorker:
     def _pump(self) -> None:
         """Hand waiting keyframes to the worker while its size-1 queue has room (put_nowait only)."""
         wire, proc = self._wire, self._proc
-        if wire is None or proc is None or proc.exitcode is not None:
+        if wire is None or proc is None or proc.exitcode is not None or self._closing:
             return
         while self._pending:
             try:
@@ -282,6 +287,7 @@ class MappingWorker:
                 return
             kf = self._pending.popleft()
             self._c["sent"] += 1
+            self._sent_incarnation += 1
             self._stage(getattr(kf, "t_s", None), "sent")
 
     def _feed(self) -> None:
@@ -388,7 +394,10 @@ class MappingWorker:
                 and self._wire is not None:
             self._on_death(time.monotonic(), restart=False)  # died since the last poll
         if self.is_alive() and self._commands is not None:
-            self._commands.put(("stop", None if save_path is None else str(save_path)))
+            with self._lock:  # what was handed over is mapped before the save: the child waits for it
+                self._closing = True
+                sent = self._sent_incarnation
+            self._commands.put(("stop", None if save_path is None else str(save_path), sent))
             self._proc.join(timeout_s)
             if self._proc.exitcode is None:
                 self._log.warning("mapping_worker_stop_timeout", timeout_s=timeout_s, pid=self._proc.pid)
@@ -578,6 +587,17 @@ class _Child:
             self.iterations_left = self.c.refine_iterations
             self.publish(force=True)
 
+    def take_handed_over(self, sent: int) -> None:
+        """Map the keyframes the parent handed over before it asked to stop (`sent` in all), waiting at most
+        STOP_DRAIN_S for one still in the queue's pipe: the stop command can overtake it."""
+        deadline = time.monotonic() + STOP_DRAIN_S
+        while self.keyframes < sent:
+            try:
+                kf = self.wire.get(timeout=max(deadline - time.monotonic(), 0.0))
+            except queue.Empty:
+                return
+            self.add(kf, time.monotonic())
+
     def refine_idle(self) -> None:
         """One optimiser iteration of the refine call under way. One at a time, so that the run
         loop takes a waiting keyframe (and commands) between iterations: seeding waits at most one
@@ -637,6 +657,7 @@ class _Child:
                 if cmd[0] == "save":
                     self.save(cmd[1])
                 elif cmd[0] == "stop":
+                    self.take_handed_over(cmd[2])
                     self.publish(force=True)
                     if cmd[1] is not None:
                         self.save(cmd[1])
