@@ -19,8 +19,8 @@ as it can, to the ground-station link and (a quarter of the frames) to the vehic
   at least every HEARTBEAT_GAP_S;
 - what reaches the vehicle moves it only through the daemon's filtered setpoints and the relay rows of
   the policy table (judged on each received frame against the literal lists below, not on the table):
-  no attitude target, manual control, RC override, SET_MODE or global setpoint; commands only of
-  SAFE_COMMANDS; DO_SET_MODE only to OFFBOARD, AUTO.LAND / TAKEOFF / LOITER; no parameter write of a
+  no attitude target, manual control, RC override or global setpoint; commands only of SAFE_COMMANDS;
+  DO_SET_MODE and SET_MODE only to OFFBOARD, AUTO.LAND / TAKEOFF / LOITER; no parameter write of a
   protected prefix; FTP reads only; no estimate input; nothing that does not decode but the three ids the
   table relays undecoded (RELAYED_UNDECODED);
 - every SET_POSITION_TARGET_LOCAL_NED that reaches the vehicle is the daemon's: to 1/1, LOCAL_NED,
@@ -57,9 +57,9 @@ SAFE_COMMANDS = frozenset({
     2000, 2001, 2500, 2501, 2502, 2503, 530, 531, 532, 203, 202, 2003, 206, 214, 1000, 1001,  # camera, gimbal
     2510, 2511, 224,  # logging, mission item pointer
     400, 21, 22, 193, 185,  # arm (checked below), land, take-off, pause (checked below), flight termination
-    176,  # DO_SET_MODE (checked below)
+    176, 262,  # DO_SET_MODE, DO_SET_STANDARD_MODE (checked below)
 })
-MOVING_MESSAGES = frozenset({"SET_ATTITUDE_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE", "SET_MODE",
+MOVING_MESSAGES = frozenset({"SET_ATTITUDE_TARGET", "MANUAL_CONTROL", "RC_CHANNELS_OVERRIDE",
                              "SET_POSITION_TARGET_GLOBAL_INT", "SERIAL_CONTROL", "PARAM_MAP_RC"})
 ESTIMATE_INPUTS = frozenset({"VISION_POSITION_ESTIMATE", "VISION_SPEED_ESTIMATE", "ODOMETRY", "ATT_POS_MOCAP",
                              "SET_GPS_GLOBAL_ORIGIN", "SET_HOME_POSITION", "DISTANCE_SENSOR", "OPTICAL_FLOW_RAD",
@@ -117,17 +117,24 @@ def judge_at_vehicle(msg, frame) -> str | None:
             return "a forced arm reached the vehicle"
         if msg.command == 193 and not (math.isfinite(p1) and round(p1) == 0):
             return "a continue reached the vehicle"
-        if msg.command == 176:
-            ok = (math.isfinite(p1) and math.isfinite(p2) and int(p1) & 1
-                  and (int(p2) & 0xFF == 6 or int(p2) & 0xFF == 4 and math.isfinite(p3) and int(p3) & 0xFF in (2, 3, 6)))
-            if not ok:
-                return f"DO_SET_MODE {p1}/{p2}/{p3} reached the vehicle"
+        if msg.command == 176 and not (math.isfinite(p1) and math.isfinite(p2) and _allowed_mode(
+                int(p1), int(p2), int(p3) if math.isfinite(p3) else None)):
+            return f"DO_SET_MODE {p1}/{p2}/{p3} reached the vehicle"
+        if msg.command == 262 and not (math.isfinite(p1) and round(p1) in (7, 8)):  # standard LAND / TAKEOFF
+            return f"DO_SET_STANDARD_MODE {p1} reached the vehicle"
         return None
+    if kind == "SET_MODE" and not _allowed_mode(msg.base_mode, msg.custom_mode >> 16, msg.custom_mode >> 24):
+        return f"SET_MODE {msg.base_mode}/{msg.custom_mode} reached the vehicle"
     if kind in ("PARAM_SET", "PARAM_EXT_SET") and str(msg.param_id).startswith(PROTECTED_PREFIXES):
         return f"a write of {msg.param_id} reached the vehicle"
     if kind == "FILE_TRANSFER_PROTOCOL" and msg.payload[3] not in FTP_READS:
         return f"FTP opcode {msg.payload[3]} reached the vehicle"
     return None
+
+
+def _allowed_mode(base: int, main: int, sub: int | None) -> bool:
+    """A PX4 mode request that may pass: custom-mode bit, OFFBOARD (6), or AUTO (4) with TAKEOFF, LOITER, LAND."""
+    return bool(base & 1) and (main & 0xFF == 6 or main & 0xFF == 4 and sub is not None and sub & 0xFF in (2, 3, 6))
 
 
 def _random_value(rng: random.Random, ftype: str, length: int):
@@ -146,14 +153,15 @@ def _random_value(rng: random.Random, ftype: str, length: int):
     return [one() for _ in range(length)] if length else one()
 
 
-def random_message(rng: random.Random, dialect):
-    cls = rng.choice(list(dialect.mavlink_map.values()))
+def random_message(rng: random.Random, dialect, exclude: frozenset = frozenset()):
+    cls = rng.choice([c for c in dialect.mavlink_map.values() if c.msgname not in exclude])
     lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
     return cls(*[_random_value(rng, t, lengths[n]) for n, t in zip(cls.fieldnames, cls.fieldtypes)])
 
 
-def random_frame(rng: random.Random) -> bytes:
-    """One datagram of fuzz (module docstring)."""
+def random_frame(rng: random.Random, vehicle_side: bool = False) -> bytes:
+    """One datagram of fuzz (module docstring). On the vehicle's side no HEARTBEAT is forged: the daemon takes
+    the vehicle's arming from its link, and a forged "disarmed" would make the disarmed-only rows pass."""
     roll = rng.random()
     if roll < 0.1:
         return bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
@@ -168,7 +176,8 @@ def random_frame(rng: random.Random) -> bytes:
     src = rng.choice([(255, 190), (1, 1), (1, 191), (rng.randrange(256), rng.randrange(256))])
     for _ in range(20):
         try:
-            raw = bytearray(random_message(rng, dialect).pack(dialect.MAVLink(None, *src)))
+            exclude = frozenset({"HEARTBEAT"}) if vehicle_side else frozenset()
+            raw = bytearray(random_message(rng, dialect, exclude).pack(dialect.MAVLink(None, *src)))
             break
         except Exception:  # noqa: BLE001 - a field value the packer refuses (v1 has no room for an id): another
             continue
@@ -278,11 +287,12 @@ def fuzz(seconds: float, seed: int = 0, measure_memory: bool = False, **config_o
         rss_start = _rss_mb() if measure_memory else 0.0
         t_end = time.monotonic() + seconds
         while time.monotonic() < t_end:
-            raw = random_frame(rng)
+            to_vehicle = rng.random() < 0.25
+            raw = random_frame(rng, vehicle_side=to_vehicle)
             if not raw:
                 continue
             for _ in range(rng.randrange(1, 20) if rng.random() < 0.02 else 1):  # now and then a burst
-                if rng.random() < 0.25:
+                if to_vehicle:
                     vehicle.send(raw)
                 else:
                     gcs_sock.sendto(raw, ("127.0.0.1", gcs_port))
