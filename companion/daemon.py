@@ -58,11 +58,11 @@ from filter import EllipsoidSet, SafetyFilter
 from . import sdnotify, telemetry
 from .config import DaemonConfig, LinkUrl
 from .control import Command, ControlCore, ControlGains, state_predictor
+from .gcs_policy import Action, Context, undecoded_verdict, verdict
 from .global_frame import GlobalReference, local_from_global
 from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
 from .mavlink_frames import _default_dialect as frame_dialect
 from .perception import Perception
-from .gcs_policy import Action, Context, undecoded_verdict, verdict
 from .router import Relay, destinations
 from .safety_state import SafetyStateMachine
 from .setpoints import acceleration_setpoint
@@ -75,7 +75,6 @@ from .tlog import TlogWriter
 log = structlog.get_logger("safer_splat")
 
 VEHICLE = "vehicle"
-#: Message ids of everything in the policy table (setpoints, attitude, sticks, RC override, commands).
 _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
 _GLOBAL_REFERENCE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION")
 #: How often the daemon asks the vehicle for GPS_GLOBAL_ORIGIN and HOME_POSITION: while unknown, once known.

@@ -327,10 +327,9 @@ def test_refusals_are_answered_as_each_protocol_expects(armed_daemon):
 
 def test_a_frame_for_another_ground_station_only_is_not_the_vehicles_business(armed_daemon):
     """Routed to another GCS's system, not to the vehicle: relayed there, whatever it is."""
-    from companion.daemon import Daemon  # noqa: F401 - the fixture's daemon
     from companion.mavlink_frames import FrameSplitter
 
-    daemon, send, _ = armed_daemon
+    daemon, _, _ = armed_daemon
     daemon.relay.table.learn("other", 42, 1)
     daemon.relay.endpoints["other"] = daemon.relay.endpoints["gcs"]
     frame = FrameSplitter().feed(mavlink.MAVLink_command_long_message(
