@@ -13,6 +13,11 @@ ADVERSARIAL_RANGES_M short of each obstacle of cell (0,0), flying at it with the
 box. Such states once made one step take 4-7 s (the slack QP ran to piqp's iteration limit); the
 filter's time budget (FilterConfig.time_budget_s) now ends them with braking. The report gives the
 sweep's worst step and its outcomes, and the worst step of all.
+
+With `frontier`, the map also holds the frontier of observed free space as the filter gets it with
+`unseen_space: block` (`companion.unseen_space`): the record is the 10 cm voxels of cell (0,0)'s 4 x 4 x 2 m
+box (the flight's) whose centre is more than 0.15 m from every surface, as depth carving leaves it, and its
+frontier (in front of each surface and at the box's sides) joins the splats as discs.
 """
 
 from __future__ import annotations
@@ -65,11 +70,28 @@ def pilot_command(p: np.ndarray, v: np.ndarray, goal: np.ndarray, speed: float, 
     return np.clip(3.0 * (v_cmd - v), -accel_limit, accel_limit)
 
 
-def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue) -> None:
+def frontier_of_the_flight_box(scene) -> EllipsoidSet:
+    """The frontier discs of cell (0,0)'s observed space (module docstring)."""
+    from companion.unseen_space import UnseenSpace
+    from mapping.free_space import FreeSpace
+
+    g = np.arange(-1.95, 2.0, 0.1)
+    pts = np.stack(np.meshgrid(g, g, np.arange(-1.95, 0.0, 0.1)), axis=-1).reshape(-1, 3)
+    record = FreeSpace(0.1)
+    record.mark(pts[scene.signed_distance(pts) > 0.15])
+    guard = UnseenSpace("block", 0.3, 0.35, 5.0, expect_record=True)
+    guard.record = record
+    return guard.compose(EllipsoidSet.empty())
+
+
+def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue, frontier: bool = False) -> None:
     from sitl_tests.splats import benchmark_world
 
-    _, cloud = benchmark_world(n_gaussians)
+    scene, cloud = benchmark_world(n_gaussians)
     emap = EllipsoidSet(cloud.means, cloud.quats, cloud.scales, cloud.opacities)
+    discs = frontier_of_the_flight_box(scene) if frontier else EllipsoidSet.empty()
+    if frontier:
+        emap = EllipsoidSet.concatenate([emap, discs])
     t0 = time.perf_counter()
     pruned = SafetyFilter(emap, config)
     build_s = time.perf_counter() - t0
@@ -104,7 +126,8 @@ def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue) ->
     pruned_on_picks = np.asarray(times)[picks]
     ms = 1e3
     queue.put({
-        "gaussians": len(emap),
+        "gaussians": len(emap) - len(discs),
+        "frontier_discs": len(discs),
         "map_build_s": round(build_s, 3),
         "steps": len(times),
         "pruned_p50_ms": round(float(np.percentile(times, 50)) * ms, 4),
@@ -129,13 +152,13 @@ def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue) ->
     })
 
 
-def run(sizes: list[int], full_steps: int, config: FilterConfig, as_json: bool) -> dict:
+def run(sizes: list[int], full_steps: int, config: FilterConfig, as_json: bool, frontier: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     results = []
     for n in sizes:
         print(f"bench filter: {n} Gaussians ...", file=sys.stderr, flush=True)
         queue = ctx.Queue()
-        proc = ctx.Process(target=_run_size, args=(n, full_steps, config, queue))
+        proc = ctx.Process(target=_run_size, args=(n, full_steps, config, queue, frontier))
         proc.start()
         results.append(queue.get())
         proc.join()
@@ -180,4 +203,7 @@ def format_table(report: dict) -> str:
                  f"slowest step of all, ms; time budget {c.get('time_budget_s', 0) * 1e3:.0f} ms")
     for r in report["sizes"]:
         lines.append(f"  {r['gaussians']} Gaussians, adversarial outcomes: {r['adversarial_outcomes']}")
+    if report["sizes"] and report["sizes"][0].get("frontier_discs"):
+        lines.append(f"each map also holds {report['sizes'][0]['frontier_discs']} frontier discs of observed space "
+                     "(unseen_space block), not counted in 'gaussians'")
     return "\n".join(lines)

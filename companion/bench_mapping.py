@@ -4,7 +4,8 @@
 2. Refinement iterations per second at 160x120 with 20K and 100K Gaussians on the CPU rasterizer:
    a synthetic room's seeded map is padded (or cut) to the size, and Adam steps on one of its views
    are timed after a warm-up (which includes numba's first compilation).
-3. Free-space carving per 224x172 ToF keyframe of the same room, and the record's size (`mapping.free_space.bench`).
+3. Free-space carving per 224x172 ToF keyframe of the same room, its frontier's update, and the record's size
+   (`mapping.free_space.bench`).
 4. Snapshot publish -> visible latency at 300K Gaussians across processes, and the filter holding
    the new map, while a control-loop thread keeps filtering (`mapping.snapshot.bench`).
 """
@@ -83,8 +84,9 @@ def format_report(r: dict) -> str:
                      f"{s['mean_new']:>10.0f}")
     f = r["free_space"]
     lines.append(f"free-space carving per ToF keyframe (224x172, {f['voxel_m'] * 100:.0f} cm voxels, {f['frames']} frames): "
-                 f"median {f['median_ms']:.1f} ms, max {f['max_ms']:.1f} ms; record {f['voxels']} voxels in "
-                 f"{f['blocks']} blocks, {f['bytes'] / 1e3:.0f} KB")
+                 f"median {f['median_ms']:.1f} ms, max {f['max_ms']:.1f} ms; its frontier's update median "
+                 f"{f['frontier_median_ms']:.1f} ms, max {f['frontier_max_ms']:.1f} ms; record {f['voxels']} voxels in "
+                 f"{f['blocks']} blocks, {f['bytes'] / 1e3:.0f} KB, {f['frontier_faces']} frontier faces")
     lines.append("refinement on the CPU rasterizer (160x120, Adam step incl. forward + backward):")
     for f in r["refinement"]:
         lines.append(f"  {f['gaussians']:>10} Gaussians: {f['iterations_per_s']:.2f} it/s "

@@ -71,7 +71,7 @@ LATERAL_MPS2 = 1.5
 LATERAL_HZ = 0.25
 BACK_OFF_S = 1.5
 FIRST_MAP_GAUSSIANS = 1000
-MODES = ("online", "prior_ply", "prior_scene")
+MODES = ("online", "online_unseen_ignored", "prior_ply", "prior_scene")
 
 
 class _Probe:
@@ -186,11 +186,11 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
     from sitl_tests.vehicle_testing import RawClient, wait_until
 
     configure_logging("error", stream=sys.stderr)  # keep the figures' stdout clean
-    overrides = {"online": {}, "prior_ply": {"map": {"source": "ply", "ply_path": prior_ply}, "sensors": {}},
+    overrides = {"online": {}, "online_unseen_ignored": {"unseen_space": {"mode": "ignore"}}, "prior_ply": {"map": {"source": "ply", "ply_path": prior_ply}, "sensors": {}},
                  "prior_scene": {"map": {"source": "scene", "scene": SCENE}, "sensors": {}}}[mode]
     t_setup = time.monotonic()
     with online_loopback(out, SCENE, seed=seed, **overrides) as (vehicle, daemon, gcs_port, server):
-        if mode != "online":
+        if not mode.startswith("online"):
             # online_loopback always starts the daemon with an empty map: load the prior the way
             # `safer-splat run` does (map_source.load_map from the map section) and swap it in.
             stop_sensor_server(server)  # no sensors: nothing renders in this process
@@ -389,7 +389,9 @@ def format_table(report: dict) -> str:
     lines += [
         "",
         "online: empty map at start, sensors on, the mapping worker seeds and trains during the flight (map saved "
-        f"at the end: {report['modes'][0].get('map_saved_gaussians', '?')} Gaussians); prior_ply: that saved map "
+        f"at the end: {report['modes'][0].get('map_saved_gaussians', '?')} Gaussians), the frontier of observed space "
+        "in the filter's map (unseen_space block); online_unseen_ignored: the same with unseen_space ignore (the "
+        "frontier's share of the cost); prior_ply: that saved map "
         "at start, prior_scene: the scene's splat map at start; both with no sensors and no worker.",
         "map age = since the filter's map was swapped in (prior: since load); newest keyframe age = vehicle time "
         "minus the newest keyframe in the filter's map; newest kf -> filter: that age at each snapshot swapped in "

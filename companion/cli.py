@@ -28,6 +28,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="trajectory states replayed through the full variant per size (default 20)")
     bf.add_argument("--alpha", type=float, default=None, help="CBF gain alpha, 1/s (default: FilterConfig's)")
     bf.add_argument("--beta", type=float, default=None, help="CBF gain beta, 1/s (default: FilterConfig's)")
+    bf.add_argument("--frontier", action="store_true",
+                    help="add the frontier of observed space around the flight, as unseen_space block does")
     bf.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     bd = bench_sub.add_parser("daemon", help="setpoint latency added by the daemon vs a plain relay, under load")
     bd.add_argument("--seconds", type=float, default=10.0, help="measured seconds per path (default 10)")
@@ -42,9 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--seconds", type=float, default=20.0,
                     help="measured seconds of flight per configuration (default 20)")
     bp.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    bp.add_argument("--modes", default="online,prior_ply,prior_scene",
-                    help="comma-separated configurations to fly, of online, prior_ply (needs online), prior_scene "
-                         "(default all three)")
+    bp.add_argument("--modes", default="online,online_unseen_ignored,prior_ply,prior_scene",
+                    help="comma-separated configurations to fly, of online, prior_ply (needs online), prior_scene, "
+                         "(default all four), online_unseen_ignored (online with unseen_space ignore)")
     cc = sub.add_parser("check-config", help="validate a daemon config file and print what it configures")
     cc.add_argument("file", help="the YAML config file (see config/default.yaml)")
     dm = sub.add_parser("demo", help="the whole loopback on a built-in scene with an adversarial MAVSDK pilot")
@@ -193,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             print(f"safer-splat: {exc}", file=sys.stderr)
             return 2
-        run(args.gaussians, max(1, args.full_steps), config, args.json)
+        run(args.gaussians, max(1, args.full_steps), config, args.json, frontier=args.frontier)
         return 0
     if args.command == "bench" and args.bench == "daemon":
         if not (args.seconds > 0 and args.other_rate >= 0 and args.rounds >= 1):

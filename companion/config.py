@@ -558,6 +558,19 @@ class MappingConfig:
 
 
 @dataclass(frozen=True)
+class UnseenSpaceConfig:
+    """Space the sensors never observed (companion.unseen_space): block, limit_speed or ignore."""
+
+    mode: str = _setting("block", choice("block", "limit_speed", "ignore"))
+    creep_speed_mps: float = _setting(0.3, number(0.0, 5.0, lo_open=True, unit="m/s"))
+    start_clearance_m: float = _setting(1.0, number(0.0, 10.0, unit="m"))
+    takeoff_column_m: float = _setting(3.0, number(0.0, 50.0, unit="m"))
+    voxel_m: float = _setting(0.1, number(0.02, 1.0, unit="m"))
+    max_range_m: float = _setting(4.0, number(0.2, 50.0, unit="m"))
+    no_return_free_m: float = _setting(0.0, number(0.0, 50.0, unit="m"))
+
+
+@dataclass(frozen=True)
 class TelemetryConfig:
     rate_hz: float = _setting(4.0, number(0.0, 50.0, lo_open=True, unit="Hz"))
     tlog_path: str | None = _setting(None, optional_path)
@@ -813,6 +826,7 @@ class DaemonConfig:
     logging: LoggingConfig = _setting(None, lambda v, k: _build(LoggingConfig, v, k), LoggingConfig)
     sensors: SensorsConfig = _setting(None, _sensors, SensorsConfig)
     mapping: MappingConfig = _setting(None, lambda v, k: _build(MappingConfig, v, k), MappingConfig)
+    unseen_space: UnseenSpaceConfig = _setting(None, lambda v, k: _build(UnseenSpaceConfig, v, k), UnseenSpaceConfig)
 
     def __post_init__(self):
         _check_cross_fields(self)
@@ -852,6 +866,9 @@ class DaemonConfig:
             f"worker up to {m.capacity} Gaussians, snapshots <= {m.publish_max_hz:g} Hz, {m.torch_threads} torch "
             f"thread(s), nice {m.nice}, saved to {m.save_path or 'nowhere'} on shutdown"
             if m.enabled and self.sensors.enabled else "off (" + ("no sensor source" if m.enabled else "disabled") + ")"))
+        u = self.unseen_space
+        lines.append(f"unseen space: {u.mode}, creep {u.creep_speed_mps:g} m/s, start clearance "
+                     f"{u.start_clearance_m:g} m, take-off column {u.takeoff_column_m:g} m, {u.voxel_m:g} m voxels, depth frees up to {u.max_range_m:g} m")
         lines.append(f"telemetry: {self.telemetry.rate_hz:g} Hz, tlog {self.telemetry.tlog_path or 'off'}; "
                      f"log level {self.logging.level}")
         lines.append(f"sensors: {self.sensors.describe()}")

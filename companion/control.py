@@ -75,7 +75,9 @@ class Command:
 
 class ControlCore:
     """governor, with map_lag_s(now_s) -> the online map's lag in s (NaN if unknown): the pilot's
-    demand is held to `companion.speed_governor`'s limit before the filter sees it.
+    demand is held to `companion.speed_governor`'s limit before the filter sees it. unseen
+    (`companion.unseen_space.UnseenSpace`): outside observed space the limit is its creep speed (the
+    governor shapes the demand to it; map_lag_s may then be None). `unseen_state` is its last verdict.
 
     predictor (filter.actuation.StatePredictor): every command sent is recorded in it (`sent`), and the filter
     decides on the state the command will meet when it starts to act (the measured state, taken
@@ -85,7 +87,8 @@ class ControlCore:
 
     def __init__(self, safety_filter: SafetyFilter, machine: SafetyStateMachine, intake: StateIntake,
                  gains: ControlGains, filter_enabled: bool = True, governor: SpeedGovernor | None = None,
-                 map_lag_s=None, predictor: StatePredictor | None = None, odometry_latency_s: float = 0.0):
+                 map_lag_s=None, predictor: StatePredictor | None = None, odometry_latency_s: float = 0.0,
+                 unseen=None):
         self.filter = safety_filter
         self.machine = machine
         self.intake = intake
@@ -93,6 +96,8 @@ class ControlCore:
         self.filter_enabled = filter_enabled
         self.governor = governor
         self.map_lag_s = map_lag_s
+        self.unseen = unseen
+        self.unseen_state = None
         self.predictor = predictor
         self.odometry_latency_s = odometry_latency_s
         self._observed_s = -math.inf  # arrival time of the last state the predictor's observer took
@@ -149,8 +154,14 @@ class ControlCore:
             if demand is not None:
                 u_des = demand.accel_ned
                 try:
+                    limit = math.inf
                     if self.governor is not None and self.map_lag_s is not None:
-                        v_lim = self.governor.limit_mps(self.map_lag_s(now_s))
+                        limit = self.governor.limit_mps(self.map_lag_s(now_s))
+                    if self.unseen is not None:
+                        self.unseen_state = self.unseen.state(vs.position_ned, vs.velocity_ned)
+                        limit = min(limit, self.unseen.speed_limit_mps(self.unseen_state))
+                    if self.governor is not None and math.isfinite(limit):
+                        v_lim = limit
                         u_des, limited = self.governor.shape(vs.velocity_ned, u_des, v_lim)
                         self.speed_limited += limited
                 except Exception as exc:  # noqa: BLE001 - cannot decide the speed limit: brake (below)

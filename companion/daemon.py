@@ -54,6 +54,8 @@ import structlog
 from pymavlink.dialects.v20 import common as mavlink
 
 from filter import EllipsoidSet, SafetyFilter
+from mapping.free_space import FreeSpace, record_path
+from mapping.free_space import load as load_record
 
 from . import sdnotify, telemetry
 from .config import DaemonConfig, LinkUrl
@@ -62,7 +64,7 @@ from .gcs_policy import Action, Context, undecoded_verdict, verdict
 from .global_frame import GlobalReference, local_from_global
 from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
 from .mavlink_frames import _default_dialect as frame_dialect
-from .perception import Perception
+from .perception import Perception, no_depth_report
 from .router import Relay, destinations
 from .safety_state import SafetyStateMachine
 from .setpoints import acceleration_setpoint
@@ -71,6 +73,7 @@ from .speed_governor import SpeedGovernor
 from .state_intake import StateIntake
 from .timeouts import wait_for
 from .tlog import TlogWriter
+from .unseen_space import OUTSIDE, UnseenSpace
 
 log = structlog.get_logger("safer_splat")
 
@@ -191,7 +194,18 @@ class Daemon:
         self.recorder = recorder
         self.clock = clock
         self._t0 = clock()
-        self.safety_filter = SafetyFilter(start_map if start_map is not None else EllipsoidSet.empty(), cfg.filter)
+        f, u = cfg.filter, cfg.unseen_space
+        # The filter's robot radius with its margins, and the ball around the start that counts as observed
+        # (it must hold that radius and the voxels' rounding for the vehicle to sit inside the frontier).
+        self.robot_rho_m = (max(f.robot_semi_axes_m) if f.robot_semi_axes_m is not None else f.robot_radius_m) \
+            + f.epsilon_m + f.robust_margin_m
+        self.vehicle_free_m = max(u.start_clearance_m, self.robot_rho_m + 1.5 * u.voxel_m)
+        self.unseen = UnseenSpace(u.mode, u.creep_speed_mps, self.robot_rho_m, f.accel_limit_mps2,
+                                  expect_record=False)
+        self._splats = start_map if start_map is not None else EllipsoidSet.empty()
+        if cfg.map.source == "ply" and cfg.map.ply_path and not (cfg.sensors.enabled and cfg.mapping.enabled):
+            self._load_prior_record(cfg.map.ply_path)
+        self.safety_filter = SafetyFilter(self.unseen.compose(self._splats), cfg.filter)
         self._map_time = clock()
         c = cfg.control
         self.intake = StateIntake()
@@ -205,6 +219,7 @@ class Daemon:
             filter_enabled=c.enabled,
             predictor=state_predictor(c),
             odometry_latency_s=c.odometry_latency_s,
+            unseen=self.unseen,
         )
         self.core.map_ready = start_map is not None
         self.gcs_names = [g.name for g in cfg.ground_stations]
@@ -232,11 +247,13 @@ class Daemon:
         self._last_refusal_text: dict[str, float] = {}
         self.links_up = False  # set once every endpoint is bound / connecting
         self.tlog = TlogWriter(cfg.telemetry.tlog_path) if cfg.telemetry.tlog_path else None
-        self.perception = Perception(cfg, self.update_map, clock)
-        if c.speed_governor and self.perception.enabled:
-            f = cfg.filter
+        self.perception = Perception(cfg, self.update_map, clock, self.vehicle_free_m)
+        self.unseen.expect_record = self.perception.enabled and no_depth_report(self.perception.sources) is None
+        self._unseen_said = None  # the guard state last announced
+        if (c.speed_governor and self.perception.enabled) or u.mode != "ignore":
             self.core.governor = SpeedGovernor(c.reveal_distance_m, f.robot_radius_m + f.epsilon_m, f.accel_limit_mps2,
                                                c.speed_governor_gain_per_s, c.min_speed_limit_mps)
+        if c.speed_governor and self.perception.enabled:
             self.core.map_lag_s = self.perception.map_lag_s
 
     def _make_signing(self, cfg: DaemonConfig) -> dict[str, LinkSigning]:
@@ -258,11 +275,55 @@ class Daemon:
     # -- map -------------------------------------------------------------------------------------
 
     def update_map(self, ellipsoids: EllipsoidSet) -> None:
-        """Swap in a new map (the filter builds its index first; the control loop never waits).
-        Called from the mapping follower's thread: only single reference assignments here."""
-        self.safety_filter.update_map(ellipsoids)
+        """Swap in a new map of splats, with the frontier of observed space as it is now (the filter builds
+        its index first; the control loop never waits). Called from the mapping follower's thread: only
+        single reference assignments here."""
+        self._splats = ellipsoids
+        self.unseen.refresh(self.perception.record_path)
+        self.safety_filter.update_map(self.unseen.compose(ellipsoids))
         self._map_time = self.clock()
         self.core.map_ready = True
+
+    def _load_prior_record(self, ply_path: str) -> None:
+        """The record of observed space saved beside a PLY prior map (no sensor to grow one)."""
+        path = record_path(ply_path)
+        try:
+            self.unseen.record = load_record(path)
+        except FileNotFoundError:
+            log.warning("observed_space_missing", path=path,
+                        effect="unseen space not guarded: the prior map was saved without a record")
+        except ValueError as exc:
+            log.error("observed_space_unreadable", path=path, error=str(exc),
+                      effect="unseen space not guarded: the record beside the prior map cannot be read")
+        else:
+            log.info("observed_space_loaded", path=path, voxels=len(self.unseen.record),
+                     frontier_faces=self.unseen.frontier_size())
+
+    def _free_takeoff_column(self) -> None:
+        """The vehicle armed on the ground: the column above it counts as observed (config
+        unseen_space.takeoff_column_m). The worker adds it to its record, or, with no worker, the daemon to
+        the prior's (a copy, swapped in whole)."""
+        vs = self.intake.state
+        height = self.cfg.unseen_space.takeoff_column_m
+        if vs is None or height <= 0 or self.intake.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR:
+            return
+        base = vs.position_ned
+        log.info("takeoff_column", base_ned=[round(float(x), 3) for x in base], height_m=height,
+                 radius_m=round(self.vehicle_free_m, 3))
+        if self.perception.enabled:
+            self.perception.online.worker.free_column(base, self.vehicle_free_m, height)
+        elif self.unseen.record is not None:
+            record = FreeSpace.from_arrays(self.unseen.record.to_arrays())
+            record.mark_column(base, self.vehicle_free_m, height)
+            self.unseen.record = record
+            threading.Thread(target=self._rebuild_map, name="takeoff-column", daemon=True).start()
+
+    def _rebuild_map(self) -> None:
+        """The filter's map again from the last splats and the record as it is now (off the event loop)."""
+        try:
+            self.update_map(self._splats)
+        except Exception as exc:  # noqa: BLE001 - the filter keeps the map it has
+            log.error("map_rebuild_failed", error=f"{type(exc).__name__}: {exc}", exc_info=True)
 
     # -- the intercept: every frame passes here first ----------------------------------------------
 
@@ -314,7 +375,13 @@ class Daemon:
         elif kind == "HEARTBEAT":
             self.vehicle_seen.set()
             self._autopilot_heartbeat.set()
-            self.vehicle_armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            arming, self.vehicle_armed = armed and not self.vehicle_armed, armed
+            if arming and self.unseen.mode != "ignore":
+                try:
+                    self._free_takeoff_column()
+                except Exception as exc:  # noqa: BLE001 - the take-off stays limited to what was observed
+                    log.error("takeoff_column_failed", error=f"{type(exc).__name__}: {exc}", exc_info=True)
         if kind in ("ODOMETRY", "TIMESYNC"):
             reply = self.perception.on_vehicle_message(msg, now)
             if reply is not None:
@@ -582,11 +649,27 @@ class Daemon:
             res = cmd.result if cmd is not None else None
             h_min = res.h_min if res is not None else float("nan")
             du = cmd.intervention_mps2 if cmd is not None else 0.0
+            unseen = self._unseen_state()
             for m in telemetry.named_values(self._time_boot_ms(), h_min, du, self.safety_filter.map_size,
-                                            self.clock() - self._map_time):
+                                            self.clock() - self._map_time, unseen.code if unseen else math.nan):
                 for name in self.gcs_names:
                     self._send_own(m, name)
             await asyncio.sleep(1.0 / self.cfg.telemetry.rate_hz)
+
+    def _unseen_state(self):
+        """The unseen-space guard's view of where the vehicle is now (None before a state); each change is
+        logged and said to the ground stations."""
+        vs = self.intake.state
+        if vs is None:
+            return None
+        state = self.unseen.state(vs.position_ned, vs.velocity_ned)
+        if state is not self._unseen_said:
+            self._unseen_said = state
+            log.info("unseen_space", state=state.name, mode=self.unseen.mode,
+                     position_ned=[round(float(x), 2) for x in vs.position_ned],
+                     record_voxels=None if self.unseen.record is None else len(self.unseen.record))
+            self.say(state.text, "warning" if state is OUTSIDE else "info")
+        return state
 
     def counters_snapshot(self) -> dict:
         """Per-endpoint link counters, relay counters and the daemon's own, as plain dicts."""
@@ -595,6 +678,9 @@ class Daemon:
             "relay": self.relay.counters.as_dict(),
             "daemon": vars(self.counters),
             "refusals": dict(self.core.refusals),
+            "unseen_space": {"mode": self.unseen.mode, "state": None if self._unseen_said is None else self._unseen_said.name,
+                             "record_voxels": None if self.unseen.record is None else len(self.unseen.record),
+                             "frontier_discs": self.unseen.frontier_size(), "record_errors": self.unseen.load_errors},
             "speed_governor": {"enabled": self.core.governor is not None, "limited_ticks": self.core.speed_limited,
                                "errors": self.core.governor_errors, "last_error": self.core.last_governor_error},
             "state_rejected": dict(self.intake.rejected),

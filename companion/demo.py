@@ -298,6 +298,7 @@ def _report(out: Path, scene: str, daemon: Daemon, samples: list[Sample], map_si
         "statuses": {st: sum(s.status == st for s in filtered) for st in sorted({s.status for s in filtered})},
         "safety_transitions": c.transitions,
         "speed_governor_ticks": daemon.core.speed_limited,
+        "unseen_space": daemon.counters_snapshot()["unseen_space"],
         "filter": {k: v for k, v in vars(daemon.cfg.filter).items() if v is not None},
     }
 
@@ -313,6 +314,12 @@ def format_report(r: dict) -> str:
         f"largest |u - u_des|: {r['max_intervention_mps2']:.2f} m/s^2",
         f"  statuses: {r['statuses']}",
     ]
+    u = r.get("unseen_space")
+    if u:
+        lines.append(f"  unseen space: {u['mode']}, " + (
+            "no record (no depth sensor, no saved one): not guarded" if u["record_voxels"] is None else
+            f"{u['record_voxels']} observed voxels, {u['frontier_discs']} frontier discs in the filter's map, "
+            f"vehicle {u['state']} at the end"))
     m = r.get("mapping")
     if m:
         lines.append(f"  online map: first map {m['first_map_after_s']} s after start; {m['keyframes_mapped']} of "
@@ -355,6 +362,14 @@ def _plot(out: Path, scene_obj, map_means: np.ndarray, samples: list[Sample], ma
     m = map_means[(map_means[:, 2] < -0.1) & (map_means[:, 2] > -2.9)]  # walls and clutter, not floor/ceiling
     step = max(1, len(m) // 20000)
     top.scatter(m[::step, 1], m[::step, 0], s=0.3, c="0.6", label="map (splat centres, at the end)")
+    free = out / "map.free.npz"
+    if free.exists():  # observed free space (the worker's record), the slice the vehicle flew in
+        from mapping.free_space import load as load_record
+
+        c = load_record(str(free)).centres()
+        z = np.median(log["z_m"])
+        c = c[np.abs(c[:, 2] - z) < 0.06]
+        top.scatter(c[:, 1], c[:, 0], s=0.4, c="#cfe3f5", marker="s", label=f"observed free space at z {z:.1f} m")
     top.plot(log["y_m"], log["x_m"], lw=1.0, c="tab:blue", label="vehicle (ground truth)")
     hit = log["clearance_m"] < 0
     if hit.any():

@@ -69,13 +69,16 @@ class OnlineMap:
     @classmethod
     def from_settings(cls, on_map: Callable, *, capacity: int, publish_max_hz: float, refine_iterations: int,
                       torch_threads: int, nice: int, confidence_scale: float, prior_ply_path: str | None,
-                      mapper_config: MapperConfig | None = None, log_setup=None) -> "OnlineMap":
+                      mapper_config: MapperConfig | None = None, log_setup=None, free_space=None,
+                      vehicle_free_m: float = 0.0) -> "OnlineMap":
         """log_setup: the worker process's logging set-up (WorkerConfig.log_setup; the daemon passes
-        `companion.logging_setup.worker_log_setup(cfg.logging.level)`)."""
+        `companion.logging_setup.worker_log_setup(cfg.logging.level)`). free_space, vehicle_free_m: the
+        record of observed space (WorkerConfig.free_space)."""
         return cls(WorkerConfig(mapper_config=mapper_config or MapperConfig(), capacity=capacity,
                                 publish_max_hz=publish_max_hz, refine_iterations=refine_iterations,
                                 torch_threads=torch_threads, nice=nice, confidence_scale=confidence_scale,
-                                prior_ply_path=prior_ply_path, log_setup=log_setup), on_map)
+                                prior_ply_path=prior_ply_path, log_setup=log_setup, free_space=free_space,
+                                vehicle_free_m=vehicle_free_m), on_map)
 
     def start(self) -> None:
         self.worker.start()

@@ -24,6 +24,7 @@ from typing import Callable
 
 import structlog
 
+from mapping.free_space import FreeSpaceConfig
 from mapping.mapper import MapperConfig
 from mapping.refine import RefineConfig
 
@@ -58,8 +59,16 @@ def no_depth_report(sources) -> tuple[str, dict] | None:
              "effect": "no keyframes: the camera alone cannot map, the map will not grow (configure sensors.depth)"})
 
 
+def free_space_config(cfg) -> FreeSpaceConfig:
+    """How depth frees space (config unseen_space, the depth sensor's noise model as seeding's)."""
+    u = cfg.unseen_space
+    return FreeSpaceConfig(voxel_m=u.voxel_m, max_range_m=u.max_range_m, no_return_free_m=u.no_return_free_m)
+
+
 class Perception:
-    def __init__(self, cfg, on_map: Callable, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, cfg, on_map: Callable, clock: Callable[[], float] = time.monotonic, vehicle_free_m: float = 0.0):
+        """vehicle_free_m: the ball around each keyframe's body position that counts as observed
+        (`companion.unseen_space`)."""
         s, m = cfg.sensors, cfg.mapping
         self.enabled = s.enabled and m.enabled
         self.clock = clock
@@ -75,7 +84,8 @@ class Perception:
                 on_map, capacity=m.capacity, publish_max_hz=m.publish_max_hz, refine_iterations=m.refine_iterations,
                 torch_threads=m.torch_threads, nice=m.nice, confidence_scale=cfg.map.confidence_scale,
                 prior_ply_path=prior, log_setup=worker_log_setup(cfg.logging.level),
-                mapper_config=MapperConfig(refine=RefineConfig(refine_poses=m.refine_keyframe_poses)))
+                mapper_config=MapperConfig(refine=RefineConfig(refine_poses=m.refine_keyframe_poses)),
+                free_space=free_space_config(cfg), vehicle_free_m=vehicle_free_m)
         self.replaying = replay is not None
         self.save_path = m.save_path
         self._timesync_interval_s = s.timesync_interval_s
@@ -84,6 +94,11 @@ class Perception:
         # Keyframes submitted and not yet in the filter's map: (time, vehicle clock; capture, monotonic).
         self._in_flight: collections.deque = collections.deque(maxlen=1000)
         self._lag_s = math.nan
+
+    @property
+    def record_path(self) -> str | None:
+        """The file of the worker's live record of observed space (None without online mapping)."""
+        return self.online.worker.record_path if self.online is not None else None
 
     def on_vehicle_message(self, msg, now_s: float):
         """Feed vehicle telemetry; returns a TIMESYNC answer to send to the vehicle, or None."""

@@ -6,6 +6,8 @@ MAV_TYPE_ONBOARD_CONTROLLER). NAMED_VALUE_FLOAT names are at most 10 characters:
   ss_du     intervention size |u - u_des| (m/s^2)
   ss_map_n  map size (ellipsoids)
   ss_map_age  age of the map the filter uses (s)
+  ss_unseen 1 while the vehicle is outside observed space (its speed held to the creep speed), 0 inside
+            or while the guard is off or cannot apply (companion.unseen_space); NaN before a state
 """
 
 from __future__ import annotations
@@ -44,8 +46,10 @@ def transition_text(t: Transition):
     return statustext(f"SafeSplat {t.new.value}: {t.reason}", _SEVERITY[t.new])
 
 
-def named_values(time_boot_ms: int, h_min: float, intervention: float, map_size: int, map_age_s: float):
-    values = (("ss_hmin", h_min), ("ss_du", intervention), ("ss_map_n", float(map_size)), ("ss_map_age", map_age_s))
+def named_values(time_boot_ms: int, h_min: float, intervention: float, map_size: int, map_age_s: float,
+                 unseen: float = math.nan):
+    values = (("ss_hmin", h_min), ("ss_du", intervention), ("ss_map_n", float(map_size)), ("ss_map_age", map_age_s),
+              ("ss_unseen", unseen))
     return [mavlink.MAVLink_named_value_float_message(time_boot_ms & 0xFFFFFFFF, name.encode(), _float32(v))
             for name, v in values]
 

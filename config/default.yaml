@@ -290,6 +290,34 @@ mapping:
   # 3DGS PLY the map is saved to on shutdown, or null. On the drone: /var/lib/safer-splat/map.ply.
   save_path: null
 
+# Space no sensor has observed (companion/unseen_space.py). The mapping worker records the space each
+# depth ray passed through (and the ball the vehicle fills at each keyframe, and a column above the
+# take-off point); it is saved beside the map (map.ply -> map.free.npz) and read with a PLY prior map.
+unseen_space:
+  # block: the boundary of observed space is a barrier like a wall, and outside observed space (before
+  # the first keyframe) the speed is held to creep_speed_mps; limit_speed: no barrier, the speed is held
+  # to creep_speed_mps whenever the vehicle or the point it would stop at is outside observed space;
+  # ignore: not used. Without a depth sensor and without a saved record (a built-in scene, a PLY saved
+  # without one) the guard cannot apply: the daemon says so at start.
+  mode: block
+  # Speed limit outside observed space, m/s, in (0, 5].
+  creep_speed_mps: 0.3
+  # Where the vehicle starts (the first keyframe, or any keyframe taken outside observed space) the
+  # ball of this radius around it counts as observed, m, 0..10 (raised to the filter's robot radius
+  # with its margins plus 1.5 voxels): a forward sensor's view starts at a point, and a vehicle must
+  # be able to fly out of where it stands into what it sees. The pilot answers for that clearance.
+  start_clearance_m: 1.0
+  # When the vehicle arms on the ground, this column above it (m, 0..50, start_clearance_m across)
+  # counts as observed: the take-off climbs where a forward sensor cannot look.
+  takeoff_column_m: 3.0
+  # Edge of the record's voxels, m, 0.02..1.
+  voxel_m: 0.1
+  # A depth return frees its ray up to here, m (the sensor's reliable range), 0.2..50.
+  max_range_m: 4.0
+  # A pixel without a return frees its ray up to here, m (0: nothing; a ToF without a return may have
+  # seen nothing within its range, or a dark or absorbing surface close by), 0..50.
+  no_return_free_m: 0.0
+
 # Telemetry to the ground stations.
 telemetry:
   # Rate of NAMED_VALUE_FLOAT (h_min, intervention size, map size, map age), Hz, in (0, 50].

@@ -8,6 +8,7 @@ inf, non-positive semi-axes or a zero quaternion are dropped, and the count is r
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -166,6 +167,24 @@ class EllipsoidSet:
         if self._principal is not None:
             return self._principal
         return sort_axes_descending(self.rotations(), self.scales)
+
+    @classmethod
+    def concatenate(cls, sets: list["EllipsoidSet"]) -> "EllipsoidSet":
+        """One set of the entries of `sets`, in order (each already sanitised: not checked again); the report
+        sums theirs. Principal frames are carried, computed for a set that had none."""
+        out = object.__new__(cls)
+        fields = ("means", "quats", "scales", "opacities")
+        for name in fields:
+            arr = np.ascontiguousarray(np.concatenate([getattr(s, name) for s in sets]))
+            arr.setflags(write=False)
+            setattr(out, name, arr)
+        frames = [s.principal_frames() for s in sets]
+        out._principal = (np.ascontiguousarray(np.concatenate([f[0] for f in frames])),
+                          np.ascontiguousarray(np.concatenate([f[1] for f in frames])))
+        reports = [s.report for s in sets]
+        out.report = SanitiseReport(*(sum(getattr(r, f.name) for r in reports)
+                                      for f in dataclasses.fields(SanitiseReport)))
+        return out
 
     @classmethod
     def empty(cls) -> "EllipsoidSet":

@@ -38,18 +38,22 @@ itself (rasterizer_backend) goes where WorkerConfig.log_setup configured it ther
 from __future__ import annotations
 
 import collections
+import dataclasses
 import importlib
 import multiprocessing as mp
 import os
 import queue
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 import traceback
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import numpy as np
 import structlog
 
 from .snapshot import SnapshotCapacityError, SnapshotError, SnapshotReader, SnapshotWriter, to_gaussians
@@ -109,6 +113,17 @@ class WorkerConfig:
     stable_after_s: see restart_backoff_s, s.
     prior_ply_path: a 3DGS PLY loaded as the prior map by a worker that has no snapshot to seed from.
     idle_wait_s: how long an idle worker waits for a keyframe before checking commands again, s.
+    free_space: None (no record of observed space), or a `mapping.free_space.FreeSpaceConfig`: the worker
+        carves every keyframe it maps into the record of observed free space, frees the ball of
+        vehicle_free_m (m) around a keyframe's body position that is outside it (`_Child.carve`), and writes the record
+        with its frontier to record_path (npz, atomically) before each publish that follows a change, so a
+        reader that sees the snapshot finds the record at least as new. A restarted worker continues from
+        that file; a first worker from the record saved beside prior_ply_path (`free_space.record_path`),
+        or an empty one (a missing file is no error; an unreadable one is reported, where="free_space").
+        `MappingWorker.free_column` frees a vertical column (the take-off). Saves write the record beside
+        the PLY.
+    record_path: the file of the live record; None: the handle picks one beside the snapshot segment
+        (/dev/shm on Linux) and removes it on stop.
     log_setup: None, or a picklable top-level callable (e.g. functools.partial of a module-level
         function) that the worker process calls with no arguments before anything else can log
         (after setting the thread variables above, before the mapper is imported): the spawned
@@ -138,6 +153,9 @@ class WorkerConfig:
     stable_after_s: float = 30.0
     prior_ply_path: str | None = None
     idle_wait_s: float = 0.05
+    free_space: Any = None
+    vehicle_free_m: float = 0.0
+    record_path: str | None = None
     log_setup: Any = None
 
     def __post_init__(self):
@@ -158,6 +176,7 @@ class WorkerConfig:
         need(self.torch_threads >= 1, "torch_threads", ">= 1")
         need(0 <= self.nice <= 19, "nice", "in 0..19")
         need(self.max_consecutive_errors >= 1, "max_consecutive_errors", ">= 1")
+        need(self.vehicle_free_m >= 0, "vehicle_free_m", ">= 0")
         for name in ("stop_timeout_s", "restart_backoff_s", "restart_backoff_max_s", "stable_after_s", "idle_wait_s"):
             need(getattr(self, name) >= 0, name, ">= 0")
 
@@ -187,6 +206,15 @@ class MappingWorker:
         self._log = structlog.get_logger().bind(part="mapping_worker")
         self._owner = SnapshotWriter(snapshot_name, self.config.capacity, self.config.n_slots)
         self.snapshot_name = self._owner.name
+        if self.config.free_space is not None and self.config.record_path is None:
+            shm = "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
+            self.config = dataclasses.replace(self.config,
+                                              record_path=os.path.join(shm, f"{self.snapshot_name}.free.npz"))
+            self._owns_record = True
+        else:
+            self._owns_record = False
+        #: The live record of observed space (WorkerConfig.free_space), None without one.
+        self.record_path: str | None = self.config.record_path
         self.reader = SnapshotReader(self.snapshot_name)
         self._pending: collections.deque = collections.deque()
         self._lock = threading.Lock()
@@ -202,7 +230,8 @@ class MappingWorker:
         self._ready = False
         self._save_results: dict[str, bool] = {}
         self._c = dict(submitted=0, dropped=0, sent=0, restarts=0, snapshots_published=0, mapper_errors=0,
-                       publish_errors=0, log_setup_errors=0, saves_ok=0, saves_failed=0, keyframes_mapped=0, gaussians=0)
+                       publish_errors=0, log_setup_errors=0, saves_ok=0, saves_failed=0, keyframes_mapped=0, gaussians=0,
+                       free_voxels=0, frontier_faces=0, free_space_errors=0)
         self._keyframes_before = 0  # keyframes mapped by earlier incarnations
         self._sent_incarnation = 0  # keyframes handed to this incarnation's queue
         self._closing = False  # stop() under way: no more keyframes handed over
@@ -378,6 +407,15 @@ class MappingWorker:
         self._commands.put(("save", str(path)))
         return True
 
+    def free_column(self, base_ned, radius_m: float, height_m: float) -> bool:
+        """Ask the worker to count the vertical column from base_ned (m NED) up height_m, radius_m across, as
+        observed free (the take-off: WorkerConfig.free_space); it publishes the record at once. False if no
+        worker is running or it keeps no record."""
+        if self.config.free_space is None or not self.is_alive() or self._commands is None:
+            return False
+        self._commands.put(("free_column", tuple(float(x) for x in base_ned), float(radius_m), float(height_m)))
+        return True
+
     def save_result(self, path: str | os.PathLike) -> bool | None:
         """True / False once the save to `path` finished / failed; None while pending."""
         return self._save_results.get(str(path))
@@ -419,6 +457,8 @@ class MappingWorker:
         self.reader.close()
         self._owner.unlink()
         self._owner.close()
+        if self._owns_record and self.record_path is not None and os.path.exists(self.record_path):
+            os.unlink(self.record_path)
 
     def _save_from_snapshot(self, path: str) -> None:
         from .ply import write_ply
@@ -429,6 +469,10 @@ class MappingWorker:
                 raise SnapshotError("no snapshot was ever published")
             g = to_gaussians(got[0], self.config.confidence_scale)
             _write_atomically(path, g, write_ply)
+            if self.record_path is not None and os.path.exists(self.record_path):
+                from .free_space import record_path
+
+                shutil.copyfile(self.record_path, record_path(path))
         except Exception as exc:  # noqa: BLE001 - reported, never raised out of shutdown
             self._c["saves_failed"] += 1
             self._log.error("map_save_failed", path=path, source="snapshot", error=f"{type(exc).__name__}: {exc}")
@@ -465,10 +509,13 @@ class MappingWorker:
                     self._stage(t_s, "published", info["published_s"])
                     self._stage(t_s, "version", info["version"])
             c["gaussians"], self._keyframes_now = info["gaussians"], info["keyframes"]
+            c["free_voxels"], c["frontier_faces"] = info.get("free_voxels", 0), info.get("frontier_faces", 0)
             c["keyframes_mapped"] = self._keyframes_before + self._keyframes_now
         elif kind == "error":
             if info["where"] == "publish":
                 c["publish_errors"] += 1
+            elif info["where"] == "free_space":
+                c["free_space_errors"] += 1
             elif info["where"] == "log_setup":
                 c["log_setup_errors"] += 1
             else:
@@ -533,6 +580,8 @@ class _Child:
         self.consecutive_errors = 0
         self.last_publish = -float("inf")
         self.unpublished: list[tuple[float, float, float]] = []  # (t_s, received, seeded) since the last publish
+        self.free = None  # mapping.free_space.FreeSpace (WorkerConfig.free_space)
+        self.free_changed = False  # not written to record_path yet
 
     def send(self, kind: str, **info) -> None:
         self.events.put(_event(kind, **info))
@@ -554,8 +603,62 @@ class _Child:
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(self.c.torch_threads)
         self.mapper = factory(self.c.mapper_config, prior)
-        self.send("started", pid=os.getpid(), incarnation=self.incarnation, prior=source,
+        record = self.load_record()
+        self.send("started", free_space=record, pid=os.getpid(), incarnation=self.incarnation, prior=source,
                   prior_gaussians=0 if prior is None else len(prior), seeded_from_version=seeded_version)
+
+    def load_record(self) -> str:
+        """The record of observed space to continue (WorkerConfig.free_space); says where it came from."""
+        if self.c.free_space is None:
+            return "off"
+        from .free_space import FreeSpace, load, record_path
+
+        self.free = FreeSpace(self.c.free_space.voxel_m)
+        for source, path in (("live", self.c.record_path),
+                             ("prior", record_path(self.c.prior_ply_path) if self.c.prior_ply_path else None)):
+            if not path:
+                continue
+            try:
+                free = load(path)
+            except FileNotFoundError:
+                continue
+            except ValueError as exc:
+                self.send("error", where="free_space", error=str(exc))
+                continue
+            if abs(free.voxel_m - self.free.voxel_m) > 1e-12:
+                self.send("error", where="free_space",
+                          error=f"observed-space record {path} has {free.voxel_m} m voxels, not {self.free.voxel_m}")
+                continue
+            self.free, self.free_changed = free, source != "live"
+            return source
+        return "empty"
+
+    def carve(self, kf) -> None:
+        """What the keyframe observed into the record of observed space; and, when the vehicle's body position
+        is outside observed space (the first keyframe of a flight; a record that does not reach it), the ball
+        of vehicle_free_m around it: the vehicle is there. Only then: freed at every keyframe, the ball would
+        let a vehicle that backs up to its edge free the next one further back, ratcheting into space no
+        sensor saw."""
+        if self.free is None:
+            return
+        outside = not self.free.contains(np.asarray(kf.p_ned, dtype=np.float64)[None])[0]  # before this keyframe's rays
+        new = self.free.carve_keyframe(kf, self.c.free_space)
+        if self.c.vehicle_free_m > 0 and outside:
+            new += self.free.mark_ball(kf.p_ned, self.c.vehicle_free_m)
+        self.free_changed |= new > 0
+
+    def write_record(self) -> None:
+        """The record and its frontier to record_path, if it changed (before the snapshot that goes with it)."""
+        if self.free is None or not self.free_changed or not self.c.record_path:
+            return
+        from .free_space import save
+
+        try:
+            save(self.free, self.c.record_path)
+        except Exception as exc:  # noqa: BLE001 - reported; the reader keeps the older record
+            self.send("error", where="free_space", error=f"{type(exc).__name__}: {exc}")
+            return
+        self.free_changed = False
 
     def call(self, where: str, fn, *args) -> bool:
         """Run a mapper call; a failure is reported and counted, repeated failures end the process."""
@@ -579,6 +682,8 @@ class _Child:
         for refinement, which runs only while no keyframe is waiting (run loop)."""
         self.keyframes += 1
         if self.call("add_keyframe", self.mapper.add_keyframe, kf):
+            if self.free is not None:
+                self.call("free_space", self.carve, kf)
             self.unpublished.append((float(kf.t_s), received_s, time.monotonic()))
             del self.unpublished[:-_STAGES_PER_EVENT]
             self.map_time_s = max(self.map_time_s, float(kf.t_s))
@@ -615,6 +720,7 @@ class _Child:
         if not self.changed or (not force and now - self.last_publish < 1.0 / self.c.publish_max_hz):
             return
         self.last_publish = now
+        self.write_record()
         try:
             g = self.mapper.gaussians()
             version = self.writer.publish_gaussians(g, self.map_time_s, self.c.confidence_scale, in_filter_order=True)
@@ -630,8 +736,9 @@ class _Child:
         self.changed = False
         done = time.monotonic()
         seeded, self.unpublished = self.unpublished, []
+        free = {} if self.free is None else {"free_voxels": len(self.free), "frontier_faces": len(self.free.frontier()[0])}
         self.send("published", version=version, gaussians=len(g), keyframes=self.keyframes,
-                  publish_s=done - now, published_s=done, seeded=seeded)
+                  publish_s=done - now, published_s=done, seeded=seeded, **free)
 
     def save(self, path: str) -> None:
         from .ply import write_ply
@@ -639,6 +746,10 @@ class _Child:
         try:
             g = self.mapper.gaussians()
             _write_atomically(path, g, write_ply)
+            if self.free is not None:
+                from .free_space import record_path, save
+
+                save(self.free, record_path(path))
         except Exception as exc:  # noqa: BLE001 - reported to the parent
             self.send("saved", path=path, ok=False, error=f"{type(exc).__name__}: {exc}")
             return
@@ -656,6 +767,10 @@ class _Child:
                     break
                 if cmd[0] == "save":
                     self.save(cmd[1])
+                elif cmd[0] == "free_column" and self.free is not None:
+                    if self.free.mark_column(*cmd[1:]):
+                        self.free_changed = self.changed = True  # republished at once: the take-off waits on it
+                        self.publish(force=True)
                 elif cmd[0] == "stop":
                     self.take_handed_over(cmd[2])
                     self.publish(force=True)

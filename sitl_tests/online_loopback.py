@@ -98,6 +98,9 @@ def online_loopback(out_dir, scene: str = "wall", seed: int = 0, tof_noise_m: fl
                         "save_path": str(out_dir / "map.ply")},
             "logging": {"level": "warning"},
             **daemon_overrides,
+            # The simulated ToF returns every surface within its 4 m (no dark or absorbing ones): a pixel
+            # without a return saw nothing within its range.
+            "unseen_space": {"no_return_free_m": rig.tof.max_range_m, **daemon_overrides.get("unseen_space", {})},
         })
         daemon = Daemon(cfg, None, recorder=recorder)
         daemon_thread = _Thread("daemon")

@@ -58,8 +58,9 @@ VELOCITY_ONLY_MASK = POS_BITS | ACC_BITS | YAW_BIT | YAW_RATE_BIT
     # the first one hid from the spawn point, at 0.8 m/s: a surface first seen ~2 m ahead must reach
     # the filter within about a second (at 1.2 m/s this hit that pillar once in six runs, with other
     # jobs loading the machine: keyframes reached the filter too late). 12 s: with the robust margin
-    # and the actuation model of the PX4 defaults the slide round the first pillar takes 3-4 s.
-    ("pillars", 4, (-1.0, 0.0, -1.5), (0.8, 0.07, 0.0), 12.0, 3.0),
+    # and the actuation model of the PX4 defaults the slide round the first pillar takes 3-4 s. 16 s: the
+    # space in the first pillar's shadow is unobserved until the vehicle sees round it (unseen_space block).
+    ("pillars", 4, (-1.0, 0.0, -1.5), (0.8, 0.07, 0.0), 16.0, 3.0),
 ])
 def test_with_an_online_map_from_empty_a_pilot_flying_at_a_gate_or_a_thin_pole_never_collides(
         tmp_path, scene, seed, spawn, velocity, seconds, min_x_m):

@@ -190,3 +190,85 @@ def test_the_filter_holds_a_vehicle_inside_observed_free_space():
         worst = max(worst, p[0], p[1])
     assert worst <= 1.5 - 0.25  # the sphere (r = 0.25) never left the observed cube
     assert p[0] > 1.0  # and it got close: the frontier is where it stops, not far before
+
+
+def _brute_faces(fs):
+    """The frontier by brute force over a set of the free voxels (independent of the block bookkeeping)."""
+    free = {tuple(v) for v in np.floor(fs.centres() / fs.voxel_m).astype(int)}
+    out = set()
+    for v in free:
+        for axis in range(3):
+            for sign in (1, -1):
+                n = list(v)
+                n[axis] += sign
+                if tuple(n) not in free:
+                    out.add((v, axis, sign))
+    return out
+
+
+def _faces(fs):
+    centres, normals = fs.frontier()
+    axis = np.argmax(np.abs(normals), axis=1)
+    sign = np.sign(normals[np.arange(len(axis)), axis]).astype(int)
+    owner = np.floor((centres - normals * fs.voxel_m / 2) / fs.voxel_m + 1e-6).astype(int)
+    return {(tuple(o), int(a), int(s)) for o, a, s in zip(owner, axis, sign)}
+
+
+def test_the_incremental_frontier_after_each_carve_equals_a_fresh_brute_force_one():
+    """Carves that touch some blocks and their neighbours (across block edges, negative coordinates): the
+    frontier kept block by block is the frontier of the whole record every time."""
+    rng = np.random.default_rng(11)
+    fs = FreeSpace(0.1)
+    for i in range(6):
+        origin = rng.uniform(-1.0, 1.0, 3)
+        d = rng.normal(size=(40, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        fs.carve_rays(origin, d, np.zeros(40), rng.uniform(0.2, 1.5, 40))
+        if i == 3:
+            fs.mark_ball(origin, 0.35)
+        got = _faces(fs)
+        assert got == _brute_faces(fs) and len(fs.frontier()[0]) == len(got)
+    again = FreeSpace.from_arrays(fs.to_arrays())  # recomputed whole
+    assert _faces(again) == _faces(fs)
+
+
+def test_ball_and_column_free_exactly_the_voxels_whose_centres_are_inside():
+    fs = FreeSpace(0.1)
+    fs.mark_ball([0.03, -0.02, -1.5], 0.5)
+    c = fs.centres()
+    assert np.linalg.norm(c - [0.03, -0.02, -1.5], axis=1).max() <= 0.5
+    g = np.arange(-0.95, 1.0, 0.1)
+    grid = np.stack(np.meshgrid(g, g, g - 1.5), axis=-1).reshape(-1, 3)
+    inside = np.linalg.norm(grid - [0.03, -0.02, -1.5], axis=1) <= 0.5
+    assert fs.contains(grid).tolist() == inside.tolist()
+    col = FreeSpace(0.1)
+    col.mark_column([1.0, 2.0, 0.0], 0.45, 3.0)
+    c = col.centres()
+    assert np.hypot(c[:, 0] - 1.0, c[:, 1] - 2.0).max() <= 0.45 and c[:, 2].min() >= -3.0 and c[:, 2].max() <= 0.0
+    assert col.contains(np.array([[1.0, 2.0, -2.9], [1.3, 2.0, -0.05]])).all()
+    assert not col.contains(np.array([[1.0, 2.0, 0.05], [1.0, 2.0, -3.05], [1.5, 2.0, -1.0]])).any()
+
+
+def test_a_saved_record_loads_with_its_frontier_and_a_corrupt_one_is_a_clear_error(tmp_path):
+    from mapping.free_space import load, record_path, save
+
+    fs = FreeSpace(0.1)
+    fs.carve_keyframe(keyframe(np.full((60, 80), 2.0)))
+    path = str(tmp_path / "map.free.npz")
+    save(fs, path)
+    back = load(path)
+    np.testing.assert_array_equal(back.masks, fs.masks)
+    assert _faces(back) == _faces(fs)
+    assert not list(tmp_path.glob("*.tmp*"))
+    (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 not a zip archive at all")
+    with pytest.raises(ValueError, match="bad.npz"):
+        load(str(tmp_path / "bad.npz"))
+    arrays = fs.to_arrays()
+    arrays["masks"] = arrays["masks"][:-1]
+    np.savez(tmp_path / "short.npz", **arrays)
+    with pytest.raises(ValueError, match="short.npz.*wrong type or shape"):
+        load(str(tmp_path / "short.npz"))
+    with pytest.raises(FileNotFoundError):
+        load(str(tmp_path / "none.npz"))
+    assert record_path("/var/lib/safer-splat/map.ply") == "/var/lib/safer-splat/map.free.npz"
+    assert record_path("scan.PLY") == "scan.free.npz" and record_path("scan") == "scan.free.npz"

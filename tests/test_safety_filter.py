@@ -240,10 +240,11 @@ def test_state_beyond_recovery_brakes_at_the_limit_and_never_passes_the_command(
 
 
 def test_within_the_invariant_set_the_recovery_braking_never_triggers():
-    # Approaches flown under the filter from rest stay inside the barrier's invariant set.
+    # Approaches flown under the filter from rest stay inside the barrier's invariant set. No time budget:
+    # on a loaded machine a step over the 20 ms budget brakes, which is the budget's test, not this one's.
     for name in ("wall", "pillar", "thin_pole"):
         emap, _, start, goal = OBSTACLES[name]
-        sf = SafetyFilter(emap, FilterConfig())
+        sf = SafetyFilter(emap, FilterConfig(time_budget_s=math.inf))
         p, v = np.array(start, float), np.zeros(3)
         for _ in range(300):
             u_des = np.clip(3.0 * (3.0 * (np.asarray(goal) - p) / max(1.0, np.linalg.norm(goal - p)) - v), -5, 5)

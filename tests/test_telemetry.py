@@ -29,9 +29,9 @@ def test_transition_statustext_names_the_state_and_reason_within_50_chars():
 
 
 def test_named_values_are_at_most_ten_characters_and_keep_infinities_packable():
-    msgs = [_roundtrip(m) for m in named_values(1000, math.inf, 0.5, 1234, 2.0)]
-    assert [m.name for m in msgs] == ["ss_hmin", "ss_du", "ss_map_n", "ss_map_age"]
-    assert msgs[0].value > 1e38 and msgs[2].value == 1234.0
+    msgs = [_roundtrip(m) for m in named_values(1000, math.inf, 0.5, 1234, 2.0, 1.0)]
+    assert [m.name for m in msgs] == ["ss_hmin", "ss_du", "ss_map_n", "ss_map_age", "ss_unseen"]
+    assert msgs[0].value > 1e38 and msgs[2].value == 1234.0 and msgs[4].value == 1.0
 
 
 def test_named_values_beyond_float32s_range_pack_as_its_largest_value():

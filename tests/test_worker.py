@@ -459,3 +459,82 @@ def test_a_text_is_cut_on_whole_characters_from_either_end():
     assert _clip("short", 16) == "short" and _clip("x" * 16, 16) == "x" * 16
     undecodable_path = os.fsdecode(b"/maps/\xff" * 200)  # a lone surrogate per undecodable byte
     assert len(_clip(undecodable_path, 600).encode("utf-8", "surrogatepass")) <= 600
+
+
+def _posed_keyframe(t_s: float, p_ned) -> Keyframe:
+    """A 32 x 32 depth image of 1 m returns looking north from p_ned (90 deg field of view)."""
+    mount = SensorMount(Intrinsics(16.0, 16.0, 15.5, 15.5, 32, 32))
+    return Keyframe(t_s, np.asarray(p_ned, float), np.array([1.0, 0, 0, 0]), None, None,
+                    np.ones((32, 32), np.float32), mount)
+
+
+def _record(w: MappingWorker):
+    from mapping.free_space import load
+
+    return load(w.record_path) if w.record_path and os.path.exists(w.record_path) else None
+
+
+def test_the_worker_records_observed_space_before_each_snapshot_and_saves_it_beside_the_map(worker, tmp_path):
+    from mapping.free_space import FreeSpaceConfig, load
+
+    w = worker(free_space=FreeSpaceConfig(), vehicle_free_m=0.5)
+    w.start()
+    _until(w, lambda: w.ready, what="worker ready")
+    w.submit(_posed_keyframe(1.0, (0.0, 0.0, -1.5)))
+    _until(w, lambda: _snapshot_times(w) == [1.0], what="snapshot")
+    rec = _record(w)  # written before the snapshot: there as soon as the snapshot is
+    assert rec is not None and rec.contains(np.array([[0.0, 0.0, -1.5], [0.0, -0.4, -1.5], [0.7, 0.0, -1.5]])).all()
+    assert not rec.contains(np.array([[1.05, 0.0, -1.5], [-0.6, 0.0, -1.5]])).any()  # the wall, and behind the ball
+    _until(w, lambda: w.counters()["free_voxels"] == len(rec) > 0, what="counters")
+    # inside what it observed: no second ball; the column of a take-off
+    w.submit(_posed_keyframe(2.0, (0.3, 0.0, -1.5)))
+    _until(w, lambda: _snapshot_times(w) == [1.0, 2.0], what="second snapshot")
+    assert not _record(w).contains(np.array([[0.3, 0.0, -2.05]])).any()  # 0.55 m above: not freed
+    assert w.free_column((0.0, 0.0, -1.5), 0.3, 2.0)
+    _until(w, lambda: _record(w).contains(np.array([[0.0, 0.0, -3.4]])).all(), what="column")
+    live = w.record_path
+    w.stop(save_path=tmp_path / "map.ply")
+    saved = load(str(tmp_path / "map.free.npz"))
+    assert saved.contains(np.array([[0.0, 0.0, -3.4], [0.7, 0.0, -1.5]])).all()
+    assert not os.path.exists(live)  # the live record goes with the worker
+
+
+def test_a_restarted_worker_continues_the_live_record_and_a_first_one_starts_from_the_prior_maps(worker, tmp_path):
+    from mapping.free_space import FreeSpace, FreeSpaceConfig, record_path, save
+    from mapping.ply import write_ply
+
+    prior = tmp_path / "prior.ply"
+    write_ply(str(prior), _splats(np.array([[5.0, 0.0, 0.0]])))
+    before = FreeSpace(0.1)
+    before.mark_ball([10.0, 0.0, -1.0], 0.3)
+    save(before, record_path(str(prior)))
+    w = worker(free_space=FreeSpaceConfig(), vehicle_free_m=0.5, prior_ply_path=str(prior))
+    w.start()
+    _until(w, lambda: _record(w) is not None, what="prior record published")
+    assert _record(w).contains(np.array([[10.0, 0.0, -1.0]])).all()
+    w.submit(_posed_keyframe(1.0, (0.0, 0.0, -1.5)))
+    _until(w, lambda: 1.0 in _snapshot_times(w), what="snapshot")
+    os.kill(w.pid, signal.SIGKILL)
+    _until(w, lambda: w.counters()["restarts"] == 1 and w.ready, what="restart")
+    w.submit(_posed_keyframe(2.0, (3.0, 0.0, -1.5)))
+    _until(w, lambda: 2.0 in _snapshot_times(w), what="snapshot after the restart")
+    rec = _record(w)
+    assert rec.contains(np.array([[10.0, 0.0, -1.0], [0.0, 0.0, -1.5], [3.0, 0.0, -1.5]])).all()
+
+
+def test_an_unreadable_prior_record_is_reported_and_the_worker_starts_an_empty_one(worker, tmp_path):
+    from mapping.free_space import FreeSpaceConfig, record_path
+    from mapping.ply import write_ply
+
+    prior = tmp_path / "prior.ply"
+    write_ply(str(prior), _splats(np.array([[5.0, 0.0, 0.0]])))
+    with open(record_path(str(prior)), "wb") as f:
+        f.write(b"garbage, not a record")
+    w = worker(free_space=FreeSpaceConfig(), vehicle_free_m=0.5, prior_ply_path=str(prior))
+    w.start()
+    _until(w, lambda: w.counters()["free_space_errors"] == 1, what="error reported")
+    assert "prior.free.npz" in w.last_error
+    w.submit(_posed_keyframe(1.0, (0.0, 0.0, -1.5)))
+    _until(w, lambda: 1.0 in _snapshot_times(w), what="snapshot")
+    rec = _record(w)
+    assert rec.contains(np.array([[0.0, 0.0, -1.5]])).all() and not rec.contains(np.array([[5.0, 0.0, 0.0]])).any()
