@@ -219,6 +219,7 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
             loop_late_max_ms = daemon.counters.loop_late_max_ms
             mapping_after = daemon.perception.counters().get("mapping", {})
             map_size = daemon.safety_filter.map_size
+            frontier_discs = daemon.unseen.frontier_size()
             back_off(client, vehicle, (-1.0, 0.0, 0.0), seconds=BACK_OFF_S)
             modified, filtered = daemon.counters.setpoints_modified, daemon.counters.setpoints_filtered
         finally:
@@ -264,6 +265,7 @@ def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | N
         "keyframe_stages_ms": {name: _stats(stages[name] if stages else [], 1e3) for name, _, _ in STAGES},
         "keyframes_not_applied": stages["not_applied"] if stages else 0,
         "map_size_end": int(map_size),
+        "frontier_discs_end": int(frontier_discs),
         "keyframes_mapped": int(mapping_after.get("keyframes_mapped", 0)),
         "keyframes_mapped_during": int(mapping_after.get("keyframes_mapped", 0)
                                        - mapping_before.get("keyframes_mapped", 0)),
@@ -381,6 +383,7 @@ def format_table(report: dict) -> str:
     row("publish -> filter max ms", lambda r: _f(r["snapshot_publish_to_filter_ms"], "max", "{:.1f}"))
     row("snapshots applied (flight)", lambda r: str(r["snapshots_applied_during"]))
     row("map size at the end", lambda r: str(r["map_size_end"]))
+    row("  of which frontier discs", lambda r: str(r["frontier_discs_end"]))
     row("keyframes mapped (flight)", lambda r: str(r["keyframes_mapped_during"]))
     row("keyframes mapped / dropped", lambda r: f"{r['keyframes_mapped']} / {r['keyframes_dropped']}")
     row("setpoints filtered / mod.", lambda r: f"{r['setpoints_filtered']} / {r['setpoints_modified']}")

@@ -27,4 +27,7 @@ def test_short_run_measures_filter_steps_ticks_and_snapshots_in_each_configurati
     # mapping off: no keyframes, no snapshots, the online run's saved map as the prior
     for name in ("prior_ply", "prior_scene"):
         assert modes[name]["keyframes_mapped"] == 0 and modes[name]["snapshots_applied_during"] == 0
-    assert 0 < modes["prior_ply"]["map_size_end"] <= online["map_saved_gaussians"]
+    # the prior's splats, and the frontier of the observed-space record saved beside it (unseen_space block)
+    prior = modes["prior_ply"]
+    assert 0 < prior["map_size_end"] - prior["frontier_discs_end"] <= online["map_saved_gaussians"]
+    assert prior["frontier_discs_end"] > 0 and modes["prior_scene"]["frontier_discs_end"] == 0

@@ -84,7 +84,7 @@ def test_stats_and_table_cover_every_mode_and_missing_figures():
                 "map_age_s": some, "keyframe_age_s": some if online else _stats([]),
                 "keyframe_to_filter_s": some if online else _stats([]),
                 "snapshot_publish_to_filter_ms": some if online else _stats([]), "snapshots_applied_during": 2,
-                "map_size_end": 10, "keyframes_mapped_during": 1, "keyframes_mapped": 1, "keyframes_dropped": 0,
+                "map_size_end": 10, "frontier_discs_end": 0, "keyframes_mapped_during": 1, "keyframes_mapped": 1, "keyframes_dropped": 0,
                 "setpoints_filtered": 5, "setpoints_modified": 1, "min_clearance_m": 0.1, "first_map_wait_s": 0.5,
                 "keyframe_captured_to_filter_s": some if online else _stats([]),
                 "keyframe_stages_ms": {name: some if online else _stats([]) for name, _, _ in STAGES},
