@@ -97,10 +97,10 @@ def _snapshot(daemon) -> dict:
 def _serve(vehicle_port: int, conn) -> None:
     import asyncio
 
-    from .config import config_from_dict
-    from .daemon import Daemon
-    from .logging_setup import configure_logging
-    from .map_source import load_map
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+    from companion.service.logging_setup import configure_logging
+    from companion.perception.map_source import load_map
 
     configure_logging("error", stream=sys.stderr)  # keep the figures' stdout clean
     gcs_port = _free_udp_port()

@@ -15,7 +15,7 @@ filter's time budget (FilterConfig.time_budget_s) now ends them with braking. Th
 sweep's worst step and its outcomes, and the worst step of all.
 
 With `frontier`, the map also holds the frontier of observed free space as the filter gets it with
-`unseen_space: block` (`companion.unseen_space`): the record is the 10 cm voxels of cell (0,0)'s 4 x 4 x 2 m
+`unseen_space: block` (`companion.control.unseen_space`): the record is the 10 cm voxels of cell (0,0)'s 4 x 4 x 2 m
 box (the flight's) whose centre is more than 0.15 m from every surface, as depth carving leaves it, and its
 frontier (in front of each surface and at the box's sides) joins the splats as discs.
 """
@@ -72,7 +72,7 @@ def pilot_command(p: np.ndarray, v: np.ndarray, goal: np.ndarray, speed: float, 
 
 def frontier_of_the_flight_box(scene) -> EllipsoidSet:
     """The frontier discs of cell (0,0)'s observed space (module docstring)."""
-    from companion.unseen_space import UnseenSpace
+    from companion.control.unseen_space import UnseenSpace
     from mapping.free_space import FreeSpace
 
     g = np.arange(-1.95, 2.0, 0.1)

@@ -33,7 +33,7 @@ daemon process, with no change to the daemon: its `SafetyFilter.filter`, `Contro
   newest keyframe when the filter took it (refinement-only snapshots included: they carry the newest
   keyframe of their map, so between keyframes this figure grows with the keyframe interval);
 * per keyframe submitted during the flight: captured (its time, vehicle clock) -> the filter holds the
-  first snapshot that includes it, and where that time goes (`companion.online_map.STAGES`);
+  first snapshot that includes it, and where that time goes (`companion.perception.online_map.STAGES`);
 * the daemon's own loop watch (`Daemon._watch_loop`): the latest its 5 ms timer fired during the flight (a
   block of the event loop of B ms shows as B - 5 .. B) and how many timers were 15 ms or more late (a
   block of up to 20 ms);
@@ -62,7 +62,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .online_map import STAGES
+from companion.perception.online_map import STAGES
 
 SCENE = "room"
 SETPOINT_HZ = 20.0
@@ -177,9 +177,9 @@ def _run_mode(mode: str, seconds: float, seed: int, out_dir: str, prior_ply: str
 
 
 def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | None) -> dict:
-    from companion.logging_setup import configure_logging
-    from companion.map_source import load_map
-    from companion.setpoints import ACCEL_ONLY_MASK
+    from companion.service.logging_setup import configure_logging
+    from companion.perception.map_source import load_map
+    from companion.control.setpoints import ACCEL_ONLY_MASK
     from pymavlink.dialects.v20 import common as mavlink
     from sitl_tests.ground_truth import read_log
     from sitl_tests.online_loopback import back_off, online_loopback, stop_sensor_server, wait_for_map

@@ -121,10 +121,10 @@ def _run_daemon(path: str) -> int:
     import asyncio
     import signal
 
-    from .config import ConfigError, load_config
-    from .daemon import Daemon
-    from .logging_setup import configure_logging
-    from .map_source import load_map
+    from companion.config import ConfigError, load_config
+    from companion.daemon import Daemon
+    from companion.service.logging_setup import configure_logging
+    from companion.perception.map_source import load_map
 
     try:
         cfg = load_config(path)
@@ -162,7 +162,7 @@ def _map_commands(args) -> int:
     from mapping.ply import PlyError
     from mapping.tum import RecordingError
 
-    from .offline_map import map_recording, render_map
+    from companion.perception.offline_map import map_recording, render_map
 
     try:
         if args.command == "render":
@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "bench" and args.bench == "filter":
         from filter import FilterConfig
 
-        from .bench_filter import run
+        from companion.bench_filter import run
 
         gains = {k: getattr(args, k) for k in ("alpha", "beta") if getattr(args, k) is not None}
         try:
@@ -201,12 +201,12 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.seconds > 0 and args.other_rate >= 0 and args.rounds >= 1):
             print("safer-splat: --seconds must be > 0, --other-rate >= 0, --rounds >= 1", file=sys.stderr)
             return 2
-        from .bench_daemon import run as run_bench_daemon
+        from companion.bench_daemon import run as run_bench_daemon
 
         run_bench_daemon(args.seconds, args.other_rate, args.rounds, args.json)
         return 0
     if args.command == "bench" and args.bench == "mapping":
-        from .bench_mapping import run as run_bench_mapping
+        from companion.bench_mapping import run as run_bench_mapping
 
         run_bench_mapping(args.json)
         return 0
@@ -214,8 +214,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.seconds > 0:
             print("safer-splat: --seconds must be > 0", file=sys.stderr)
             return 2
-        from .bench_pipeline import MODES
-        from .bench_pipeline import run as run_bench_pipeline
+        from companion.bench_pipeline import MODES
+        from companion.bench_pipeline import run as run_bench_pipeline
 
         modes = [m.strip() for m in args.modes.split(",") if m.strip()]
         unknown = sorted(set(modes) - set(MODES))
@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         run_bench_pipeline(args.seconds, args.json, modes=modes)
         return 0
     if args.command == "check-config":
-        from .config import ConfigError, load_config
+        from companion.config import ConfigError, load_config
 
         try:
             daemon_config = load_config(args.file)
@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_paper_experiment(args.scenes, args.trajectories, args.steps, args.full_states, args.out,
                                     args.quick, args.quiet)
     if args.command == "demo":
-        from .demo import run_demo
+        from companion.demo import run_demo
 
         report = run_demo(args.scene, args.duration, args.seed, args.out, args.quiet, args.prior_map)
         return 0 if report["collision_ticks"] == 0 else 1

@@ -478,7 +478,7 @@ class ControlConfig:
     # s (0: off), and the bound of the estimate per axis, m/s^2.
     disturbance_time_constant_s: float = _setting(1.0, number(0.0, 60.0, unit="s"))
     disturbance_limit_mps2: float = _setting(1.0, number(0.0, 5.0, unit="m/s^2"))
-    # With online mapping: the pilot's speed held to what the map's lag allows (companion.speed_governor).
+    # With online mapping: the pilot's speed held to what the map's lag allows (companion.control.speed_governor).
     speed_governor: bool = _setting(True, boolean)
     reveal_distance_m: float = _setting(2.0, number(0.0, 50.0, lo_open=True, unit="m"))
     speed_governor_gain_per_s: float = _setting(2.0, number(0.0, 100.0, lo_open=True, unit="1/s"))
@@ -491,7 +491,7 @@ REFUSE_OR_PASS = ("refuse", "pass")
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """The configurable rows of the ground-station policy table (companion.gcs_policy), while the filter
+    """The configurable rows of the ground-station policy table (companion.control.gcs_policy), while the filter
     is enabled.
 
     convert: turned into an acceleration demand by the tracking law, then filtered; refuse: dropped
@@ -500,7 +500,7 @@ class PolicyConfig:
 
     velocity_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
     position_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
-    # Converted about the vehicle's GPS_GLOBAL_ORIGIN (refused while it is unknown): companion.global_frame.
+    # Converted about the vehicle's GPS_GLOBAL_ORIGIN (refused while it is unknown): companion.control.global_frame.
     global_setpoints: str = _setting("convert", choice(*CONVERT_OR_REFUSE))
     attitude_targets: str = _setting("refuse", choice(*REFUSE_OR_PASS))
     manual_control: str = _setting("refuse", choice(*REFUSE_OR_PASS))
@@ -559,7 +559,7 @@ class MappingConfig:
 
 @dataclass(frozen=True)
 class UnseenSpaceConfig:
-    """Space the sensors never observed (companion.unseen_space): block, limit_speed or ignore."""
+    """Space the sensors never observed (companion.control.unseen_space): block, limit_speed or ignore."""
 
     mode: str = _setting("block", choice("block", "limit_speed", "ignore"))
     creep_speed_mps: float = _setting(0.3, number(0.0, 5.0, lo_open=True, unit="m/s"))
@@ -585,7 +585,7 @@ class LoggingConfig:
     level: str = _setting("info", choice(*LOG_LEVELS))
 
 
-# --- sensors: camera, ToF depth, replay, mounts, pairing and keyframe selection (companion.sensor_intake)
+# --- sensors: camera, ToF depth, replay, mounts, pairing and keyframe selection (companion.sensors.intake)
 
 #: R_body_to_cam of a sensor looking along body x: cam x = body y, cam y = body z, cam z = body x.
 FORWARD_CAMERA = ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
@@ -666,7 +666,7 @@ def _replay_dir(v, key):
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """The RGB camera, read through OpenCV's cv2.VideoCapture (companion.sensor_sources)."""
+    """The RGB camera, read through OpenCV's cv2.VideoCapture (companion.sensors.sources)."""
 
     source: int | str | None = _setting(None, _camera_source)
     latency_s: float = _setting(0.0, number(0.0, 1.0, unit="s"))
@@ -709,7 +709,7 @@ def _keyframes(v, key):
 class SensorsConfig:
     """Sensor intake: sources, mounts, time matching, staleness, keyframe selection. The map's geometry
     needs the depth source only: without a camera (or while it delivers nothing) keyframes are
-    depth-only, mapped grey (companion.sensor_intake)."""
+    depth-only, mapped grey (companion.sensors.intake)."""
 
     camera: CameraConfig = _setting(None, lambda v, k: _build(CameraConfig, v, k), CameraConfig)
     depth: DepthConfig = _setting(None, lambda v, k: _build(DepthConfig, v, k), DepthConfig)
@@ -741,7 +741,7 @@ class SensorsConfig:
             return f"replay {self.replay_dir} at {self.replay_rate:g}x"
         if not self.enabled:
             return "none (the map does not grow)"
-        # without a camera, keyframes are depth-only (companion.sensor_intake) unless the depth stream
+        # without a camera, keyframes are depth-only (companion.sensors.intake) unless the depth stream
         # carries RGB frames, as the simulator's does
         cam = repr(self.camera.source) if self.camera.source is not None else "off (grey map unless depth carries RGB)"
         tof = "off" if self.depth.stream is None else str(self.depth.stream)

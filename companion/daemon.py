@@ -2,12 +2,12 @@
 
 Data flows one way: link -> frame -> (signing check) -> relay -> (intercept -> policy -> control
 core -> filter -> pack -> sign) -> vehicle link. Every frame of a ground station that the router would
-deliver to the vehicle is looked up in the policy table (`companion.gcs_policy`, fail closed): relayed
+deliver to the vehicle is looked up in the policy table (`companion.control.gcs_policy`, fail closed): relayed
 unchanged, filtered, or refused. The vehicle's frames, and frames routed only between ground stations,
 are relayed unchanged by the routing rules of `router`. Telemetry from the vehicle feeds the state
 intake on the way through (it is still relayed); the autopilot's HEARTBEAT says whether it is armed.
 
-MAVLink 2 signing is optional per endpoint (config `signing`; rules in `companion.signing`): a frame
+MAVLink 2 signing is optional per endpoint (config `signing`; rules in `companion.link.signing`): a frame
 refused by its endpoint's signing never reaches the intercept, so nothing unsigned or wrongly signed
 on a signed link can move the vehicle; the daemon's own frames are signed for every endpoint with a key.
 
@@ -57,23 +57,24 @@ from filter import EllipsoidSet, SafetyFilter
 from mapping.free_space import FreeSpace, record_path
 from mapping.free_space import load as load_record
 
-from . import sdnotify, telemetry
-from .config import DaemonConfig, LinkUrl
-from .control import Command, ControlCore, ControlGains, state_predictor
-from .gcs_policy import Action, Context, undecoded_verdict, verdict
-from .global_frame import GlobalReference, local_from_global
-from .links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
-from .mavlink_frames import _default_dialect as frame_dialect
-from .perception import Perception, no_depth_report
-from .router import Relay, destinations
-from .safety_state import SafetyStateMachine
-from .setpoints import acceleration_setpoint
-from .signing import LinkSigning, SigningClock, StreamTable, strip_signature
-from .speed_governor import SpeedGovernor
-from .state_intake import StateIntake
-from .timeouts import wait_for
-from .tlog import TlogWriter
-from .unseen_space import OUTSIDE, UnseenSpace
+from companion.service import sdnotify
+from companion.control import telemetry
+from companion.config import DaemonConfig, LinkUrl
+from companion.control.core import Command, ControlCore, ControlGains, state_predictor
+from companion.control.gcs_policy import Action, Context, undecoded_verdict, verdict
+from companion.control.global_frame import GlobalReference, local_from_global
+from companion.link.endpoints import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
+from companion.link.frames import _default_dialect as frame_dialect
+from companion.perception.pipeline import Perception, no_depth_report
+from companion.link.router import Relay, destinations
+from companion.control.safety_state import SafetyStateMachine
+from companion.control.setpoints import acceleration_setpoint
+from companion.link.signing import LinkSigning, SigningClock, StreamTable, strip_signature
+from companion.control.speed_governor import SpeedGovernor
+from companion.control.state_intake import StateIntake
+from companion.service.timeouts import wait_for
+from companion.link.tlog import TlogWriter
+from companion.control.unseen_space import OUTSIDE, UnseenSpace
 
 log = structlog.get_logger("safer_splat")
 

@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import config_from_dict
-from .control import Command
-from .daemon import Daemon
-from .map_source import load_map
+from companion.config import config_from_dict
+from companion.control.core import Command
+from companion.daemon import Daemon
+from companion.perception.map_source import load_map
 
 #: Aim points per scene (NED m): the pilot flies at each one in turn at full intent.
 TARGETS = {
@@ -104,7 +104,7 @@ def run_demo(scene: str = "room", duration_s: float = 90.0, seed: int = 0, out_d
     from sitl_tests.online_loopback import online_loopback
     from sitl_tests.scenes import load_scene
 
-    from .logging_setup import configure_logging
+    from companion.service.logging_setup import configure_logging
 
     configure_logging("warning")  # the demo speaks in its own lines; warnings (refusals) still show
     say = (lambda *a: None) if quiet else (lambda *a: print("demo:", *a, flush=True))
@@ -342,7 +342,7 @@ def _map_means(out: Path, scene: str, prior_map: bool) -> np.ndarray:
 
 def _render_map(out: Path, spawn) -> None:
     """A look at the final online map from the spawn point (map_render.png)."""
-    from .offline_map import render_map
+    from companion.perception.offline_map import render_map
 
     x, y, z = spawn
     render_map(str(out / "map.ply"), f"{x},{y},{z},45", str(out / "map_render.png"), 640, 480, 100.0)

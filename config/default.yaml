@@ -229,7 +229,7 @@ policy:
   manual_control: refuse
   # RC_CHANNELS_OVERRIDE: refuse or pass.
   rc_override: refuse
-  # The rows below are in the table of companion/gcs_policy.py (python -m companion.gcs_policy prints it);
+  # The rows below are in the table of companion/control/gcs_policy.py (python -m companion.control.gcs_policy prints it);
   # whatever it has no row for is refused.
   # Goto commands PX4 flies unfiltered: DO_REPOSITION, OVERRIDE_GOTO, NAV_WAYPOINT, DO_CHANGE_ALTITUDE,
   # DO_ORBIT, NAV_LOITER_*, DO_FOLLOW*: refuse or pass.
@@ -290,7 +290,7 @@ mapping:
   # 3DGS PLY the map is saved to on shutdown, or null. On the drone: /var/lib/safer-splat/map.ply.
   save_path: null
 
-# Space no sensor has observed (companion/unseen_space.py). The mapping worker records the space each
+# Space no sensor has observed (companion/control/unseen_space.py). The mapping worker records the space each
 # depth ray passed through (and the ball the vehicle fills at each keyframe, and a column above the
 # take-off point); it is saved beside the map (map.ply -> map.free.npz) and read with a PLY prior map.
 unseen_space:

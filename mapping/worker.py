@@ -129,7 +129,7 @@ class WorkerConfig:
         (after setting the thread variables above, before the mapper is imported): the spawned
         process starts with no logging configuration of its own, so without it what mapping code logs
         there (e.g. `mapping.rasterize`'s rasterizer_backend) is structlog's default console format on
-        the inherited stdout. The daemon passes `companion.logging_setup.worker_log_setup(level)`
+        the inherited stdout. The daemon passes `companion.service.logging_setup.worker_log_setup(level)`
         (its JSON lines, its stream); this package never imports companion. If it raises, the worker
         reports it (mapping_error, where="log_setup", counted in log_setup_errors) and maps on with
         structlog's default output: a logging problem is no reason to stop the map growing.

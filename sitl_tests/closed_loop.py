@@ -22,10 +22,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import DaemonConfig, config_from_dict
-from companion.control import ControlCore, ControlGains, state_predictor
-from companion.safety_state import SafetyStateMachine
-from companion.setpoints import ACCEL_ONLY_MASK
-from companion.state_intake import StateIntake
+from companion.control.core import ControlCore, ControlGains, state_predictor
+from companion.control.safety_state import SafetyStateMachine
+from companion.control.setpoints import ACCEL_ONLY_MASK
+from companion.control.state_intake import StateIntake
 from filter import SafetyFilter
 
 from .dynamics import Dynamics, profile

@@ -46,7 +46,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav2
 
 from companion.config import config_from_dict
 from companion.daemon import Daemon
-from companion.mavlink_frames import FrameSplitter
+from companion.link.frames import FrameSplitter
 from filter import EllipsoidSet
 
 HEARTBEAT_GAP_S = 3.0

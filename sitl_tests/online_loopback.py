@@ -162,7 +162,7 @@ def back_off(client, vehicle, away, seconds: float = 1.5, speed_mps: float = 0.3
     would drift it in. Why slowly: the camera looks ahead, so what is behind the vehicle may never have
     been seen, and the filter cannot keep it out of what it has not seen (README, unseen space); a
     retreat of a few tens of cm stays in space the vehicle has just flown through."""
-    from companion.setpoints import ACCEL_ONLY_MASK
+    from companion.control.setpoints import ACCEL_ONLY_MASK
 
     d = np.asarray(away, dtype=float)
     v_back = speed_mps * d / np.linalg.norm(d)

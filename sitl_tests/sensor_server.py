@@ -1,12 +1,12 @@
 """The simulator's sensor stream: RGB and ToF images rendered at the vehicle's true pose, served over TCP
-in the sensor frame stream format (`companion.sensor_frames`, README "Sensor frame stream").
+in the sensor frame stream format (`companion.sensors.frames`, README "Sensor frame stream").
 
 A real deployment has a camera and a ToF bridge; the simulated loopback has this server: at
 `rate_hz` it reads the vehicle's true pose (`pose_fn() -> (t_s, p_ned, q_wxyz)`, e.g.
 `PosedSimVehicle.true_pose`), renders both sensors of a `SensorRig` there (in a worker thread, so the
 event loop keeps serving), and writes a depth frame and an RGB frame, both stamped with the pose's
 vehicle time in microseconds (clock "vehicle": the clock of ODOMETRY.time_usec), to every connected
-client. The daemon connects with `companion.sensor_sources.DepthStreamSource` and matches the frames
+client. The daemon connects with `companion.sensors.sources.DepthStreamSource` and matches the frames
 to the odometry it receives; any pose noise belongs to the odometry (the vehicle's sensor noise
 settings), never to the images, which always show the truth.
 
@@ -31,7 +31,7 @@ from typing import Callable
 import numpy as np
 import structlog
 
-from companion.sensor_frames import encode_frame
+from companion.sensors.frames import encode_frame
 
 from .sensors import SensorRig
 

@@ -15,8 +15,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion.config import config_from_dict
 from companion.daemon import Daemon
-from companion.map_source import load_map
-from companion.setpoints import ACCEL_ONLY_MASK
+from companion.perception.map_source import load_map
+from companion.control.setpoints import ACCEL_ONLY_MASK
 from sitl_tests.ground_truth import read_log
 from sitl_tests.vehicle import SimVehicle, VehicleConfig
 from sitl_tests.vehicle_testing import RawClient, wait_until

@@ -26,9 +26,9 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from companion import cli
 from companion.config import config_from_dict
-from companion.map_source import load_map
-from companion.safety_state import SafetyState
-from companion.setpoints import ACCEL_ONLY_MASK
+from companion.perception.map_source import load_map
+from companion.control.safety_state import SafetyState
+from companion.control.setpoints import ACCEL_ONLY_MASK
 from sitl_tests.ground_truth import read_log
 from sitl_tests.test_daemon_e2e import _free_udp_port, daemon_running
 from sitl_tests.vehicle import SimVehicle, VehicleConfig

@@ -61,7 +61,7 @@ def test_the_judge_never_flags_a_row_the_policy_table_relays_at_an_armed_vehicle
     from tests.test_gcs_policy import ROWS
 
     from companion.config import PolicyConfig
-    from companion.gcs_policy import Action
+    from companion.control.gcs_policy import Action
 
     relayed = [msg for msg, ctx, action, _ in ROWS
                if action is Action.PASS and ctx.armed and ctx.policy == PolicyConfig()]

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.setpoints import ACCEL_ONLY_MASK
+from companion.control.setpoints import ACCEL_ONLY_MASK
 from sitl_tests.ground_truth import read_log
 from sitl_tests.online_loopback import back_off, fly_for, online_loopback, stop_sensor_server, wait_for_map
 from sitl_tests.vehicle_testing import RawClient, wait_until

@@ -1,4 +1,4 @@
-"""companion.online_map: keyframes -> worker process -> snapshots -> the filter's map, and a killed worker."""
+"""companion.perception.online_map: keyframes -> worker process -> snapshots -> the filter's map, and a killed worker."""
 
 import os
 import signal
@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from companion.online_map import OnlineMap
+from companion.perception.online_map import OnlineMap
 from sitl_tests.flights import keyframe_from_rig, survey_rig
 from sitl_tests.scenes import load_scene
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.setpoints import ACC_BITS, ACCEL_ONLY_MASK, POS_BITS, YAW_BIT, YAW_RATE_BIT
+from companion.control.setpoints import ACC_BITS, ACCEL_ONLY_MASK, POS_BITS, YAW_BIT, YAW_RATE_BIT
 from sitl_tests.ground_truth import read_log
 from sitl_tests.online_loopback import back_off, fly_for, online_loopback, wait_for_map
 from sitl_tests.vehicle_testing import RawClient, wait_until

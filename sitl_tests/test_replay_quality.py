@@ -6,8 +6,8 @@ import asyncio
 import numpy as np
 import pytest
 
-from companion.sensor_intake import IntakeConfig, SensorIntake
-from companion.sensor_sources import TumReplaySource
+from companion.sensors.intake import IntakeConfig, SensorIntake
+from companion.sensors.sources import TumReplaySource
 from mapping.keyframes import KeyframeConfig
 from sitl_tests.flights import fly_survey, map_keyframes, room_survey, survey_rig
 from sitl_tests.map_quality import evaluate, observed_samples

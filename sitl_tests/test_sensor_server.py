@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.pose_history import PoseHistory
-from companion.sensor_intake import IntakeConfig, SensorIntake
-from companion.sensor_sources import DepthStreamSource
+from companion.sensors.pose_history import PoseHistory
+from companion.sensors.intake import IntakeConfig, SensorIntake
+from companion.sensors.sources import DepthStreamSource
 from mapping.keyframes import KeyframeConfig, rotation_angle_deg
 from sitl_tests import px4_protocol as px4
 from sitl_tests.flights import mount_of, quat_from_euler_wxyz, survey_rig

@@ -1,9 +1,9 @@
-"""What `companion.perception.Perception` asks of the online map: the settings it passes to
+"""What `companion.perception.pipeline.Perception` asks of the online map: the settings it passes to
 `OnlineMap.from_settings`, captured without starting a worker."""
 
 from __future__ import annotations
 
-import companion.perception as perception_module
+import companion.perception.pipeline as perception_module
 from companion.config import config_from_dict
 
 

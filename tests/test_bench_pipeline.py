@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import pytest
 
 from companion.bench_pipeline import _Probe, _stats, format_table
-from companion.online_map import STAGES, keyframe_stages
+from companion.perception.online_map import STAGES, keyframe_stages
 
 
 class _Core:

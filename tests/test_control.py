@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.control import ControlCore, ControlGains
-from companion.safety_state import SafetyState, SafetyStateMachine
-from companion.setpoints import ACCEL_ONLY_MASK
-from companion.state_intake import StateIntake, euler_to_quat_wxyz
+from companion.control.core import ControlCore, ControlGains
+from companion.control.safety_state import SafetyState, SafetyStateMachine
+from companion.control.setpoints import ACCEL_ONLY_MASK
+from companion.control.state_intake import StateIntake, euler_to_quat_wxyz
 from filter import EllipsoidSet, FilterConfig, FilterResult, SafetyFilter
 
 from .maps import combine, wall
@@ -199,7 +199,7 @@ def test_daemon_counter_snapshot_has_every_link_and_stage():
 def test_a_frame_that_does_not_decode_is_dropped_unless_the_table_relays_its_id_undecoded(monkeypatch):
     from companion.config import config_from_dict
     from companion.daemon import Daemon
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
 
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14995"},
                             "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14994"}]})
@@ -212,7 +212,7 @@ def test_a_frame_that_does_not_decode_is_dropped_unless_the_table_relays_its_id_
         def decode(self, raw):
             raise mavlink.MAVError("payload does not decode")
 
-    monkeypatch.setattr("companion.mavlink_frames._decoder", lambda dialect: Broken())
+    monkeypatch.setattr("companion.link.frames._decoder", lambda dialect: Broken())
     assert frame.message() is None and hb.message() is None
     assert daemon._intercept(frame, "gcs") is True
     assert daemon._intercept(hb, "gcs") is True  # fail closed: what does not decode is not relayed
@@ -245,7 +245,7 @@ def test_only_the_autopilot_gives_the_vehicle_state():
     the daemon must not take it, nor any other component's, as the vehicle's state."""
     from companion.config import config_from_dict
     from companion.daemon import VEHICLE, Daemon
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
 
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14991"},
                             "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14990"}]})
@@ -274,7 +274,7 @@ def test_a_setpoint_that_waited_longer_than_its_timeout_is_dropped_never_execute
 
     from companion.config import config_from_dict
     from companion.daemon import Daemon
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
 
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14989"},
                             "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14988"}]})

@@ -7,10 +7,10 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion import gcs_policy
+from companion.control import gcs_policy
 from companion.config import PolicyConfig
-from companion.gcs_policy import COMMANDS, MESSAGES, Action, Context, px4_mode, verdict
-from companion.setpoints import ACCEL_ONLY_MASK
+from companion.control.gcs_policy import COMMANDS, MESSAGES, Action, Context, px4_mode, verdict
+from companion.control.setpoints import ACCEL_ONLY_MASK
 
 POLICY = PolicyConfig()
 ARMED = Context(POLICY, armed=True)
@@ -260,7 +260,7 @@ def armed_daemon():
     frames it sends on its own are recorded as (endpoint, message)."""
     from companion.config import config_from_dict
     from companion.daemon import VEHICLE, Daemon
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
 
     daemon = Daemon(config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14969"},
                                       "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14968"}]}), None)
@@ -327,7 +327,7 @@ def test_refusals_are_answered_as_each_protocol_expects(armed_daemon):
 
 def test_a_frame_for_another_ground_station_only_is_not_the_vehicles_business(armed_daemon):
     """Routed to another GCS's system, not to the vehicle: relayed there, whatever it is."""
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
 
     daemon, _, _ = armed_daemon
     daemon.relay.table.learn("other", 42, 1)
@@ -344,7 +344,7 @@ def test_a_refusal_is_answered_only_in_the_vehicles_name_or_the_companions(armed
     the companion, not in the name of a system the sender made up; the answering identities stay few."""
     daemon, send, sent = armed_daemon
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
 
     for target in range(2, 200):
         frame = FrameSplitter().feed(mavlink.MAVLink_command_long_message(

@@ -1,4 +1,4 @@
-"""Global setpoints in the local frame (companion.global_frame), and partly ignored local positions."""
+"""Global setpoints in the local frame (companion.control.global_frame), and partly ignored local positions."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.global_frame import GlobalOrigin, GlobalReference, local_from_global, project
-from companion.setpoints import ACC_BITS, VEL_BITS, YAW_BIT, YAW_RATE_BIT, VehicleState, demand_from_local_setpoint
+from companion.control.global_frame import GlobalOrigin, GlobalReference, local_from_global, project
+from companion.control.setpoints import ACC_BITS, VEL_BITS, YAW_BIT, YAW_RATE_BIT, VehicleState, demand_from_local_setpoint
 
 ZURICH = GlobalOrigin(47.397742, 8.545594, 488.0)
 POS_ONLY = VEL_BITS | ACC_BITS | YAW_BIT | YAW_RATE_BIT
@@ -124,7 +124,7 @@ def test_an_ignored_position_axis_is_not_tracked_to_zero():
 def test_daemon_refuses_a_global_position_while_the_origin_is_unknown_and_converts_it_after():
     from companion.config import config_from_dict
     from companion.daemon import VEHICLE, Daemon
-    from companion.mavlink_frames import parse_frame
+    from companion.link.frames import parse_frame
     from filter import EllipsoidSet
 
     daemon = Daemon(config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14987"},

@@ -12,8 +12,8 @@ import time
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.links import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
-from companion.router import Relay
+from companion.link.endpoints import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
+from companion.link.router import Relay
 
 from .fake_connections import hold_connects
 

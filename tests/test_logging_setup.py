@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import structlog
 
-from companion.logging_setup import configure_logging
+from companion.service.logging_setup import configure_logging
 
 
 def _strict(line: str) -> dict:
@@ -71,7 +71,7 @@ def test_a_stdlib_exception_carries_its_traceback_not_the_traceback_objects_repr
     try:
         raise ValueError("cannot convert float NaN to integer")
     except ValueError:
-        logging.getLogger("companion.router").exception("intercept_failed endpoint=%s", "gcs")
+        logging.getLogger("companion.link.router").exception("intercept_failed endpoint=%s", "gcs")
     rec = _strict(stream.getvalue().splitlines()[-1])
     assert "Traceback (most recent call last)" in rec["exception"] and "ValueError: cannot convert" in rec["exception"]
     assert "<traceback object" not in stream.getvalue()

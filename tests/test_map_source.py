@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from companion.map_source import load_map
+from companion.perception.map_source import load_map
 from mapping.gaussians import Gaussians
 from mapping.ply import PlyError, write_ply
 

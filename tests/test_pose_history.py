@@ -1,4 +1,4 @@
-"""companion.pose_history: poses interpolated between odometry samples match analytic trajectories within
+"""companion.sensors.pose_history: poses interpolated between odometry samples match analytic trajectories within
 a bound, and the history refuses (and counts) rather than guess across gaps or beyond its ends."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.pose_history import PoseHistory, odometry_pose
+from companion.sensors.pose_history import PoseHistory, odometry_pose
 from mapping.keyframes import rotation_angle_deg
 from sitl_tests.flights import quat_from_euler_wxyz
 

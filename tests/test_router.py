@@ -12,8 +12,8 @@ from structlog.testing import capture_logs
 from pymavlink.dialects.v10 import ardupilotmega as mav1
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.mavlink_frames import FrameSplitter, parse_frame, target_offsets
-from companion.router import Relay, RelayCloseError, RouteTable, destinations
+from companion.link.frames import FrameSplitter, parse_frame, target_offsets
+from companion.link.router import Relay, RelayCloseError, RouteTable, destinations
 
 GCS1, GCS2, VEHICLE = "gcs1", "gcs2", "vehicle"
 ALL = [GCS1, GCS2, VEHICLE]
@@ -378,7 +378,7 @@ def test_an_intercept_that_keeps_raising_is_counted_every_time_and_logged_once_a
         raise RuntimeError("filter crashed")
 
     relay, _ = fake_relay(broken)
-    with caplog.at_level(logging.ERROR, logger="companion.router"):
+    with caplog.at_level(logging.ERROR, logger="companion.link.router"):
         for _ in range(100):
             relay.handle(GCS1, parse_frame(accel_setpoint(encoder(255, 190))))
     assert relay.counters.intercept_errors == 100
@@ -454,7 +454,7 @@ KEY_G, KEY_V = bytes(range(1, 33)), bytes(range(50, 82))
 def signed_relay(keys: dict, intercept=None):
     """A relay whose endpoints in `keys` sign with those keys (one clock, one stream table, as the
     daemon builds them); the vehicle link is trusted."""
-    from companion.signing import LinkSigning, SigningClock, StreamTable
+    from companion.link.signing import LinkSigning, SigningClock, StreamTable
 
     clock, streams = SigningClock(), StreamTable()
     signing = {name: LinkSigning(name, key, 200, clock, streams, [mav2.MAVLINK_MSG_ID_RADIO_STATUS], system_id=1)
@@ -473,7 +473,7 @@ def pymavlink_verifies(raw: bytes, key: bytes):
 def signing_encoder(sys_id, comp_id, key):
     import time
 
-    from companion.signing import ticks_from_unix
+    from companion.link.signing import ticks_from_unix
 
     mav = encoder(sys_id, comp_id, key=key)
     mav.signing.timestamp = ticks_from_unix(time.time())
@@ -553,7 +553,7 @@ def test_frames_from_an_unsigned_gcs_are_never_vouched_for_toward_a_signed_vehic
 
 
 def test_signing_for_an_endpoint_that_does_not_exist_is_refused():
-    from companion.signing import LinkSigning, SigningClock
+    from companion.link.signing import LinkSigning, SigningClock
 
     with pytest.raises(ValueError, match="do not exist"):
         Relay([FakeLink(GCS1)], signing={"nope": LinkSigning("nope", KEY_G, 1, SigningClock())})

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from companion.safety_state import SafetyInputs, SafetyState, SafetyStateMachine
+from companion.control.safety_state import SafetyInputs, SafetyState, SafetyStateMachine
 
 
 def _sm():

@@ -5,7 +5,7 @@ import socket
 
 import pytest
 
-from companion import sdnotify
+from companion.service import sdnotify
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""companion.sensor_intake: depth frames are paired with RGB, timed against the odometry (through the clock
+"""companion.sensors.intake: depth frames are paired with RGB, timed against the odometry (through the clock
 offset for companion-stamped frames), selected and turned into keyframes with the configured mounts;
 without a camera, or once it stops, depth frames alone make (depth-only) keyframes; everything dropped is
 counted by reason; silent sources are reported stale. Also the `sensors:` config."""
@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from companion.config import ConfigError, DaemonConfig, LinkUrl, config_from_dict
-from companion.pose_history import PoseHistory
-from companion.sensor_intake import (IntakeConfig, SensorIntake, build_pose_history, build_sensor_intake,
+from companion.sensors.pose_history import PoseHistory
+from companion.sensors.intake import (IntakeConfig, SensorIntake, build_pose_history, build_sensor_intake,
                                      build_sources, build_timesync, intake_config)
-from companion.sensor_sources import DepthStreamSource, FrameSource, SensorFrame, TumReplaySource, VideoCaptureSource
+from companion.sensors.sources import DepthStreamSource, FrameSource, SensorFrame, TumReplaySource, VideoCaptureSource
 from mapping.camera import Intrinsics, SensorMount, quat_wxyz_to_matrix
 from mapping.keyframes import KeyframeConfig
 from mapping.tum import open_recording
@@ -329,7 +329,7 @@ def test_when_the_camera_stops_mid_flight_depth_frames_go_on_making_keyframes_an
 
 
 def test_a_stale_camera_beside_the_tof_is_reported_as_mapping_without_colour_a_stale_tof_as_no_growth():
-    from companion.perception import stale_report
+    from companion.perception.pipeline import stale_report
 
     both = build_sources(config_from_dict({"sensors": {"camera": {"source": "rtsp://10.0.0.2/stream"},
                                                        "depth": {"stream": "tcp:127.0.0.1:5600"}}}).sensors)
@@ -361,7 +361,7 @@ class _IdleOnlineMap:
 
 def _start_perception(monkeypatch, sensors: dict) -> tuple[list, list]:
     """Perception.run for a moment on `sensors` with an idle worker and no frames: (log lines, STATUSTEXTs)."""
-    import companion.perception as perception_module
+    import companion.perception.pipeline as perception_module
     from structlog.testing import capture_logs
 
     monkeypatch.setattr(perception_module, "OnlineMap", _IdleOnlineMap)

@@ -1,4 +1,4 @@
-"""companion.sensor_frames and companion.sensor_sources: the frame stream format round-trips and survives
+"""companion.sensors.frames and companion.sensors.sources: the frame stream format round-trips and survives
 garbage; the camera, depth-stream and replay sources deliver frames, reconnect and count. Every wait is
 for a condition with a generous timeout; nothing asserts on speed."""
 
@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import pytest
 
-from companion.sensor_frames import (HEADER_SIZE, MAGIC, FrameDecoder, FrameFormatError, encode_frame)
-from companion.sensor_sources import DepthStreamSource, TumReplaySource, VideoCaptureSource
+from companion.sensors.frames import (HEADER_SIZE, MAGIC, FrameDecoder, FrameFormatError, encode_frame)
+from companion.sensors.sources import DepthStreamSource, TumReplaySource, VideoCaptureSource
 from mapping.tum import open_recording
 from sitl_tests.scenes import load_scene
 from sitl_tests.sensors import SensorRig, default_tof, record_flight

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.setpoints import ACCEL_ONLY_MASK, VehicleState, acceleration_setpoint, demand_from_local_setpoint
+from companion.control.setpoints import ACCEL_ONLY_MASK, VehicleState, acceleration_setpoint, demand_from_local_setpoint
 
 VEL_MASK = 0b1100_0000_0111 | 0b0001_1100_0000  # position and acceleration ignored
 POS_MASK = 0b1100_0011_1000 | 0b0001_1100_0000  # velocity and acceleration ignored

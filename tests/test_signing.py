@@ -9,8 +9,8 @@ import pytest
 from pymavlink.dialects.v10 import ardupilotmega as mav1
 from pymavlink.dialects.v20 import ardupilotmega as mav2
 
-from companion.mavlink_frames import parse_frame
-from companion.signing import (
+from companion.link.frames import parse_frame
+from companion.link.signing import (
     NEW_STREAM_WINDOW_TICKS,
     TICKS_PER_S,
     Admission,
@@ -299,7 +299,7 @@ def test_clock_file_that_is_corrupt_is_ignored(tmp_path):
 def test_daemon_takes_no_state_from_unsigned_vehicle_frames_and_signs_what_it_sends_the_vehicle():
     from companion.config import config_from_dict
     from companion.daemon import VEHICLE, Daemon
-    from companion.setpoints import acceleration_setpoint
+    from companion.control.setpoints import acceleration_setpoint
 
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14989", "signing": {"key_hex": KEY.hex()}},
                             "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14988"}]})

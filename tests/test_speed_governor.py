@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.control import ControlCore
-from companion.safety_state import SafetyStateMachine
-from companion.speed_governor import SpeedGovernor
-from companion.state_intake import StateIntake
+from companion.control.core import ControlCore
+from companion.control.safety_state import SafetyStateMachine
+from companion.control.speed_governor import SpeedGovernor
+from companion.control.state_intake import StateIntake
 from filter import FilterConfig, SafetyFilter
 
 from .maps import combine, wall
@@ -119,7 +119,7 @@ class _Online:
 
 
 def _perception():
-    from companion.perception import Perception
+    from companion.perception.pipeline import Perception
 
     p = object.__new__(Perception)  # only the lag bookkeeping: no sensors, no worker
     p.enabled, p.online, p.timesync = True, _Online(), _Clock()

@@ -4,8 +4,8 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.safety_state import SafetyState, Transition
-from companion.telemetry import heartbeat, named_values, statustext, transition_text
+from companion.control.safety_state import SafetyState, Transition
+from companion.control.telemetry import heartbeat, named_values, statustext, transition_text
 
 
 def _roundtrip(msg):

@@ -1,4 +1,4 @@
-"""companion.timeouts.wait_for: a cancellation that arrives together with the awaited result still
+"""companion.service.timeouts.wait_for: a cancellation that arrives together with the awaited result still
 cancels the caller (asyncio.wait_for before Python 3.12 returned the result and lost it, which hung
 the daemon's shutdown on its sensor tasks); a timeout cancels the awaitable and lets it finish first."""
 
@@ -8,7 +8,7 @@ import asyncio
 
 import pytest
 
-from companion.timeouts import open_connection, wait_for
+from companion.service.timeouts import open_connection, wait_for
 
 from .fake_connections import connect_as_cancelled, hold_connects
 

@@ -1,4 +1,4 @@
-"""companion.timesync: the companion-to-vehicle clock offset from TIMESYNC exchanges stays within the
+"""companion.sensors.timesync: the companion-to-vehicle clock offset from TIMESYNC exchanges stays within the
 bound it reports, against a simulated vehicle clock with an offset, a drift and random delays."""
 
 import math
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.timesync import TimeSync, TimeSyncConfig
+from companion.sensors.timesync import TimeSync, TimeSyncConfig
 
 
 class SimClocks:

@@ -1,4 +1,4 @@
-"""The unseen-space guard (companion.unseen_space): its verdicts per mode, the filter's map it composes, the
+"""The unseen-space guard (companion.control.unseen_space): its verdicts per mode, the filter's map it composes, the
 record it reads, the creep it asks the control core for, and the daemon's take-off column and messages."""
 
 import math
@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.control import ControlCore
-from companion.safety_state import SafetyStateMachine
-from companion.speed_governor import SpeedGovernor
-from companion.state_intake import StateIntake
-from companion.unseen_space import INSIDE, NO_RECORD, OFF, OUTSIDE, UnseenSpace
+from companion.control.core import ControlCore
+from companion.control.safety_state import SafetyStateMachine
+from companion.control.speed_governor import SpeedGovernor
+from companion.control.state_intake import StateIntake
+from companion.control.unseen_space import INSIDE, NO_RECORD, OFF, OUTSIDE, UnseenSpace
 from filter import EllipsoidSet, FilterConfig, SafetyFilter
 from mapping.free_space import FreeSpace, record_path, save
 
@@ -114,14 +114,14 @@ def _daemon_with_a_prior_record(tmp_path):
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14983"},
                             "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14982"}],
                             "map": {"source": "ply", "ply_path": ply}})
-    from companion.map_source import load_map
+    from companion.perception.map_source import load_map
 
     return Daemon(cfg, load_map("ply", ply_path=ply))
 
 
 def test_a_prior_maps_record_guards_without_a_sensor_and_arming_on_the_ground_frees_the_take_off_column(tmp_path):
     from companion.daemon import VEHICLE
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
     from sitl_tests.vehicle_testing import wait_until
 
     daemon = _daemon_with_a_prior_record(tmp_path)
@@ -150,7 +150,7 @@ def test_a_prior_maps_record_guards_without_a_sensor_and_arming_on_the_ground_fr
 
 def test_a_prior_map_without_a_record_is_flown_unguarded_and_says_so(tmp_path):
     from companion.daemon import VEHICLE
-    from companion.mavlink_frames import FrameSplitter
+    from companion.link.frames import FrameSplitter
 
     daemon = _daemon_with_a_prior_record(tmp_path)
     os.unlink(record_path(str(tmp_path / "site.ply")))

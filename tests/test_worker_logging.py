@@ -11,7 +11,7 @@ import pytest
 import structlog
 from structlog.testing import capture_logs
 
-from companion.logging_setup import configure_logging, worker_log_setup
+from companion.service.logging_setup import configure_logging, worker_log_setup
 from mapping.gaussians import Gaussians
 from mapping.worker import MappingWorker, WorkerConfig
 from tests.perception_settings import online_map_settings
@@ -39,9 +39,9 @@ class LoggingMapper:
 
 @pytest.fixture(autouse=True)
 def reset_logging(monkeypatch):
-    import companion.logging_setup
+    import companion.service.logging_setup
 
-    monkeypatch.setattr(companion.logging_setup, "_stream_name", companion.logging_setup._stream_name)
+    monkeypatch.setattr(companion.service.logging_setup, "_stream_name", companion.service.logging_setup._stream_name)
     yield
     structlog.reset_defaults()
     root = logging.getLogger()

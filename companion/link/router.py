@@ -17,7 +17,7 @@ seen as the *source* of a frame, and a frame with a target is sent only where th
 
 Every destination appears once, in `all_endpoints` order.
 
-MAVLink 2 signing (companion.signing) sits at both ends of the relay: a frame received on an endpoint
+MAVLink 2 signing (companion.link.signing) sits at both ends of the relay: a frame received on an endpoint
 with a key is first admitted by that endpoint's `LinkSigning` (a refused frame goes nowhere: its
 source is not learned, the intercept never sees it), and the bytes sent to an endpoint with a key
 are chosen by `signing.relay_bytes` (relayed) or signed for it (the daemon's own frames).
@@ -35,8 +35,8 @@ from typing import Protocol
 
 import structlog
 
-from companion.mavlink_frames import Frame, parse_frame
-from companion.signing import LinkSigning, relay_bytes
+from companion.link.frames import Frame, parse_frame
+from companion.link.signing import LinkSigning, relay_bytes
 
 log = logging.getLogger(__name__)
 INTERCEPT_ERROR_LOG_S = 1.0  # an intercept that raises is logged at most this often (every one is counted)
@@ -96,7 +96,7 @@ def destinations(
 
 
 class Endpoint(Protocol):
-    """What the relay needs from a link (companion.links implements it)."""
+    """What the relay needs from a link (companion.link.endpoints implements it)."""
 
     name: str
 

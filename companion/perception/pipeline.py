@@ -28,9 +28,9 @@ from mapping.free_space import FreeSpaceConfig
 from mapping.mapper import MapperConfig
 from mapping.refine import RefineConfig
 
-from .logging_setup import worker_log_setup
-from .online_map import OnlineMap, keyframe_stages
-from .sensor_intake import build_pose_history, build_sensor_intake, build_sources, build_timesync
+from companion.service.logging_setup import worker_log_setup
+from companion.perception.online_map import OnlineMap, keyframe_stages
+from companion.sensors.intake import build_pose_history, build_sensor_intake, build_sources, build_timesync
 
 log = structlog.get_logger("safer_splat")
 WATCH_PERIOD_S = 0.5
@@ -39,7 +39,7 @@ WATCH_PERIOD_S = 0.5
 def stale_report(name: str, sources) -> tuple[str, dict]:
     """The STATUSTEXT and the sensor_stale log fields for source `name` gone stale (or never heard
     from). A camera (a source of RGB only, `FrameSource.kinds`) beside a depth source takes only the
-    colour with it: keyframes are then made from depth alone (`companion.sensor_intake`). Any other
+    colour with it: keyframes are then made from depth alone (`companion.sensors.intake`). Any other
     source is the map's depth: without it the map stops growing."""
     kinds = {s.name: s.kinds for s in sources}
     if "depth" not in kinds.get(name, ("depth",)) and any("depth" in k for n, k in kinds.items() if n != name):
@@ -50,7 +50,7 @@ def stale_report(name: str, sources) -> tuple[str, dict]:
 
 def no_depth_report(sources) -> tuple[str, dict] | None:
     """The STATUSTEXT and the sensor_no_depth log fields when no source gives depth (a camera alone:
-    `FrameSource.kinds`), else None. Every keyframe needs depth (`companion.sensor_intake`), so such a
+    `FrameSource.kinds`), else None. Every keyframe needs depth (`companion.sensors.intake`), so such a
     set-up makes none: the map stays what it started from (a prior map, or empty)."""
     if any("depth" in s.kinds for s in sources):
         return None
@@ -68,7 +68,7 @@ def free_space_config(cfg) -> FreeSpaceConfig:
 class Perception:
     def __init__(self, cfg, on_map: Callable, clock: Callable[[], float] = time.monotonic, vehicle_free_m: float = 0.0):
         """vehicle_free_m: the ball around each keyframe's body position that counts as observed
-        (`companion.unseen_space`)."""
+        (`companion.control.unseen_space`)."""
         s, m = cfg.sensors, cfg.mapping
         self.enabled = s.enabled and m.enabled
         self.clock = clock
@@ -190,7 +190,7 @@ class Perception:
 
     def keyframe_stages(self, since_s: float = -float("inf")) -> dict:
         """Per keyframe submitted since `since_s` (monotonic s): its capture -> filter time and stages
-        (`companion.online_map.keyframe_stages`); empty lists while mapping is off."""
+        (`companion.perception.online_map.keyframe_stages`); empty lists while mapping is off."""
         if not self.enabled:
             return keyframe_stages([], [], [], self.timesync.companion_time_s, since_s)
         return keyframe_stages(self.intake.recent_keyframe_times(), self.online.worker.keyframe_stages(),

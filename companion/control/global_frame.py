@@ -10,7 +10,7 @@ setpoint:
                 = home_down - alt                        for MAV_FRAME_GLOBAL_RELATIVE_ALT_INT (alt above home)
 
 Velocity, acceleration (both NED already), yaw and yaw rate are copied; so is the type mask. The
-result is then converted and filtered like any local setpoint (companion.setpoints). Refused, with
+result is then converted and filtered like any local setpoint (companion.control.setpoints). Refused, with
 the reason: MAV_FRAME_GLOBAL_TERRAIN_ALT_INT (the daemon knows no terrain), any other frame, a
 position with some axes ignored (PX4 uses all three or none), a used position while the origin is
 unknown (or, relative to home, while home is unknown), an invalid latitude / longitude, non-finite
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .setpoints import POS_BITS
+from companion.control.setpoints import POS_BITS
 
 EARTH_RADIUS_M = 6371000.0  # PX4's CONSTANTS_RADIUS_OF_EARTH
 

@@ -65,10 +65,10 @@ import structlog
 from mapping.camera import Intrinsics, Keyframe, SensorMount
 from mapping.keyframes import KeyframeConfig, KeyframeSelector
 
-from .pose_history import PoseHistory
-from .sensor_sources import DepthStreamSource, FrameSource, SensorFrame, TumReplaySource, VideoCaptureSource
-from .timesync import TimeSync, TimeSyncConfig
-from .timeouts import wait_for
+from companion.sensors.pose_history import PoseHistory
+from companion.sensors.sources import DepthStreamSource, FrameSource, SensorFrame, TumReplaySource, VideoCaptureSource
+from companion.sensors.timesync import TimeSync, TimeSyncConfig
+from companion.service.timeouts import wait_for
 
 log = structlog.get_logger("safer_splat.sensors")
 
@@ -112,7 +112,7 @@ class SensorIntake:
 
     poses: the vehicle's poses (the daemon adds every ODOMETRY; a replay gives its recording's).
     timesync: an object with vehicle_time_s(companion_s) -> float | None and error_bound_s(companion_s)
-    (`companion.timesync.TimeSync`), needed only for "companion"-clock frames.
+    (`companion.sensors.timesync.TimeSync`), needed only for "companion"-clock frames.
     clock: companion monotonic time, s (the `now_s` default of every method).
     """
 

@@ -18,10 +18,10 @@ from pymavlink.dialects.v20 import common as mavlink
 from filter import FilterResult, SafetyFilter
 from filter.actuation import ActuationModel, StatePredictor
 
-from .safety_state import SafetyInputs, SafetyState, SafetyStateMachine, Transition
-from .setpoints import Demand, demand_from_local_setpoint, local_setpoint_kind
-from .speed_governor import SpeedGovernor
-from .state_intake import StateIntake
+from companion.control.safety_state import SafetyInputs, SafetyState, SafetyStateMachine, Transition
+from companion.control.setpoints import Demand, demand_from_local_setpoint, local_setpoint_kind
+from companion.control.speed_governor import SpeedGovernor
+from companion.control.state_intake import StateIntake
 
 
 @dataclass(frozen=True)
@@ -75,8 +75,8 @@ class Command:
 
 class ControlCore:
     """governor, with map_lag_s(now_s) -> the online map's lag in s (NaN if unknown): the pilot's
-    demand is held to `companion.speed_governor`'s limit before the filter sees it. unseen
-    (`companion.unseen_space.UnseenSpace`): outside observed space the limit is its creep speed (the
+    demand is held to `companion.control.speed_governor`'s limit before the filter sees it. unseen
+    (`companion.control.unseen_space.UnseenSpace`): outside observed space the limit is its creep speed (the
     governor shapes the demand to it; map_lag_s may then be None). `unseen_state` is its last verdict.
 
     predictor (filter.actuation.StatePredictor): every command sent is recorded in it (`sent`), and the filter

@@ -2,7 +2,7 @@
 
 Fail closed. Every frame from a ground station that the router would deliver to the vehicle link is
 looked up here (`verdict`); a message, a command or a mode without a row is refused, counted and logged.
-`python -m companion.gcs_policy` prints the table below from the rows themselves (`table_markdown`).
+`python -m companion.control.gcs_policy` prints the table below from the rows themselves (`table_markdown`).
 
 Each row is one of: **filter** (the daemon takes it, turns it into an acceleration demand, filters and
 sends it), **relay** (forwarded unchanged: it does not move the vehicle, or the row's config key says so),
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .setpoints import local_setpoint_kind
+from companion.control.setpoints import local_setpoint_kind
 
 
 class Action(str, enum.Enum):

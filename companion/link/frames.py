@@ -60,7 +60,7 @@ class Frame:
 
     target_system / target_component are 0 (broadcast) when the message has no such field or its id
     is unknown. signed: the frame carries a MAVLink 2 signature; verified: that signature was checked
-    against the receiving endpoint's key and accepted (companion.signing). received_s: time.monotonic()
+    against the receiving endpoint's key and accepted (companion.link.signing). received_s: time.monotonic()
     when its bytes were taken off the link (a frame that waited in a queue is as old as that).
     """
 

@@ -8,7 +8,7 @@ shortest arc). It refuses (returns None, counted by reason) rather than guess:
 - ``gap``: the bracketing samples are more than `max_gap_s` apart (odometry dropped out);
 - ``before_start``: t is older than the oldest pose kept (the ring is `capacity` samples long);
 - ``after_end``: t is newer than the newest pose by more than `max_extrapolation_s` (default 0: a
-  frame newer than the odometry waits for the next sample, `companion.sensor_intake` does that);
+  frame newer than the odometry waits for the next sample, `companion.sensors.intake` does that);
 - ``no_data``: nothing recorded yet.
 
 Times are seconds in the vehicle's clock (ODOMETRY.time_usec / 1e6), positions local NED metres,

@@ -56,7 +56,7 @@ from types import ModuleType
 
 import structlog
 
-from companion.mavlink_frames import (
+from companion.link.frames import (
     CRC_LEN,
     HEADER_LEN_V2,
     IFLAG_SIGNED,

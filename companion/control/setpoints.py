@@ -1,8 +1,8 @@
 """Setpoints a ground station sends: the demand each one means, and the setpoint the daemon sends.
 
-Which messages are taken, refused or relayed is the policy table's business (companion.gcs_policy).
+Which messages are taken, refused or relayed is the policy table's business (companion.control.gcs_policy).
 
-Global setpoints (companion.global_frame): the position is projected about GPS_GLOBAL_ORIGIN as PX4 does it
+Global setpoints (companion.control.global_frame): the position is projected about GPS_GLOBAL_ORIGIN as PX4 does it
 (terrain-relative altitude, a partly ignored position and unknown origin / home are refused); velocity,
 acceleration and yaw fields are NED already. The result is handled as a LOCAL_NED setpoint.
 

@@ -72,7 +72,7 @@ class OnlineMap:
                       mapper_config: MapperConfig | None = None, log_setup=None, free_space=None,
                       vehicle_free_m: float = 0.0) -> "OnlineMap":
         """log_setup: the worker process's logging set-up (WorkerConfig.log_setup; the daemon passes
-        `companion.logging_setup.worker_log_setup(cfg.logging.level)`). free_space, vehicle_free_m: the
+        `companion.service.logging_setup.worker_log_setup(cfg.logging.level)`). free_space, vehicle_free_m: the
         record of observed space (WorkerConfig.free_space)."""
         return cls(WorkerConfig(mapper_config=mapper_config or MapperConfig(), capacity=capacity,
                                 publish_max_hz=publish_max_hz, refine_iterations=refine_iterations,

@@ -7,7 +7,7 @@ MAV_TYPE_ONBOARD_CONTROLLER). NAMED_VALUE_FLOAT names are at most 10 characters:
   ss_map_n  map size (ellipsoids)
   ss_map_age  age of the map the filter uses (s)
   ss_unseen 1 while the vehicle is outside observed space (its speed held to the creep speed), 0 inside
-            or while the guard is off or cannot apply (companion.unseen_space); NaN before a state
+            or while the guard is off or cannot apply (companion.control.unseen_space); NaN before a state
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from .safety_state import SafetyState, Transition
+from companion.control.safety_state import SafetyState, Transition
 
 STATUSTEXT_MAX = 50
 

@@ -2,7 +2,7 @@
 
 Every source is a `FrameSource`: an async iterator of `SensorFrame`s (``async for f in
 src.frames()``) with per-source counters (``src.counters(now_s)``). The daemon runs one task per
-source and hands the frames to `companion.sensor_intake`, which pairs them, times them against the
+source and hands the frames to `companion.sensors.intake`, which pairs them, times them against the
 odometry and makes keyframes for the mapping worker. A depth source that stops delivering only stops
 the map from growing, a camera that stops only its colour (keyframes are then made from depth alone);
 the filter keeps protecting against what is mapped (`SensorIntake.stale_sources`).
@@ -16,7 +16,7 @@ Sources:
   the companion's monotonic clock at arrival minus a configured latency. Files are paced at their
   frame rate (and start over at their end); live streams are read as fast as they deliver, because
   a paused reader lets OpenCV's buffer go stale and the arrival stamp would lie.
-- `DepthStreamSource`: a TCP client of the sensor frame stream (format in `companion.sensor_frames`
+- `DepthStreamSource`: a TCP client of the sensor frame stream (format in `companion.sensors.frames`
   and the README, "Sensor frame stream"): the simulator's sensor server, or a bridge for a real ToF
   camera. It carries depth frames and, from the simulator, RGB frames; stamps come from the sender,
   in the vehicle's clock or the companion's monotonic clock. Reconnects; garbage on the wire is
@@ -50,9 +50,9 @@ import structlog
 from mapping.camera import Intrinsics, Keyframe
 from mapping.tum import open_recording
 
-from .pose_history import PoseHistory
-from .sensor_frames import MAX_PAYLOAD_BYTES, FrameDecoder, WireFrame, encode_frame  # noqa: F401 (re-export)
-from .timeouts import open_connection, wait_for
+from companion.sensors.pose_history import PoseHistory
+from companion.sensors.frames import MAX_PAYLOAD_BYTES, FrameDecoder, WireFrame, encode_frame  # noqa: F401 (re-export)
+from companion.service.timeouts import open_connection, wait_for
 
 log = structlog.get_logger("safer_splat.sensors")
 
@@ -319,7 +319,7 @@ def sensor_frame(wf: WireFrame, source: str, arrival_s: float) -> SensorFrame:
 
 
 class DepthStreamSource(FrameSource):
-    """TCP client of the sensor frame stream (module docstring; the format: `companion.sensor_frames`).
+    """TCP client of the sensor frame stream (module docstring; the format: `companion.sensors.frames`).
 
     host, port: the sender. reconnect_s: wait before reconnecting. connect_timeout_s: for one
     connection attempt. idle_timeout_s: a connection that delivers no byte for this long is dropped

@@ -6,7 +6,7 @@
     ep.counters               LinkCounters, per endpoint, like mavlink-router's statistics
     await ep.close()
 
-Endpoints only move bytes and split them into frames; routing lives in companion.router. Data flows
+Endpoints only move bytes and split them into frames; routing lives in companion.link.router. Data flows
 one way: link -> FrameSplitter -> queue -> (relay) -> another link's send().
 """
 
@@ -23,8 +23,8 @@ from dataclasses import asdict, dataclass
 from types import ModuleType
 from typing import Any
 
-from companion.mavlink_frames import Frame, FrameSplitter, SplitStats, _default_dialect
-from companion.timeouts import open_connection
+from companion.link.frames import Frame, FrameSplitter, SplitStats, _default_dialect
+from companion.service.timeouts import open_connection
 
 log = logging.getLogger(__name__)
 

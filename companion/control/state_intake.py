@@ -18,7 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from filter.ellipsoids import quat_to_matrix
 
-from .setpoints import VehicleState
+from companion.control.setpoints import VehicleState
 
 _LOCAL_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD)
 MAX_POSITION_M = 1.0e4  # per axis, from the local origin: past it the estimate is broken, not the vehicle far
