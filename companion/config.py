@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import hashlib
-import importlib.util
 import io
 import ipaddress
 import math
@@ -32,6 +31,8 @@ from typing import Any, Callable
 import yaml
 
 from filter import FilterConfig
+
+from companion.perception import scenes
 
 KEY_LEN = 32  # bytes of a MAVLink 2 signing key
 
@@ -513,22 +514,11 @@ class PolicyConfig:
     rtk_corrections: str = _setting("pass", choice("pass", "refuse"))
 
 
-def _known_scenes() -> list[str] | None:
-    """Names of the built-in scenes, found without importing sitl_tests; None when it is not installed."""
-    spec = importlib.util.find_spec("sitl_tests")
-    if spec is None or not spec.submodule_search_locations:
-        return None
-    names = set()
-    for loc in spec.submodule_search_locations:
-        names.update(p.stem for p in Path(loc, "scenes").glob("*.yaml"))
-    return sorted(names) or None
-
-
 def _scene(v, key):
     if not isinstance(v, str) or not re.fullmatch(r"[A-Za-z0-9_-]{1,64}", v):
         raise _invalid(key, v, "the name of a built-in scene")
-    known = _known_scenes()
-    if known is not None and v not in known:
+    known = scenes.scene_names()  # [] without a scene provider: map_source then says none are installed
+    if known and v not in known:
         raise _invalid(key, v, "one of " + ", ".join(known))
     return v
 

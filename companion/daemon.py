@@ -49,7 +49,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import structlog
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -57,24 +56,24 @@ from filter import EllipsoidSet, SafetyFilter
 from mapping.free_space import FreeSpace, record_path
 from mapping.free_space import load as load_record
 
-from companion.service import sdnotify
-from companion.control import telemetry
 from companion.config import DaemonConfig, LinkUrl
+from companion.control import telemetry
 from companion.control.core import Command, ControlCore, ControlGains, state_predictor
 from companion.control.gcs_policy import Action, Context, undecoded_verdict, verdict
 from companion.control.global_frame import GlobalReference, local_from_global
-from companion.link.endpoints import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
-from companion.link.frames import _default_dialect as frame_dialect
-from companion.perception.pipeline import Perception, no_depth_report
-from companion.link.router import Relay, destinations
 from companion.control.safety_state import SafetyStateMachine
 from companion.control.setpoints import acceleration_setpoint
-from companion.link.signing import LinkSigning, SigningClock, StreamTable, strip_signature
 from companion.control.speed_governor import SpeedGovernor
 from companion.control.state_intake import StateIntake
-from companion.service.timeouts import wait_for
-from companion.link.tlog import TlogWriter
 from companion.control.unseen_space import OUTSIDE, UnseenSpace
+from companion.link.endpoints import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
+from companion.link.frames import _default_dialect as frame_dialect
+from companion.link.router import Relay, destinations
+from companion.link.signing import LinkSigning, SigningClock, StreamTable, strip_signature
+from companion.link.tlog import TlogWriter
+from companion.perception.pipeline import Perception, no_depth_report
+from companion.service import sdnotify
+from companion.service.timeouts import wait_for
 
 log = structlog.get_logger("safer_splat")
 

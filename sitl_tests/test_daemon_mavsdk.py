@@ -25,7 +25,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa:
 
 from sitl_tests.ground_truth import read_log  # noqa: E402
 from sitl_tests.test_daemon_failures import rig  # noqa: E402
-from sitl_tests.vehicle_testing import RawClient, wait_until  # noqa: E402
+from sitl_tests.vehicle_testing import RawClient  # noqa: E402
 from sitl_tests.vehicle_testing import arm_and_start_offboard  # noqa: E402
 from sitl_tests.vehicle_testing import async_wait_for as wait_for  # noqa: E402
 

@@ -13,7 +13,7 @@ import pytest
 
 from companion import cli
 from filter.distance import point_ellipsoid
-from sitl_tests import paper_experiment as pe
+from loopback import paper_experiment as pe
 from sitl_tests import paper_scenes as ps
 from sitl_tests.splats import SplatCloud, matrices_to_quats_wxyz
 

@@ -19,13 +19,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_tests.px4_sitl import ENABLE_HINT, Px4Sitl, build_dir
 from sitl_tests.push_flights import CASES, Px4FlightVehicle, daemon_between, fly, fly_without_companion
-from sitl_tests.vehicle_testing import RawClient, wait_until
+from sitl_tests.vehicle_testing import RawClient
 
 if build_dir() is None:
     pytest.skip(ENABLE_HINT, allow_module_level=True)  # one line in the summary, not one per test

@@ -10,7 +10,7 @@ import json
 import pytest
 
 from companion import cli
-from companion.bench_daemon import run, setpoint_accel
+from loopback.bench_daemon import run, setpoint_accel
 
 pytestmark = pytest.mark.timeout(60)
 

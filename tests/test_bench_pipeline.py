@@ -11,7 +11,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from companion.bench_pipeline import _Probe, _stats, format_table
+from loopback.bench_pipeline import _Probe, _stats, format_table
 from companion.perception.online_map import STAGES, keyframe_stages
 
 
@@ -153,7 +153,7 @@ def _log_like_an_unconfigured_worker():
 
 
 def test_json_output_is_exactly_one_json_document_whatever_the_flights_processes_print(capfd):
-    from companion.bench_pipeline import run
+    from loopback.bench_pipeline import run
 
     report = run(0.1, as_json=True, modes=("prior_scene",), measure=_measure_that_writes_to_stdout)
     out, err = capfd.readouterr()  # file descriptor 1 of this process and of every process it started

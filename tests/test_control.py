@@ -10,7 +10,7 @@ from companion.control.core import ControlCore, ControlGains
 from companion.control.safety_state import SafetyState, SafetyStateMachine
 from companion.control.setpoints import ACCEL_ONLY_MASK
 from companion.control.state_intake import StateIntake, euler_to_quat_wxyz
-from filter import EllipsoidSet, FilterConfig, FilterResult, SafetyFilter
+from filter import FilterConfig, FilterResult, SafetyFilter
 
 from .maps import combine, wall
 

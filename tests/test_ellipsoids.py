@@ -83,7 +83,7 @@ def test_empty_map_is_valid():
 
 
 def test_given_principal_frames_give_the_filter_the_same_map_as_computed_ones():
-    from filter import FilterConfig, SafetyFilter
+    from filter import SafetyFilter
     from filter.ellipsoids import quat_to_matrix, sort_axes_descending
 
     rng = np.random.default_rng(7)

@@ -1,9 +1,12 @@
-"""The map the daemon starts with: a 3DGS PLY file or a named simulator scene's synthetic splat map."""
+"""The map the daemon starts with: a 3DGS PLY file, or a built-in scene's synthetic splat map
+(companion.perception.scenes)."""
 
 from __future__ import annotations
 
 from filter import EllipsoidSet
 from mapping.ply import read_ply
+
+from companion.perception import scenes
 
 
 def load_map(source: str, scene: str | None = None, ply_path: str | None = None,
@@ -19,9 +22,12 @@ def load_map(source: str, scene: str | None = None, ply_path: str | None = None,
         g = read_ply(ply_path)
         return EllipsoidSet(g.means, g.quats_wxyz, g.semi_axes(confidence_scale), g.opacities())
     if source == "scene":
-        from sitl_tests.scenes import load_scene
-        from sitl_tests.splats import scene_splats
-
-        cloud = scene_splats(load_scene(scene or "room"))
-        return EllipsoidSet(cloud.means, cloud.quats, cloud.scales * confidence_scale, cloud.opacities)
+        name = scene or "room"
+        provider = scenes.provider_of(name)
+        if provider is None:
+            known = scenes.scene_names()
+            raise ValueError(f"map.scene={name!r} is not a built-in scene: " + (
+                f"must be one of {', '.join(known)}" if known else "none are installed (the loopback simulator, "
+                "sitl_tests, provides them)"))
+        return provider.splat_map(name, confidence_scale)
     raise ValueError(f"map.source={source!r} is invalid: must be one of 'scene', 'ply', 'none'")

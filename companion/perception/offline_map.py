@@ -4,7 +4,8 @@
 seeds and refines them exactly as the online worker does (mapping.mapper), writes the map as a 3DGS
 PLY, and prints quality figures: PSNR on the recording's frames that were not keyframes (held-out
 views) after seeding alone and after refinement, and, for a simulator recording whose scene is known,
-completeness and floaters against the ground-truth geometry (sitl_tests.map_quality).
+completeness and floaters against the ground-truth geometry, from the scene's provider
+(companion.perception.scenes).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from mapping.keyframes import KeyframeSelector
 from mapping.mapper import Mapper, MapperConfig
 from mapping.ply import read_ply, write_ply
 from mapping.tum import open_recording
+
+from companion.perception import scenes
 
 HELD_OUT_VIEWS = 8
 
@@ -93,17 +96,9 @@ def map_recording(input_dir: str, output: str, iterations: int = 30, final_itera
 
 
 def _geometry_figures(scene_name: str, meta: dict, keyframes, g) -> dict:
-    from sitl_tests.map_quality import evaluate, observed_samples
-    from sitl_tests.scenes import SCENE_NAMES, load_scene
-    from sitl_tests.sensors import SensorModel
-
-    if scene_name not in SCENE_NAMES:
-        return {}
-    scene = load_scene(scene_name)
-    samples = observed_samples(scene, SensorModel.from_dict(meta["tof"]), [k.p_ned for k in keyframes],
-                               [k.q_body_to_ned_wxyz for k in keyframes])
-    q = evaluate(scene, g, samples)
-    return {"completeness": q.completeness, "floaters": q.floaters}
+    """The scene provider's figures for a map of one of its scenes (companion.perception.scenes); {} if none."""
+    provider = scenes.provider_of(scene_name)
+    return {} if provider is None else provider.score_map(scene_name, meta, keyframes, g)
 
 
 def parse_pose(text: str) -> tuple[np.ndarray, np.ndarray]:

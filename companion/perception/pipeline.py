@@ -28,9 +28,9 @@ from mapping.free_space import FreeSpaceConfig
 from mapping.mapper import MapperConfig
 from mapping.refine import RefineConfig
 
-from companion.service.logging_setup import worker_log_setup
 from companion.perception.online_map import OnlineMap, keyframe_stages
 from companion.sensors.intake import build_pose_history, build_sensor_intake, build_sources, build_timesync
+from companion.service.logging_setup import worker_log_setup
 
 log = structlog.get_logger("safer_splat")
 WATCH_PERIOD_S = 0.5

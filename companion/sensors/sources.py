@@ -50,8 +50,8 @@ import structlog
 from mapping.camera import Intrinsics, Keyframe
 from mapping.tum import open_recording
 
-from companion.sensors.pose_history import PoseHistory
 from companion.sensors.frames import MAX_PAYLOAD_BYTES, FrameDecoder, WireFrame, encode_frame  # noqa: F401 (re-export)
+from companion.sensors.pose_history import PoseHistory
 from companion.service.timeouts import open_connection, wait_for
 
 log = structlog.get_logger("safer_splat.sensors")

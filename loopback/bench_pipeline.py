@@ -177,13 +177,15 @@ def _run_mode(mode: str, seconds: float, seed: int, out_dir: str, prior_ply: str
 
 
 def _measure(mode: str, seconds: float, seed: int, out: Path, prior_ply: str | None) -> dict:
-    from companion.service.logging_setup import configure_logging
-    from companion.perception.map_source import load_map
-    from companion.control.setpoints import ACCEL_ONLY_MASK
     from pymavlink.dialects.v20 import common as mavlink
+
     from sitl_tests.ground_truth import read_log
     from sitl_tests.online_loopback import back_off, online_loopback, stop_sensor_server, wait_for_map
     from sitl_tests.vehicle_testing import RawClient, wait_until
+
+    from companion.control.setpoints import ACCEL_ONLY_MASK
+    from companion.perception.map_source import load_map
+    from companion.service.logging_setup import configure_logging
 
     configure_logging("error", stream=sys.stderr)  # keep the figures' stdout clean
     overrides = {"online": {}, "online_unseen_ignored": {"unseen_space": {"mode": "ignore"}}, "prior_ply": {"map": {"source": "ply", "ply_path": prior_ply}, "sensors": {}},

@@ -72,8 +72,9 @@ def pilot_command(p: np.ndarray, v: np.ndarray, goal: np.ndarray, speed: float, 
 
 def frontier_of_the_flight_box(scene) -> EllipsoidSet:
     """The frontier discs of cell (0,0)'s observed space (module docstring)."""
-    from companion.control.unseen_space import UnseenSpace
     from mapping.free_space import FreeSpace
+
+    from companion.control.unseen_space import UnseenSpace
 
     g = np.arange(-1.95, 2.0, 0.1)
     pts = np.stack(np.meshgrid(g, g, np.arange(-1.95, 0.0, 0.1)), axis=-1).reshape(-1, 3)

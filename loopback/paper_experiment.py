@@ -8,7 +8,7 @@ Protocol (the paper's, in SI units):
     end; here the N trajectories are distinct.
   * Vehicle: a double integrator, p += v dt + u dt^2 / 2, v += u dt, from rest, for a fixed number of
     steps (no early stop, so every method is measured over the same horizon); no noise.
-  * Pilot: `companion.bench_filter.pilot_command` (velocity of `speed_mps` towards the goal, slowing as
+  * Pilot: `loopback.bench_filter.pilot_command` (velocity of `speed_mps` towards the goal, slowing as
     2 m/s per m of remaining distance, D gain 3 /s, acceleration clipped to the filter's box), the same
     for every method; its command u_des goes through the safety filter and u is applied.
   * Methods, with the same FilterConfig apart from the variant: `safer_splat` (ellipsoids, certified
@@ -45,7 +45,6 @@ Metrics, per trajectory (the table gives median and the 5th-95th percentiles ove
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -54,12 +53,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from companion.bench_filter import pilot_command
 from filter import EllipsoidSet, FilterConfig, SafetyFilter
 from filter.distance import point_ellipsoid
+from sitl_tests.paper_scenes import SCENE_KEYS, PaperScene, build_scenes
+from sitl_tests.splats import SplatCloud
 
-from .paper_scenes import SCENE_KEYS, PaperScene, build_scenes
-from .splats import SplatCloud
+from loopback.bench_filter import pilot_command
 
 CLOSED_LOOP_METHODS = ("safer_splat", "ball", "means")
 METHODS = ("safer_splat", "full", "ball", "means")

@@ -99,8 +99,8 @@ def _serve(vehicle_port: int, conn) -> None:
 
     from companion.config import config_from_dict
     from companion.daemon import Daemon
-    from companion.service.logging_setup import configure_logging
     from companion.perception.map_source import load_map
+    from companion.service.logging_setup import configure_logging
 
     configure_logging("error", stream=sys.stderr)  # keep the figures' stdout clean
     gcs_port = _free_udp_port()
