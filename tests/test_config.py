@@ -31,16 +31,16 @@ def _error(d) -> ConfigError:
 # --- default.yaml and the examples
 
 
-def _fields_tree(cls):
-    """{field: subtree or None} of a config dataclass, lists of sections as their item's tree."""
+def _fields_tree(section):
+    """{field: subtree or None} of a config section (an instance), lists of sections as their item's tree."""
     tree = {}
-    for f in dataclasses.fields(cls):
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-        if isinstance(default, tuple) and default and dataclasses.is_dataclass(default[0]):
-            tree[f.name] = [_fields_tree(type(default[0]))]
-        elif dataclasses.is_dataclass(default) and not isinstance(default, (FilterConfig, LinkUrl)):
-            tree[f.name] = _fields_tree(type(default))
-        elif isinstance(default, FilterConfig):
+    for f in dataclasses.fields(section):
+        value = getattr(section, f.name)
+        if isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
+            tree[f.name] = [_fields_tree(value[0])]
+        elif dataclasses.is_dataclass(value) and not isinstance(value, (FilterConfig, LinkUrl)):
+            tree[f.name] = _fields_tree(value)
+        elif isinstance(value, FilterConfig):
             tree[f.name] = {g.name: None for g in dataclasses.fields(FilterConfig)}
         else:
             tree[f.name] = None
@@ -57,7 +57,7 @@ def _yaml_tree(doc):
 
 def test_default_yaml_documents_exactly_the_dataclass_fields():
     doc = yaml.safe_load((CONFIG_DIR / "default.yaml").read_text())
-    assert _yaml_tree(doc) == _fields_tree(DaemonConfig)
+    assert _yaml_tree(doc) == _fields_tree(DaemonConfig.defaults())
 
 
 def test_default_yaml_loads_to_the_built_in_defaults():
@@ -346,6 +346,68 @@ def test_only_radio_messages_may_be_accepted_unsigned(value):
 def test_link_id_is_a_byte():
     assert _error(_gcs_signing({"passphrase": "p", "link_id": 256})).key == "ground_stations[0].signing.link_id"
     assert config_from_dict(_gcs_signing({"link_id": 0})).ground_stations[0].signing.link_id == 0
+
+
+# --- the words of an error come from the field's declaration
+
+
+def _bounded_fields(section, path=""):
+    """(key path, bound kind, bound) of every number and integer with a declared limit, through the nested
+    sections (the first ground station for the list)."""
+    for name, info in type(section).__pydantic_fields__.items():
+        value, key = getattr(section, name), f"{path}{name}"
+        if isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
+            yield from _bounded_fields(value[0], f"{key}[0].")
+        elif hasattr(type(value), "__pydantic_fields__"):
+            yield from _bounded_fields(value, f"{key}.")
+        for m in info.metadata:
+            for kind in ("ge", "gt", "le"):
+                if getattr(m, kind, None) is not None and type(m).__name__.lower() == kind:
+                    yield key, kind, getattr(m, kind)
+
+
+BOUNDED = sorted(set(_bounded_fields(DaemonConfig.defaults())))
+
+
+def _nested(key: str, value):
+    """{"a": {"b": value}} from "a.b"; "ground_stations[0].x" gives a named station with x."""
+    head, _, rest = key.partition(".")
+    if head == "ground_stations[0]":
+        return {"ground_stations": [{"name": "g", "url": "udpin:0.0.0.0:14551", **_nested(rest, value)}]}
+    return {head: _nested(rest, value)} if rest else {head: value}
+
+
+def test_every_declared_limit_is_found():
+    assert len(BOUNDED) > 100 and ("control.safety_tick_hz", "ge", 50.0) in BOUNDED
+    assert ("ground_stations[0].signing.link_id", "le", 255) in BOUNDED
+
+
+@pytest.mark.parametrize("key,kind,bound", BOUNDED)
+def test_a_value_beyond_a_declared_limit_is_refused_in_words_naming_that_limit(key, kind, bound):
+    beyond = {"ge": bound - 1, "gt": bound, "le": bound + 1}[kind]
+    e = _error(_nested(key, beyond))
+    assert e.key == key and str(e).startswith(f"{key}: {beyond!r} is invalid: must be "), str(e)
+    if isinstance(bound, int):  # "an integer in 1..255", or "an integer >= 2" without an upper limit
+        assert (f"in {bound}.." if kind == "ge" else f"..{bound}") in str(e) or f"integer >= {bound}" in str(e), str(e)
+    else:  # "a finite number > 0 and <= 10 (Hz)"
+        assert {"ge": ">= ", "gt": "> ", "le": "<= "}[kind] + f"{bound:g}" in str(e), str(e)
+
+
+def test_error_words_for_types_items_and_unknown_keys_in_lists():
+    e = _error({"control": {"brake_hover_s": "1.5"}})
+    assert str(e) == "control.brake_hover_s: '1.5' is invalid: must be a finite number >= 0 and <= 30 (s)"
+    e = _error({"vehicle": {"system_id": True}})
+    assert str(e) == "vehicle.system_id: True is invalid: must be an integer in 1..255"
+    e = _error({"sensors": {"depth": {"mount": {"t_cam_in_body_m": [0.0, "x", 0.0]}}}})
+    assert str(e) == "sensors.depth.mount.t_cam_in_body_m: 'x' at [1] is invalid: must be a list of 3 finite numbers"
+    e = _error({"ground_stations": [{"name": "a", "url": "udpin:0.0.0.0:1", "sgning": {}}]})
+    assert str(e) == ("ground_stations[0].sgning: unknown key in ground_stations[0] (allowed: name, url, signing); "
+                      "did you mean 'signing'?")
+    e = _error({"telemetry": {"tlog_path": ""}})
+    assert str(e) == "telemetry.tlog_path: '' is invalid: must be null or a file path"
+    e = _error({"unseen_space": {"mode": "blocks"}})
+    assert str(e) == "unseen_space.mode: 'blocks' is invalid: must be one of block, limit_speed, ignore"
+    assert config_from_dict({"vehicle": {"signing": None}}).vehicle.signing == DaemonConfig.defaults().vehicle.signing
 
 
 # --- files

@@ -47,6 +47,7 @@ import enum
 import hashlib
 import hmac
 import os
+import re
 import struct
 import time
 from collections.abc import Callable, Iterable
@@ -79,6 +80,42 @@ def key_from_passphrase(passphrase: str) -> bytes:
     """The 32-byte key of a passphrase: SHA-256 of its UTF-8 bytes, as QGroundControl
     (MAVLinkSigning.cc, QCryptographicHash::Sha256) and MAVProxy (`signing setup`) derive it."""
     return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def key_from_hex(text: str, what: str = "the key") -> bytes:
+    """32 bytes from 64 hex characters, not all zeros. Errors (ValueError) never show the key."""
+    if not re.fullmatch(r"[0-9A-Fa-f]{64}", text):
+        raise ValueError(f"{what} must be 64 hex characters (32 bytes), got {len(text)} characters"
+                         + ("" if re.fullmatch(r"[0-9A-Fa-f]*", text) else " with non-hex characters"))
+    return _nonzero(bytes.fromhex(text))
+
+
+def key_from_file(path: str) -> bytes:
+    """The key in a key file: 64 hex characters (surrounding whitespace ignored) or 32 raw bytes, in a file
+    not readable by every user. Errors (ValueError) never show the key."""
+    try:
+        st = os.stat(path)
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path!r}: cannot read the key file: {exc.strerror}") from exc
+    if st.st_mode & 0o004:
+        raise ValueError(f"{path!r}: the key file is readable by every user: `chmod 600 {path}` "
+                         "(and owned by the service user)")
+    if len(data) == KEY_LEN and not re.fullmatch(rb"\s*[0-9A-Fa-f]*\s*", data):
+        return _nonzero(data)
+    try:
+        text = data.decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path!r}: must hold 64 hex characters or exactly {KEY_LEN} raw bytes, "
+                         f"got {len(data)} bytes") from None
+    return key_from_hex(text, f"{path!r}: the key file")
+
+
+def _nonzero(key: bytes) -> bytes:
+    if not any(key):
+        raise ValueError("is all zeros (SETUP_SIGNING's \"signing off\"): use a random key, "
+                         "e.g. `openssl rand -hex 32`")
+    return key
 
 
 def ticks_from_unix(t_unix_s: float) -> int:

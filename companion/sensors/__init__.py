@@ -2,5 +2,6 @@
 
 Sources deliver frames (frames, sources), the vehicle's poses and clock come from its telemetry
 (pose_history, timesync), and the intake pairs them into keyframes for the mapping worker (intake).
-May import: mapping (cameras, keyframe selection), companion.service.
+settings declares the config section sensors. May import: mapping (cameras, keyframe selection),
+companion.link (the depth stream's address and its config field), companion.service.
 """

@@ -1,4 +1,5 @@
-"""The daemon as a process: structured logging, systemd notification, asyncio timeouts that keep cancellation.
+"""The daemon as a process: structured logging, systemd notification, asyncio timeouts that keep cancellation,
+and the way config sections are declared and their errors worded (settings).
 
 Imports nothing else of companion.
 """
