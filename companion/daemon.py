@@ -39,15 +39,12 @@ import asyncio
 import concurrent.futures
 import gc
 import inspect
-import json
 import math
-import os
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import structlog
 from pymavlink.dialects.v20 import common as mavlink
@@ -56,23 +53,26 @@ from filter import EllipsoidSet, SafetyFilter
 from mapping.free_space import FreeSpace, record_path
 from mapping.free_space import load as load_record
 
-from companion.config import DaemonConfig, LinkUrl
+from companion.config import DaemonConfig
 from companion.control import telemetry
 from companion.control.core import Command, ControlCore, ControlGains, state_predictor
 from companion.control.gcs_policy import Action, Context, undecoded_verdict, verdict
 from companion.control.global_frame import GlobalReference, local_from_global
+from companion.control.refusals import refusal_answer
 from companion.control.safety_state import SafetyStateMachine
 from companion.control.setpoints import acceleration_setpoint
 from companion.control.speed_governor import SpeedGovernor
 from companion.control.state_intake import StateIntake
 from companion.control.unseen_space import OUTSIDE, UnseenSpace
-from companion.link.endpoints import SerialEndpoint, TcpClientEndpoint, UdpClientEndpoint, UdpServerEndpoint
+from companion.link.endpoints import endpoint_for
 from companion.link.frames import _default_dialect as frame_dialect
 from companion.link.router import Relay, destinations
 from companion.link.signing import LinkSigning, SigningClock, StreamTable, strip_signature
 from companion.link.tlog import TlogWriter
 from companion.perception.pipeline import Perception, no_depth_report
 from companion.service import sdnotify
+from companion.service.status_file import write_status
+from companion.service.threads import on_daemon_thread
 from companion.service.timeouts import wait_for
 
 log = structlog.get_logger("safer_splat")
@@ -97,76 +97,6 @@ GIL_SWITCH_INTERVAL_S = 0.001
 # that long the loop ran something else. A block of B s shows as B - LOOP_PROBE_S .. B late.
 LOOP_PROBE_S = 0.005
 LOOP_BLOCK_S = 0.015  # a timer this late: the loop may have been blocked for LOOP_BLOCK_S + LOOP_PROBE_S (20 ms)
-
-
-def _raw(text) -> bytes:
-    """A decoded char[] field (pymavlink gives str) back as the bytes a message constructor takes."""
-    return text.encode("latin-1", "replace") if isinstance(text, str) else bytes(text)
-
-
-FTP_NAK, FTP_ERR_FILE_PROTECTED = 129, 9  # MAVLink FTP: the NAK opcode, the "file protected" error
-
-
-def ftp_nak(request: bytes) -> list[int]:
-    """The 251-byte payload of an FTP NAK ("file protected") to `request`'s payload: its sequence + 1, its
-    session and its opcode as the request opcode."""
-    req = request.ljust(12, b"\0")
-    seq = (int.from_bytes(req[0:2], "little") + 1) & 0xFFFF
-    head = seq.to_bytes(2, "little") + bytes([req[2], FTP_NAK, 1, req[3], 0, 0]) + bytes(4)
-    return list((head + bytes([FTP_ERR_FILE_PROTECTED])).ljust(251, b"\0"))
-
-
-def write_status(path: str, snapshot: dict) -> None:
-    """Replace the status file atomically (write a sibling, then rename); errors are logged, not raised."""
-    target = Path(path)
-    tmp = target.with_name(target.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps({"time_unix_s": time.time(), **snapshot}, default=str))
-        os.replace(tmp, target)
-    except OSError as exc:
-        log.warning("status_write_failed", path=path, error=str(exc))
-
-
-def on_daemon_thread(fn: Callable[[], object], name: str) -> asyncio.Future:
-    """A future of fn(), run on a daemon thread of its own. Not the loop's default executor: its
-    threads are joined when asyncio.run ends and again at interpreter exit, so a call that never
-    returns there would hold the process after the bounded shutdown gave up on it."""
-    loop = asyncio.get_running_loop()
-    fut = loop.create_future()
-
-    def settle(ok: bool, value) -> None:
-        if fut.done():  # the awaiting task gave up on it (timeout)
-            return
-        if ok:
-            fut.set_result(value)
-        else:
-            fut.set_exception(value)
-
-    def run() -> None:
-        try:
-            ok, value = True, fn()
-        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task
-            ok, value = False, exc
-        try:
-            loop.call_soon_threadsafe(settle, ok, value)
-        except RuntimeError:  # the loop is closed: nobody waits any more
-            pass
-
-    threading.Thread(target=run, name=name, daemon=True).start()
-    return fut
-
-
-def make_endpoint(name: str, url: LinkUrl):
-    """The link object for a config URL (udpin = listen, udpout = send to, tcp = connect, serial)."""
-    if url.kind == "udpin":
-        return UdpServerEndpoint(name, url.host, url.port)
-    if url.kind == "udpout":
-        return UdpClientEndpoint(name, url.host, url.port)
-    if url.kind == "tcp":
-        return TcpClientEndpoint(name, url.host, url.port)
-    if url.kind == "serial":
-        return SerialEndpoint(name, url.device, url.baud)
-    raise ValueError(f"unsupported link kind {url.kind!r}")
 
 
 @dataclass
@@ -223,7 +153,7 @@ class Daemon:
         )
         self.core.map_ready = start_map is not None
         self.gcs_names = [g.name for g in cfg.ground_stations]
-        endpoints = [make_endpoint(VEHICLE, cfg.vehicle.url)] + [make_endpoint(g.name, g.url) for g in cfg.ground_stations]
+        endpoints = [endpoint_for(VEHICLE, cfg.vehicle.url)] + [endpoint_for(g.name, g.url) for g in cfg.ground_stations]
         self.signing_clock: SigningClock | None = None
         self.signing = self._make_signing(cfg)
         self.relay = Relay(endpoints, intercept=self._intercept, signing=self.signing, trusted=(VEHICLE,),
@@ -271,59 +201,6 @@ class Daemon:
                 out[name] = LinkSigning(name, s.secret_key(key), s.link_id, self.signing_clock, streams,
                                         [ids[n] for n in s.accept_unsigned], system_id=cfg.vehicle.system_id)
         return out
-
-    # -- map -------------------------------------------------------------------------------------
-
-    def update_map(self, ellipsoids: EllipsoidSet) -> None:
-        """Swap in a new map of splats, with the frontier of observed space as it is now (the filter builds
-        its index first; the control loop never waits). Called from the mapping follower's thread: only
-        single reference assignments here."""
-        self._splats = ellipsoids
-        self.unseen.refresh(self.perception.record_path)
-        self.safety_filter.update_map(self.unseen.compose(ellipsoids))
-        self._map_time = self.clock()
-        self.core.map_ready = True
-
-    def _load_prior_record(self, ply_path: str) -> None:
-        """The record of observed space saved beside a PLY prior map (no sensor to grow one)."""
-        path = record_path(ply_path)
-        try:
-            self.unseen.record = load_record(path)
-        except FileNotFoundError:
-            log.warning("observed_space_missing", path=path,
-                        effect="unseen space not guarded: the prior map was saved without a record")
-        except ValueError as exc:
-            log.error("observed_space_unreadable", path=path, error=str(exc),
-                      effect="unseen space not guarded: the record beside the prior map cannot be read")
-        else:
-            log.info("observed_space_loaded", path=path, voxels=len(self.unseen.record),
-                     frontier_faces=self.unseen.frontier_size())
-
-    def _free_takeoff_column(self) -> None:
-        """The vehicle armed on the ground: the column above it counts as observed (config
-        unseen_space.takeoff_column_m). The worker adds it to its record, or, with no worker, the daemon to
-        the prior's (a copy, swapped in whole)."""
-        vs = self.intake.state
-        height = self.cfg.unseen_space.takeoff_column_m
-        if vs is None or height <= 0 or self.intake.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR:
-            return
-        base = vs.position_ned
-        log.info("takeoff_column", base_ned=[round(float(x), 3) for x in base], height_m=height,
-                 radius_m=round(self.vehicle_free_m, 3))
-        if self.perception.enabled:
-            self.perception.online.worker.free_column(base, self.vehicle_free_m, height)
-        elif self.unseen.record is not None:
-            record = FreeSpace.from_arrays(self.unseen.record.to_arrays())
-            record.mark_column(base, self.vehicle_free_m, height)
-            self.unseen.record = record
-            threading.Thread(target=self._rebuild_map, name="takeoff-column", daemon=True).start()
-
-    def _rebuild_map(self) -> None:
-        """The filter's map again from the last splats and the record as it is now (off the event loop)."""
-        try:
-            self.update_map(self._splats)
-        except Exception as exc:  # noqa: BLE001 - the filter keeps the map it has
-            log.error("map_rebuild_failed", error=f"{type(exc).__name__}: {exc}", exc_info=True)
 
     # -- the intercept: every frame passes here first ----------------------------------------------
 
@@ -435,28 +312,17 @@ class Daemon:
             self._send_own(text, from_endpoint)
 
     def _answer_refusal(self, msg, frame, from_endpoint: str) -> None:
-        """A command: COMMAND_ACK DENIED. A PARAM_SET: the vehicle is asked for the parameter, so the GCS
-        hears its unchanged value (that is how the parameter protocol reports a failed write). A
-        PARAM_EXT_SET: PARAM_EXT_ACK FAILED. An FTP request: NAK, "file protected". Answers come in the
-        name of the component addressed (module docstring)."""
-        kind = msg.get_type()
-        to_sender = (frame.src_system, frame.src_component)
-        if kind in ("COMMAND_LONG", "COMMAND_INT"):
-            answer = mavlink.MAVLink_command_ack_message(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0, *to_sender)
-        elif kind == "PARAM_SET":
-            v = self.cfg.vehicle
-            ask = mavlink.MAVLink_param_request_read_message(v.system_id, frame.target_component
-                                                             or v.autopilot_component_id, _raw(msg.param_id), -1)
-            self._send_own(ask, VEHICLE)
+        """The answer the refused message's protocol expects (companion.control.refusals), in the name of the
+        component addressed (module docstring); a PARAM_SET's answer is a request to the vehicle."""
+        v = self.cfg.vehicle
+        answer = refusal_answer(msg, frame, v.system_id, v.autopilot_component_id)
+        if answer is None:
             return
-        elif kind == "PARAM_EXT_SET":
-            answer = mavlink.MAVLink_param_ext_ack_message(_raw(msg.param_id), _raw(msg.param_value), msg.param_type,
-                                                           mavlink.PARAM_ACK_FAILED)
-        elif kind == "FILE_TRANSFER_PROTOCOL":
-            answer = mavlink.MAVLink_file_transfer_protocol_message(0, *to_sender, ftp_nak(bytes(msg.payload)))
+        reply, to_vehicle = answer
+        if to_vehicle:
+            self._send_own(reply, VEHICLE)
         else:
-            return
-        self._send_own(answer, from_endpoint, self.answering_identity(frame))
+            self._send_own(reply, from_endpoint, self.answering_identity(frame))
 
     def answering_identity(self, frame) -> tuple[int, int] | None:
         """(system, component) a refusal ack comes from: the command's target component of the vehicle's
@@ -588,6 +454,61 @@ class Daemon:
             self._last_refusal_text["decision_overrun"] = now
             log.warning("decision_overrun", why=why, count=self.counters.decision_overruns)
         return self.core.braking(now, why)
+
+    # -- map -------------------------------------------------------------------------------------
+
+    def update_map(self, ellipsoids: EllipsoidSet) -> None:
+        """Swap in a new map of splats, with the frontier of observed space as it is now (the filter builds
+        its index first; the control loop never waits). Called from the mapping follower's thread: only
+        single reference assignments here."""
+        self._splats = ellipsoids
+        self.unseen.refresh(self.perception.record_path)
+        self.safety_filter.update_map(self.unseen.compose(ellipsoids))
+        self._map_time = self.clock()
+        self.core.map_ready = True
+
+    def _load_prior_record(self, ply_path: str) -> None:
+        """The record of observed space saved beside a PLY prior map (no sensor to grow one)."""
+        path = record_path(ply_path)
+        try:
+            self.unseen.record = load_record(path)
+        except FileNotFoundError:
+            log.warning("observed_space_missing", path=path,
+                        effect="unseen space not guarded: the prior map was saved without a record")
+        except ValueError as exc:
+            log.error("observed_space_unreadable", path=path, error=str(exc),
+                      effect="unseen space not guarded: the record beside the prior map cannot be read")
+        else:
+            log.info("observed_space_loaded", path=path, voxels=len(self.unseen.record),
+                     frontier_faces=self.unseen.frontier_size())
+
+    def _free_takeoff_column(self) -> None:
+        """The vehicle armed on the ground: the column above it counts as observed (config
+        unseen_space.takeoff_column_m). The worker adds it to its record, or, with no worker, the daemon to
+        the prior's (a copy, swapped in whole)."""
+        vs = self.intake.state
+        height = self.cfg.unseen_space.takeoff_column_m
+        if vs is None or height <= 0 or self.intake.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR:
+            return
+        base = vs.position_ned
+        log.info("takeoff_column", base_ned=[round(float(x), 3) for x in base], height_m=height,
+                 radius_m=round(self.vehicle_free_m, 3))
+        if self.perception.enabled:
+            self.perception.online.worker.free_column(base, self.vehicle_free_m, height)
+        elif self.unseen.record is not None:
+            record = FreeSpace.from_arrays(self.unseen.record.to_arrays())
+            record.mark_column(base, self.vehicle_free_m, height)
+            self.unseen.record = record
+            threading.Thread(target=self._rebuild_map, name="takeoff-column", daemon=True).start()
+
+    def _rebuild_map(self) -> None:
+        """The filter's map again from the last splats and the record as it is now (off the event loop)."""
+        try:
+            self.update_map(self._splats)
+        except Exception as exc:  # noqa: BLE001 - the filter keeps the map it has
+            log.error("map_rebuild_failed", error=f"{type(exc).__name__}: {exc}", exc_info=True)
+
+    # -- the daemon's own messages: status text, heartbeats, telemetry, counters ---------------------
 
     async def _watch_loop(self) -> None:
         """Measure how long the event loop is kept from its timers (LOOP_PROBE_S): counted, the worst kept,

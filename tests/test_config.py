@@ -476,7 +476,8 @@ def test_check_config_missing_or_broken_file_exits_2(tmp_path, capsys, content):
 
 
 def test_status_prints_the_signing_counters_of_signed_links(tmp_path, capsys):
-    from companion.daemon import Daemon, write_status
+    from companion.daemon import Daemon
+    from companion.service.status_file import write_status
 
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14991"},
                             "ground_stations": [{"name": "wifi", "url": "udpin:127.0.0.1:14990",

@@ -226,7 +226,8 @@ def test_a_frame_that_does_not_decode_is_dropped_unless_the_table_relays_its_id_
 def test_status_file_round_trip_through_safer_splat_status(tmp_path, capsys):
     from companion.cli import main
     from companion.config import config_from_dict
-    from companion.daemon import Daemon, write_status
+    from companion.daemon import Daemon
+    from companion.service.status_file import write_status
 
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14993"},
                             "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14992"}]})

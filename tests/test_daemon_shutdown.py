@@ -14,6 +14,7 @@ from structlog.testing import capture_logs
 import companion.daemon as daemon_module
 from companion.config import config_from_dict
 from companion.daemon import Daemon
+from companion.service.threads import on_daemon_thread
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -56,8 +57,8 @@ def test_a_mapping_stop_that_fails_reaches_the_awaiting_task():
             raise ValueError("worker handle broken")
 
         with pytest.raises(ValueError, match="worker handle broken"):
-            await daemon_module.on_daemon_thread(fails, "test")
-        return await daemon_module.on_daemon_thread(lambda: 42, "test")
+            await on_daemon_thread(fails, "test")
+        return await on_daemon_thread(lambda: 42, "test")
 
     assert asyncio.run(main()) == 42
 

@@ -466,3 +466,16 @@ class SerialEndpoint(_StreamEndpoint):
         if idle:
             self._flush()
         return True
+
+
+def endpoint_for(name: str, url):
+    """The endpoint for a link URL (companion.link.url.LinkUrl) (udpin = listen, udpout = send to, tcp = connect, serial)."""
+    if url.kind == "udpin":
+        return UdpServerEndpoint(name, url.host, url.port)
+    if url.kind == "udpout":
+        return UdpClientEndpoint(name, url.host, url.port)
+    if url.kind == "tcp":
+        return TcpClientEndpoint(name, url.host, url.port)
+    if url.kind == "serial":
+        return SerialEndpoint(name, url.device, url.baud)
+    raise ValueError(f"unsupported link kind {url.kind!r}")
