@@ -330,6 +330,13 @@ def test_bad_signing_keys(value):
     assert e.key == "ground_stations[0].signing.key_hex"
 
 
+@pytest.mark.parametrize("value", [12345678, "", ["secret"]])
+def test_a_bad_passphrase_is_refused_without_showing_it(value):
+    e = _error(_gcs_signing({"passphrase": value}))
+    assert e.key == "ground_stations[0].signing.passphrase" and "non-empty quoted string" in str(e)
+    assert "12345678" not in str(e) and "secret" not in str(e)
+
+
 def test_only_one_key_source_per_endpoint():
     e = _error(_gcs_signing({"key_hex": KEY, "passphrase": "also"}))
     assert e.key == "ground_stations[0].signing.passphrase" and "one key source" in str(e)

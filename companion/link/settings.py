@@ -32,6 +32,13 @@ def _key_hex(v):
     return v.lower()
 
 
+def _passphrase(v):
+    if not isinstance(v, str) or not v:  # the message never shows the value: it is the secret
+        raise ValueError(f"must be null or a non-empty quoted string, got a {type(v).__name__}"
+                         + (" (empty)" if v == "" else ""))
+    return v
+
+
 def _key_file(v):
     return v if path_or_none(v) is not None and key_from_file(v) else None
 
@@ -59,7 +66,7 @@ class SigningConfig:
     key_hex: Annotated[str | None, checked(_key_hex, "null or a quoted string of 64 hex characters")] = \
         Field(None, repr=False)
     key_file: Annotated[str | None, checked(_key_file, "null or a file path")] = None
-    passphrase: Annotated[Str | None, Field(min_length=1, description="null or a non-empty quoted string")] = \
+    passphrase: Annotated[str | None, checked(_passphrase, "null or a non-empty quoted string")] = \
         Field(None, repr=False)
     link_id: Int = integer(200, 0, 255)
     accept_unsigned: Annotated[tuple[str, ...], PlainValidator(_unsigned_names)] = ("RADIO_STATUS",)
