@@ -369,7 +369,8 @@ def _plot(out: Path, scene_obj, map_means: np.ndarray, samples: list[Sample], ma
         c = load_record(str(free)).centres()
         z = np.median(log["z_m"])
         c = c[np.abs(c[:, 2] - z) < 0.06]
-        top.scatter(c[:, 1], c[:, 0], s=0.4, c="#cfe3f5", marker="s", label=f"observed free space at z {z:.1f} m")
+        top.scatter(c[:, 1], c[:, 0], s=6, c="#9ecae1", marker="s", linewidths=0, zorder=0,
+                    label=f"observed free space at z {z:.1f} m")
     top.plot(log["y_m"], log["x_m"], lw=1.0, c="tab:blue", label="vehicle (ground truth)")
     hit = log["clearance_m"] < 0
     if hit.any():
