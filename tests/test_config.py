@@ -417,6 +417,19 @@ def test_error_words_for_types_items_and_unknown_keys_in_lists():
     assert config_from_dict({"vehicle": {"signing": None}}).vehicle.signing == DaemonConfig.defaults().vehicle.signing
 
 
+@pytest.mark.parametrize("doc,key,words", [
+    ({5: {}}, "5", "unknown key in the config file (allowed: vehicle, "),
+    ({"control": {7: 1}}, "control.7", "unknown key in control (allowed: enabled, "),
+    ({"ground_stations": [{"name": "a", "url": "udpin:0.0.0.0:1", 7: 1}]}, "ground_stations[0].7",
+     "unknown key in ground_stations[0] (allowed: name, url, signing)"),
+    ({"ground_stations": [5]}, "ground_stations[0]", "must be a mapping of keys to values, got 5"),
+    ({"sensors": {"camera": [1]}}, "sensors.camera", "must be a mapping of keys to values, got [1]"),
+])
+def test_keys_that_are_no_strings_and_sections_that_are_no_mappings_are_named(doc, key, words):
+    e = _error(doc)
+    assert e.key == key and words in str(e), str(e)
+
+
 # --- files
 
 

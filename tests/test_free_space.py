@@ -153,17 +153,13 @@ def test_the_frontier_is_every_face_between_free_and_not_free_by_brute_force():
     rng = np.random.default_rng(5)
     pts = rng.uniform(-0.4, 0.4, (60, 3))
     fs.mark(pts)
-    free = {tuple(v) for v in np.floor(pts / 0.1).astype(int)}
+    assert {tuple(v) for v in np.floor(fs.centres() / 0.1).astype(int)} == \
+        {tuple(v) for v in np.floor(pts / 0.1).astype(int)}  # the record holds the marked voxels, no more
     expected = set()
-    for v in free:
-        for axis in range(3):
-            for sign in (1, -1):
-                n = list(v)
-                n[axis] += sign
-                if tuple(n) not in free:
-                    centre = (np.array(v) + 0.5) * 0.1
-                    centre[axis] += sign * 0.05
-                    expected.add((tuple(np.round(centre, 6)), axis, sign))
+    for v, axis, sign in _brute_faces(fs):
+        centre = (np.array(v) + 0.5) * 0.1
+        centre[axis] += sign * 0.05
+        expected.add((tuple(np.round(centre, 6)), axis, sign))
     centres, normals = fs.frontier()
     got = {(tuple(np.round(c, 6)), int(np.argmax(np.abs(n))), int(np.sign(n[np.argmax(np.abs(n))])))
            for c, n in zip(centres, normals)}

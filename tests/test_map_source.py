@@ -33,3 +33,14 @@ def test_bad_sources_are_clear_errors(tmp_path):
     (tmp_path / "x.ply").write_bytes(b"garbage")
     with pytest.raises(PlyError):
         load_map("ply", ply_path=str(tmp_path / "x.ply"))
+
+
+def test_a_scene_comes_from_its_provider_and_without_one_is_refused_with_the_reason(monkeypatch):
+    from companion.perception import scenes
+
+    assert {"room", "wall", "unseen"} <= set(scenes.scene_names())  # sitl_tests' provider, by its entry point
+    with pytest.raises(ValueError, match="not a built-in scene: must be one of .*room"):
+        load_map("scene", scene="kitchen")
+    monkeypatch.setattr(scenes, "_providers", [])  # a drone without the simulator
+    with pytest.raises(ValueError, match="none are installed"):
+        load_map("scene", scene="room")

@@ -2,7 +2,7 @@
 
 The drone's package holds no scenes and never imports the package that has them. A package that has scenes
 (the loopback simulator, `sitl_tests.scene_maps`) declares a provider under the entry-point group
-`safer_splat.scenes`; `register` adds one in-process. A provider is any object (a module will do) with
+`safer_splat.scenes`. A provider is any object (a module will do) with
 
     names() -> list[str]                                  the scenes it knows
     splat_map(name, confidence_scale) -> EllipsoidSet     the scene's synthetic splat map (m, NED; semi-axes
@@ -18,30 +18,24 @@ from __future__ import annotations
 from importlib.metadata import entry_points
 from typing import Any
 
+import structlog
+
+log = structlog.get_logger("safer_splat")
 GROUP = "safer_splat.scenes"
 
-_providers: list[Any] = []
-_loaded_entry_points = False
-
-
-def register(provider: Any) -> None:
-    """Add a provider (looked up after those declared as entry points)."""
-    if provider not in _providers:
-        _providers.append(provider)
+_providers: list[Any] | None = None  # loaded on first use
 
 
 def providers() -> list[Any]:
-    """The declared providers (loaded on first use) and the registered ones; one that fails to load is left out."""
-    global _loaded_entry_points
-    if not _loaded_entry_points:
-        _loaded_entry_points = True
-        declared = []
+    """The declared providers; one whose package cannot be imported here is left out, with a log line."""
+    global _providers
+    if _providers is None:
+        _providers = []
         for ep in entry_points(group=GROUP):
             try:
-                declared.append(ep.load())
-            except ImportError:  # declared by a package that is not importable here: no scenes from it
-                continue
-        _providers[:0] = [p for p in declared if p not in _providers]
+                _providers.append(ep.load())
+            except ImportError as exc:  # declared by a package that is not importable here: no scenes from it
+                log.warning("scene_provider_unavailable", provider=ep.value, error=str(exc))
     return list(_providers)
 
 

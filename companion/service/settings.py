@@ -147,12 +147,13 @@ def config_error(err: dict, root) -> ConfigError:
         return ConfigError(f"{key}{'' if exc.key[:1] in ('', '[') else '.'}{exc.key}".lstrip("."), exc.problem)
     if isinstance(exc, ValueError):
         return ConfigError(key, str(exc))
-    if err["type"] == "unexpected_keyword_argument":
+    if err["type"] in ("unexpected_keyword_argument", "invalid_key"):  # a misspelt key, or one that is no string
         holder, _ = _walk(root, loc[:-1])
         allowed = list(getattr(holder, "__pydantic_fields__", ()))
-        return ConfigError(key, unknown_key(str(loc[-1]), _key(loc[:-1], vector=False), allowed))
-    if err["type"] == "dataclass_type":
-        return ConfigError(key, f"must be a mapping of keys to values, got {err['input']!r}")
+        where = _key(loc[:-1], vector=False)
+        return ConfigError(f"{where}.{loc[-1]}" if where else str(loc[-1]), unknown_key(str(loc[-1]), where, allowed))
+    if err["type"] == "dataclass_type":  # a section (an item of a list of them too) that is not a mapping
+        return ConfigError(_key(loc, vector=False), f"must be a mapping of keys to values, got {err['input']!r}")
     _, info = _walk(root, loc)
     allowed = info and describe(info.annotation, info.metadata, info.description)
     item = f" at [{loc[-1]}]" if loc and isinstance(loc[-1], int) and err["type"] != "missing" else ""
