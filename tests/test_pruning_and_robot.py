@@ -1,5 +1,7 @@
 """The pruning bound (P1)/(P2) by brute force, and the ellipsoid robot of Proposition 1."""
 
+import math
+
 import numpy as np
 import pytest
 from scipy.optimize import minimize
@@ -109,11 +111,13 @@ def test_grid_index_refuses_bad_input():
 
 def test_filter_answers_do_not_depend_on_the_map_order():
     """The filter reorders the map into cell order; it must report rows in the map it was given and
-    return the same command as for the map in any other order."""
+    return the same command as for the map in any other order. No time budget: a step the host delays past
+    it brakes instead (filter.time_budget_s), and that answer depends on the host, not on the order."""
     emap = combine(clutter(300, (-1.5, 0, -1), 0.5, seed=2), wall(0.8, (-1, 1), (-2, 0), spacing=0.08))
     perm = np.random.default_rng(3).permutation(len(emap))
     shuffled = type(emap)(emap.means[perm], emap.quats[perm], emap.scales[perm], emap.opacities[perm])
-    a, b = SafetyFilter(emap, FilterConfig()), SafetyFilter(shuffled, FilterConfig())
+    cfg = FilterConfig(time_budget_s=math.inf)
+    a, b = SafetyFilter(emap, cfg), SafetyFilter(shuffled, cfg)
     rng = np.random.default_rng(4)
     n_filtered = 0
     for _ in range(200):
