@@ -233,25 +233,28 @@ class _Peers:
 
     def _send_due(self, now: float) -> None:
         m = self.mavlink
-        t = self.tickers
-        while t["odometry"].next <= now:
-            t["odometry"].n += 1
+
+        def due(name: str) -> bool:  # one frame of this stream is due now; a stopped stream is never due
+            tk = self.tickers.get(name)
+            if tk is None or tk.next > now:
+                return False
+            tk.n += 1
+            return True
+
+        while due("odometry"):
             msg = m.MAVLink_odometry_message(
                 self._ms() * 1000, m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_LOCAL_NED, *VEHICLE_POS_NED, [1.0, 0.0, 0.0, 0.0],
                 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [math.nan] * 21, [math.nan] * 21, 0, m.MAV_ESTIMATOR_TYPE_VIO, 100)
             self.telemetry["odometry_sent"] += self._to_daemon_from_vehicle(msg)
-        while t["heartbeat"].next <= now:
-            t["heartbeat"].n += 1
+        while due("heartbeat"):
             msg = m.MAVLink_heartbeat_message(m.MAV_TYPE_QUADROTOR, m.MAV_AUTOPILOT_PX4, 0, 0, m.MAV_STATE_ACTIVE, 3)
             self.telemetry["heartbeat_sent"] += self._to_daemon_from_vehicle(msg)
-        while t["gcs_heartbeat"].next <= now:
-            t["gcs_heartbeat"].n += 1
+        while due("gcs_heartbeat"):
             self._to_daemon_from_gcs(m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
         p = self.path
-        if p is None or "setpoint" not in t:
+        if p is None:
             return
-        while t["setpoint"].next <= now:
-            t["setpoint"].n += 1
+        while due("setpoint"):
             afx, afy = setpoint_accel(self.sp_index)
             self.sp_index += 1
             raw = m.MAVLink_set_position_target_local_ned_message(
@@ -261,12 +264,10 @@ class _Peers:
             if self._send(self.gsock, raw, self.gcs_addr):
                 self.pending[(afx, afy)] = sent_at
                 p.sp_sent += 1
-        while t["uplink"].next <= now:
-            t["uplink"].n += 1
+        while due("uplink"):
             msg = m.MAVLink_named_value_float_message(self._ms(), b"bench_up", float(p.up_sent))
             p.up_sent += self._to_daemon_from_gcs(msg)
-        while t["downlink"].next <= now:
-            t["downlink"].n += 1
+        while due("downlink"):
             msg = m.MAVLink_named_value_float_message(self._ms(), b"bench_dn", float(p.down_sent))
             p.down_sent += self._to_daemon_from_vehicle(msg)
 
@@ -473,6 +474,10 @@ def run(seconds: float = 10.0, other_rate_hz: float = 1000.0, rounds: int = 5, a
                 peers.path = None
                 peers.pending.clear()
                 p.counters.append((before, after))
+        # The vehicle's telemetry stops and drains before the daemon does: a frame sent into a daemon that is
+        # shutting down is not a relay loss.
+        peers.tickers.clear()
+        peers.pump(time.perf_counter() + DRAIN_S)
         conn.send(("stop", None))
         stopped = True
         final = peers.pump(time.perf_counter() + 20, conn)
