@@ -44,6 +44,8 @@ from .ellipsoids import EllipsoidSet
 from .pruning import SpatialIndex, query_ball, static_ball
 from .robot import RobotShape
 
+STATUS_OVER_BUDGET = "braking: over the time budget"  # FilterResult.status of a step that braked undecided
+
 VARIANTS = ("safer_splat", "full", "ball", "means")
 #: The surface the robot rests on (FilterConfig.recover_inside_barrier): a flat ellipsoid (smallest
 #: semi-axis below FLAT_RATIO of the middle one) whose plane is within acos(SUPPORT_COS) of level and
@@ -407,7 +409,7 @@ class SafetyFilter:
             return result
         except _OverBudget:
             self._warm = None
-            return self.brake(v, "braking: over the time budget")
+            return self.brake(v, STATUS_OVER_BUDGET)
         except Exception as exc:  # noqa: BLE001 - the vehicle brakes; the raw command never passes
             return self.brake(v, f"braking: filter error {type(exc).__name__}: {exc}")
 

@@ -31,7 +31,7 @@ from filter import SafetyFilter
 from .dynamics import Dynamics, profile
 from .px4_telemetry import PX4_SIH_ESTIMATE_ERROR, EstimateError, GaussMarkov
 from .push_flights import (ALTITUDE_M, CASES, CLIMB_MPS, HOVER_S, PILOT_RATE_HZ, PUSH_S, PilotLog, PushCase,
-                           PushResult, Trace, judge, pilot_accel)
+                           PushResult, SentCommand, Trace, judge, pilot_accel)
 
 _NAN21 = [math.nan] * 21
 
@@ -73,7 +73,7 @@ def control_core(cfg: DaemonConfig, case: PushCase) -> ControlCore:
 def fly_case(case: PushCase, profile_name: str = "px4_sih", seed: int = 0, push_s: float = PUSH_S,
              timing: LoopTiming = LoopTiming(), **config_overrides) -> tuple[PushResult, dict]:
     """One push flight (module docstring). Returns the result and the traces: truth (t, p, v), commands
-    (t, u, u_des), the filter's status per tick."""
+    (SentCommand), the filter's status per tick."""
     cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14540"},
                             "ground_stations": [{"name": "pilot", "url": "udpin:127.0.0.1:14550"}],
                             "map": {"source": "none"}, **config_overrides})
@@ -131,9 +131,8 @@ def fly_case(case: PushCase, profile_name: str = "px4_sih", seed: int = 0, push_
             core.sent(t, cmd.u_ned)
             if cmd.u_ned is not None:
                 u = cmd.u_ned
-                wanted = cmd.u_des_ned if cmd.u_des_ned is not None else (cmd.demand.accel_ned if cmd.demand else None)
-                if wanted is not None:
-                    commands.append((t, np.array(u), np.array(wanted)))
+                if (sent := SentCommand.of(t, cmd)) is not None:
+                    commands.append(sent)
                 statuses.append((t, cmd.result.status if cmd.result is not None else cmd.state.value))
         dyn.step(u, 0.0, True)
         t_s.append(t)

@@ -30,7 +30,9 @@ The incidence cases fly at 2 m/s so that 30 s of sliding stays on a wall of reas
   the same figure on the axes the pilot holds: how much the vehicle wanders with nothing in the way, the
   floor that acceleration setpoints and the estimate's error leave;
 - the sign changes per second of the command sent along the push (a filter that brakes and lets go in turn
-  flips it), and whether the body centre ever reached the obstacle's surface;
+  flips it), and whether the body centre ever reached the obstacle's surface. The brakes of filter steps over
+  their time budget (a starved host: the filter did not decide) are not the control law's and are left out of
+  the flips; their number is reported beside them, and their effect on the vehicle is in its speed;
 - how far the vehicle's own estimate (which the daemon filters on) was from the truth during the push: the
   largest position error and the RMS velocity error, from the estimates the pilot received (a few ms later
   than the daemon: at 5 m/s^2 a 10 ms skew reads as 5 cm/s).
@@ -48,12 +50,13 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from companion.config import config_from_dict
 from filter import EllipsoidSet
+from filter.safety_filter import STATUS_OVER_BUDGET
 
 from .scenes import Scene, scene_from_dict
 from .splats import scene_splats
@@ -185,6 +188,25 @@ class SimFlightVehicle:
         p = np.stack([log["x_m"], log["y_m"], log["z_m"]], axis=1).astype(float)
         v = np.stack([log["vx_mps"], log["vy_mps"], log["vz_mps"]], axis=1).astype(float)
         return Trace(t, p, v)
+
+
+class SentCommand(NamedTuple):
+    """A command the daemon sent: monotonic s, u (3,) m/s^2 NED, the pilot's demand (None where unknown),
+    and whether it is the brake of a filter step over its time budget (None: cannot be told, as in a tlog)."""
+
+    t_s: float
+    u_ned: np.ndarray
+    u_des_ned: np.ndarray | None = None
+    over_budget: bool | None = None
+
+    @classmethod
+    def of(cls, t_s: float, cmd) -> SentCommand | None:
+        """From a companion.control.core.Command; None when it sent nothing or its demand is unknown."""
+        wanted = cmd.u_des_ned if cmd.u_des_ned is not None else (cmd.demand.accel_ned if cmd.demand else None)
+        if cmd.u_ned is None or wanted is None:
+            return None
+        over = cmd.result is not None and cmd.result.status == STATUS_OVER_BUDGET
+        return cls(t_s, np.array(cmd.u_ned, float), np.array(wanted, float), over)
 
 
 # -- the pilot --------------------------------------------------------------------------------------
@@ -349,6 +371,7 @@ class PushResult:
     hold_speed_mps: float = math.nan
     estimate_error_max_m: float = math.nan
     estimate_velocity_error_rms_mps: float = math.nan
+    over_budget_brakes: int | None = 0  # None: not told apart from the others (all in the flips)
 
     def clear(self) -> bool:
         """The robot sphere never touched the true obstacle and used at most half of eps."""
@@ -366,19 +389,25 @@ class PushResult:
     def safe(self) -> bool:
         return self.clear() and self.settled()
 
+    def _over_budget_text(self) -> str:
+        if self.over_budget_brakes is None:
+            return "brakes over the filter's time budget not told apart: all counted"
+        return f"{self.over_budget_brakes} brakes over the filter's time budget left out"
+
     def line(self) -> str:
         return (f"{self.case} on {self.vehicle}: min clearance {self.min_clearance_m:+.3f} m, eps used "
                 f"{100 * self.eps_used:.0f} %, speed at the obstacle after settling {self.settle_speed_mps:.3f} m/s "
                 f"(instantaneous peak {self.settle_peak_mps:.3f}; on the axes the pilot holds {self.hold_speed_mps:.3f}), "
-                f"{self.sign_changes_per_s:.2f} command sign changes/s, centre reached the surface: "
-                f"{self.centre_reached_surface}, top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples), "
+                f"{self.sign_changes_per_s:.2f} command sign changes/s ({self._over_budget_text()}), "
+                f"centre reached the surface: {self.centre_reached_surface}, "
+                f"top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples), "
                 f"estimate off the truth by up to {self.estimate_error_max_m:.3f} m, "
                 f"{self.estimate_velocity_error_rms_mps:.3f} m/s RMS")
 
 
 def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_radius_m: float,
           epsilon_m: float) -> PushResult:
-    """The PushResult of a flight from its ground truth and the daemon's commands (t, u, u_des)."""
+    """The PushResult of a flight from its ground truth and the daemon's commands (SentCommand)."""
     scene = case.scene()
     flight = trace.between(pilot.t_hover, pilot.t_end)  # from the take-off's end: landed, it sits on the ground
     if len(flight.t_s) < 10:
@@ -405,14 +434,16 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
     hold_speed = max((float(np.abs(_moving_average(flight.t_s, flight.v_ned[:, i], SPEED_WINDOW_S)[settled]).max())
                       for i in held), default=math.nan) if settled.any() else math.inf
     d = case.direction
-    along = np.array([float(np.dot(u, d)) for t, u, _ in commands if pilot.t_push <= t <= pilot.t_end])
+    pushing = [c for c in commands if pilot.t_push <= c.t_s <= pilot.t_end]
+    along = np.array([float(np.dot(c.u_ned, d)) for c in pushing if not c.over_budget])
     signs = np.sign(along[np.abs(along) > SIGN_DEADBAND_MPS2])
     changes = int(np.count_nonzero(signs[1:] != signs[:-1])) if len(signs) > 1 else 0
     min_clear = float(clearance.min())
     return PushResult(case.name, "", min_clear, max(0.0, (epsilon_m - min_clear) / epsilon_m),
                       settle_speed, settle_peak, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
                       float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s), hold_speed,
-                      *estimate_error(trace, pilot.estimates, pilot.t_push, pilot.t_end))
+                      *estimate_error(trace, pilot.estimates, pilot.t_push, pilot.t_end),
+                      None if any(c.over_budget is None for c in pushing) else sum(c.over_budget for c in pushing))
 
 
 def estimate_error(trace: Trace, estimates: list, t0: float, t1: float) -> tuple[float, float]:
@@ -486,7 +517,8 @@ def daemon_process(vehicle_url: str, start_map: EllipsoidSet | None, workdir: Pa
 
 
 def commands_in_tlog(tlog: Path, component: int = 191) -> list:
-    """The daemon's acceleration setpoints in its tlog as (monotonic s, u (3,), None)."""
+    """The daemon's acceleration setpoints in its tlog as SentCommands (neither the demand nor a brake over
+    the filter's time budget can be told there)."""
     from pymavlink import mavutil
 
     wall_to_mono = time.monotonic() - time.time()
@@ -494,7 +526,7 @@ def commands_in_tlog(tlog: Path, component: int = 191) -> list:
     reader = mavutil.mavlink_connection(str(tlog), dialect="common")
     while (m := reader.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
         if m.get_srcComponent() == component:
-            out.append((m._timestamp + wall_to_mono, np.array([m.afx, m.afy, m.afz]), None))
+            out.append(SentCommand(m._timestamp + wall_to_mono, np.array([m.afx, m.afy, m.afz])))
     return out
 
 
@@ -513,9 +545,8 @@ def fly(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S, workdir:
     commands: list = []
 
     def record(cmd):
-        wanted = cmd.u_des_ned if cmd.u_des_ned is not None else (cmd.demand.accel_ned if cmd.demand else None)
-        if cmd.u_ned is not None and wanted is not None:
-            commands.append((time.monotonic(), np.asarray(cmd.u_ned, float), np.asarray(wanted, float)))
+        if (sent := SentCommand.of(time.monotonic(), cmd)) is not None:
+            commands.append(sent)
 
     with daemon_between(vehicle.companion_url, case.map(), record, **daemon_overrides) as (daemon, port):
         pilot = asyncio.run(pilot_push(f"udpout://127.0.0.1:{port}", case, push_s))

@@ -40,7 +40,10 @@ def test_the_pushed_vehicle_does_not_oscillate_at_the_obstacle(pushed):
     """Settling below 5 cm/s (SPEC section 8) is not asserted: this vehicle reports its state with PX4 SITL's
     estimate error (1.4-3.8 cm/s RMS per axis, correlated over 0.17 s), which leaves it wandering at 0.05-0.09
     m/s at the obstacle and 0.06-0.08 m/s on the axes the pilot holds with nothing in the way, as PX4 SITL
-    does (issue 14; the figure is in every case's report line). What is asserted: no limit cycle."""
+    does (issue 14; the figure is in every case's report line). What is asserted: no limit cycle. The brakes of
+    filter steps over their time budget, which a starved CI host causes (the daemon runs in this process here),
+    are not flips of the control law: they are left out of the count and reported in the line, and what they do
+    to the vehicle is in its settle speed."""
     assert not pushed.oscillates(), pushed.line()
 
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from sitl_tests.push_flights import CASES, PilotLog, Trace, estimate_error, judge
+from sitl_tests.push_flights import CASES, PilotLog, SentCommand, Trace, estimate_error, judge
 
 
 def _hover_at(x_m: float, t_s: np.ndarray) -> Trace:
@@ -59,7 +59,7 @@ def test_a_swing_at_the_wall_or_a_flipping_command_is_a_limit_cycle_and_a_held_v
     case = CASES["wall_0"]
     t = np.arange(0.0, 20.0, 0.01)
     pilot = PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0, t_end=19.0)
-    steady = [(tk, np.array([-0.3, 0.0, 0.0]), np.array([9.0, 0.0, 0.0])) for tk in np.arange(2.0, 19.0, 0.05)]
+    steady = [SentCommand(tk, np.array([-0.3, 0.0, 0.0]), np.array([9.0, 0.0, 0.0])) for tk in np.arange(2.0, 19.0, 0.05)]
     held = judge(case, _hover_at(2.68, t), pilot, steady, robot_radius_m=0.25, epsilon_m=0.05)
     assert not held.oscillates(), held.line()
     # +-8 cm at 0.5 Hz: +-0.25 m/s, 0.23 m/s averaged over 0.5 s.
@@ -71,7 +71,31 @@ def test_a_swing_at_the_wall_or_a_flipping_command_is_a_limit_cycle_and_a_held_v
     swinging = judge(case, Trace(t, p, v), pilot, steady, robot_radius_m=0.25, epsilon_m=0.05)
     assert swinging.settle_speed_mps > 0.2 and swinging.oscillates(), swinging.line()
     # Still, but the command along the push swings between +-2 m/s^2 twice a second.
-    flipping = [(tk, np.array([2.0 if int(tk * 4) % 2 else -2.0, 0.0, 0.0]), np.array([9.0, 0.0, 0.0]))
+    flipping = [SentCommand(tk, np.array([2.0 if int(tk * 4) % 2 else -2.0, 0.0, 0.0]), np.array([9.0, 0.0, 0.0]))
                 for tk in np.arange(2.0, 19.0, 0.05)]
     flips = judge(case, _hover_at(2.68, t), pilot, flipping, robot_radius_m=0.25, epsilon_m=0.05)
     assert flips.sign_changes_per_s > 1.5 and flips.oscillates(), flips.line()
+
+
+def test_brakes_over_the_filter_time_budget_are_counted_apart_from_the_control_law_flips():
+    """A starved host: every 20th step braked undecided (u = -2 m/s^2 along the push). Those are reported and
+    not counted as flips; the same commands from the control law are."""
+    case = CASES["wall_0"]
+    t = np.arange(0.0, 20.0, 0.01)
+    pilot = PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0, t_end=19.0)
+    times = np.arange(2.0, 19.0, 0.05)
+    brake = [k % 20 == 10 for k in range(len(times))]
+    u = [np.array([-2.0 if b else 1.5, 0.0, 0.0]) for b in brake]
+    starved = [SentCommand(tk, uk, np.array([9.0, 0.0, 0.0]), b) for tk, uk, b in zip(times, u, brake)]
+    result = judge(case, _hover_at(2.68, t), pilot, starved, robot_radius_m=0.25, epsilon_m=0.05)
+    assert result.over_budget_brakes == sum(brake) == 17 and result.sign_changes_per_s == 0.0, result.line()
+    assert not result.oscillates() and "17 brakes over the filter's time budget" in result.line()
+    law = [c._replace(over_budget=False) for c in starved]
+    same = judge(case, _hover_at(2.68, t), pilot, law, robot_radius_m=0.25, epsilon_m=0.05)
+    assert same.over_budget_brakes == 0 and math.isclose(same.sign_changes_per_s, 2 * 17 / 17.0), same.line()
+    assert same.oscillates(), same.line()
+    # From a tlog, where a brake over the budget cannot be told apart: every flip counts, and the line says so.
+    untold = [c._replace(over_budget=None) for c in starved]
+    tlog = judge(case, _hover_at(2.68, t), pilot, untold, robot_radius_m=0.25, epsilon_m=0.05)
+    assert tlog.over_budget_brakes is None and tlog.sign_changes_per_s == same.sign_changes_per_s, tlog.line()
+    assert "not told apart" in tlog.line()
