@@ -50,8 +50,6 @@ import structlog
 from pymavlink.dialects.v20 import common as mavlink
 
 from filter import EllipsoidSet, SafetyFilter
-from mapping.free_space import FreeSpace, record_path
-from mapping.free_space import load as load_record
 
 from companion.config import DaemonConfig
 from companion.control import telemetry
@@ -73,6 +71,7 @@ from companion.perception.pipeline import Perception, no_depth_report
 from companion.service import sdnotify
 from companion.service.status_file import write_status
 from companion.service.threads import on_daemon_thread
+from companion.service.throttle import Throttle
 from companion.service.timeouts import wait_for
 
 log = structlog.get_logger("safer_splat")
@@ -82,7 +81,7 @@ _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
 _GLOBAL_REFERENCE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION")
 #: How often the daemon asks the vehicle for GPS_GLOBAL_ORIGIN and HOME_POSITION: while unknown, once known.
 GLOBAL_REFERENCE_REQUEST_S = (2.0, 10.0)
-_REFUSAL_TEXT_PERIOD_S = 1.0
+_THROTTLE_PERIOD_S = 1.0
 COUNTERS_LOG_PERIOD_S = 10.0
 SHUTDOWN_TASKS_S = 10.0  # the daemon's tasks must end this soon after stop
 SHUTDOWN_MAPPING_S = 30.0  # stopping the mapping worker (it saves the map first) must end this soon
@@ -134,7 +133,7 @@ class Daemon:
                                   expect_record=False)
         self._splats = start_map if start_map is not None else EllipsoidSet.empty()
         if cfg.map.source == "ply" and cfg.map.ply_path and not (cfg.sensors.enabled and cfg.mapping.enabled):
-            self._load_prior_record(cfg.map.ply_path)
+            self.unseen.load_prior(cfg.map.ply_path)
         self.safety_filter = SafetyFilter(self.unseen.compose(self._splats), cfg.filter)
         self._map_time = clock()
         c = cfg.control
@@ -174,7 +173,7 @@ class Daemon:
         # The event loop waits this long for a decision: the filter's own budget plus the thread hand-off.
         self._decision_budget_s = cfg.filter.time_budget_s + DECISION_HANDOFF_S
         self._last_command: Command | None = None
-        self._last_refusal_text: dict[str, float] = {}
+        self._throttle = Throttle(_THROTTLE_PERIOD_S)  # log lines and texts of the same kind: once a second
         self.links_up = False  # set once every endpoint is bound / connecting
         self.tlog = TlogWriter(cfg.telemetry.tlog_path) if cfg.telemetry.tlog_path else None
         self.perception = Perception(cfg, self.update_map, clock, self.vehicle_free_m)
@@ -278,8 +277,7 @@ class Daemon:
             # It waited (a stalled loop, a backlog) longer than a setpoint may: acting on it now would
             # execute an old demand as if it were fresh.
             self.counters.stale_setpoints += 1
-            if now - self._last_refusal_text.get("stale_setpoint", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
-                self._last_refusal_text["stale_setpoint"] = now
+            if self._throttle.due("stale_setpoint", now):
                 log.warning("setpoint_dropped_stale", age_s=round(age_s, 3), count=self.counters.stale_setpoints)
             return True
         why = self.core.accept(local, frame.received_s)
@@ -304,8 +302,7 @@ class Daemon:
         if msg is not None:
             self._answer_refusal(msg, frame, from_endpoint)
         now = self.clock()
-        if now - self._last_refusal_text.get(kind, -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
-            self._last_refusal_text[kind] = now
+        if self._throttle.due(kind, now):
             log.warning("message_refused", kind=kind, reason=reason, endpoint=from_endpoint,
                         src_system=frame.src_system, count=self.counters.refused[kind])
             text = telemetry.statustext(f"SafeSplat refused {kind}", mavlink.MAV_SEVERITY_WARNING)
@@ -443,15 +440,13 @@ class Daemon:
         """Count a command that brings the vehicle back through a surface it crossed; say so (throttled)."""
         self.counters.recoveries += 1
         now = self.clock()
-        if now - self._last_refusal_text.get("recovering", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
-            self._last_refusal_text["recovering"] = now
+        if self._throttle.due("recovering", now):
             log.warning("recovering", status=status, count=self.counters.recoveries)
             self.say("SafeSplat: crossed a surface, bringing it back", "critical")
 
     def _overrun(self, now: float, why: str) -> Command:
         self.counters.decision_overruns += 1
-        if now - self._last_refusal_text.get("decision_overrun", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
-            self._last_refusal_text["decision_overrun"] = now
+        if self._throttle.due("decision_overrun", now):
             log.warning("decision_overrun", why=why, count=self.counters.decision_overruns)
         return self.core.braking(now, why)
 
@@ -467,21 +462,6 @@ class Daemon:
         self._map_time = self.clock()
         self.core.map_ready = True
 
-    def _load_prior_record(self, ply_path: str) -> None:
-        """The record of observed space saved beside a PLY prior map (no sensor to grow one)."""
-        path = record_path(ply_path)
-        try:
-            self.unseen.record = load_record(path)
-        except FileNotFoundError:
-            log.warning("observed_space_missing", path=path,
-                        effect="unseen space not guarded: the prior map was saved without a record")
-        except ValueError as exc:
-            log.error("observed_space_unreadable", path=path, error=str(exc),
-                      effect="unseen space not guarded: the record beside the prior map cannot be read")
-        else:
-            log.info("observed_space_loaded", path=path, voxels=len(self.unseen.record),
-                     frontier_faces=self.unseen.frontier_size())
-
     def _free_takeoff_column(self) -> None:
         """The vehicle armed on the ground: the column above it counts as observed (config
         unseen_space.takeoff_column_m). The worker adds it to its record, or, with no worker, the daemon to
@@ -495,10 +475,7 @@ class Daemon:
                  radius_m=round(self.vehicle_free_m, 3))
         if self.perception.enabled:
             self.perception.online.worker.free_column(base, self.vehicle_free_m, height)
-        elif self.unseen.record is not None:
-            record = FreeSpace.from_arrays(self.unseen.record.to_arrays())
-            record.mark_column(base, self.vehicle_free_m, height)
-            self.unseen.record = record
+        elif self.unseen.mark_column(base, self.vehicle_free_m, height):
             threading.Thread(target=self._rebuild_map, name="takeoff-column", daemon=True).start()
 
     def _rebuild_map(self) -> None:
@@ -521,9 +498,7 @@ class Daemon:
             c.loop_late_max_ms = max(c.loop_late_max_ms, late_s * 1e3)
             if late_s >= LOOP_BLOCK_S:
                 c.loop_blocks += 1
-                now = self.clock()
-                if now - self._last_refusal_text.get("loop_block", -math.inf) >= _REFUSAL_TEXT_PERIOD_S:
-                    self._last_refusal_text["loop_block"] = now
+                if self._throttle.due("loop_block", self.clock()):
                     log.warning("event_loop_blocked", late_ms=round(late_s * 1e3, 1), count=c.loop_blocks)
 
     def say(self, text: str, severity: str = "info") -> None:

@@ -78,6 +78,16 @@ def test_a_new_record_file_is_taken_once_and_an_unreadable_one_leaves_the_last(t
     assert len(g.record) == 1000 and g.load_errors == 1 and "live.free.npz" in g.last_error
 
 
+def test_a_column_is_marked_in_a_copy_swapped_in_whole_and_needs_a_record():
+    g = guard("block")
+    assert not g.mark_column(np.zeros(3), 0.5, 3.0) and g.record is None
+    old = g.record = cube_record(0.5, centre=(5.0, 5.0, -1.5))
+    assert g.mark_column(np.zeros(3), 0.5, 3.0)
+    assert g.record is not old and len(old) == 1000  # the control thread's copy is never changed in place
+    assert g.record.contains(np.array([[0.0, 0.0, -2.9], [0.0, 0.0, -0.1]])).all()
+    assert len(g.record) > len(old) and g.record.contains(np.array([[5.0, 5.0, -1.5]])).all()
+
+
 def _core(unseen):
     core = ControlCore(SafetyFilter(EllipsoidSet.empty(), FilterConfig()), SafetyStateMachine(0.5, 0.2, 1.5),
                        StateIntake(), GAINS, governor=SpeedGovernor(2.0, 0.3, 5.0, 2.0, 0.3), unseen=unseen)

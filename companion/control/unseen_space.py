@@ -31,7 +31,7 @@ import numpy as np
 import structlog
 
 from filter import EllipsoidSet
-from mapping.free_space import FreeSpace, discs, load
+from mapping.free_space import FreeSpace, discs, load, record_path
 
 log = structlog.get_logger("safer_splat")
 
@@ -98,6 +98,31 @@ class UnseenSpace:
             self.last_error = str(exc)[:300]
             log.error("observed_space_unreadable", path=path, error=self.last_error, errors=self.load_errors)
             return False
+        return True
+
+    def load_prior(self, ply_path: str) -> None:
+        """Take the record saved beside a PLY prior map (no sensor to grow one). A missing or unreadable one
+        is logged with what it means, and the guard cannot apply."""
+        path = record_path(ply_path)
+        try:
+            self.record = load(path)
+        except FileNotFoundError:
+            log.warning("observed_space_missing", path=path,
+                        effect="unseen space not guarded: the prior map was saved without a record")
+        except ValueError as exc:
+            log.error("observed_space_unreadable", path=path, error=str(exc),
+                      effect="unseen space not guarded: the record beside the prior map cannot be read")
+        else:
+            log.info("observed_space_loaded", path=path, voxels=len(self.record), frontier_faces=self.frontier_size())
+
+    def mark_column(self, base_ned: np.ndarray, radius_m: float, height_m: float) -> bool:
+        """The column of radius_m and height_m above base_ned (m, NED) counts as observed, in a copy of the record
+        swapped in whole; False (nothing done) without a record."""
+        if self.record is None:
+            return False
+        record = FreeSpace.from_arrays(self.record.to_arrays())
+        record.mark_column(base_ned, radius_m, height_m)
+        self.record = record
         return True
 
     def compose(self, splats: EllipsoidSet) -> EllipsoidSet:

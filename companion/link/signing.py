@@ -66,6 +66,7 @@ from companion.link.frames import (
     Frame,
     _default_dialect,
 )
+from companion.service.throttle import Throttle
 
 log = structlog.get_logger("safer_splat")
 
@@ -380,10 +381,8 @@ class LinkSigning:
         self.system_id = system_id
         self.dialect = dialect
         self.counters = SigningCounters()
-        self.log_period_s = log_period_s
         self._monotonic = monotonic
-        self._last_log: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
+        self._log_throttle = Throttle(log_period_s)
 
     def same_key(self, other: LinkSigning) -> bool:
         return hmac.compare_digest(self.key, other.key)
@@ -421,15 +420,12 @@ class LinkSigning:
         return verdict.accepted
 
     def _log_refusal(self, verdict: Admission, frame: Frame) -> None:
-        now = self._monotonic()
         reason = verdict.value
-        if now - self._last_log.get(reason, -float("inf")) < self.log_period_s:
-            self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+        refused = self._log_throttle.due(reason, self._monotonic())
+        if not refused:
             return
-        self._last_log[reason] = now
         log.warning("frame_refused_by_signing", endpoint=self.endpoint, reason=reason, msgid=frame.msgid,
-                    src_system=frame.src_system, src_component=frame.src_component,
-                    refused_since_last_line=self._suppressed.pop(reason, 0) + 1,
+                    src_system=frame.src_system, src_component=frame.src_component, refused_since_last_line=refused,
                     **{k: getattr(self.counters, k) for k in ("signature_errors", "replays", "unsigned_rejected")})
 
     # -- sending -----------------------------------------------------------------------------------
