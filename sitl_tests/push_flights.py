@@ -55,8 +55,9 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from companion.config import config_from_dict
-from filter import EllipsoidSet
-from filter.safety_filter import STATUS_OVER_BUDGET
+from companion.control import telemetry
+from companion.control.safety_state import FILTER_TOO_SLOW, SafetyState, Transition
+from filter import STATUS_OVER_BUDGET, EllipsoidSet
 
 from .scenes import Scene, scene_from_dict
 from .splats import scene_splats
@@ -192,16 +193,17 @@ class SimFlightVehicle:
 
 class SentCommand(NamedTuple):
     """A command the daemon sent: monotonic s, u (3,) m/s^2 NED, the pilot's demand (None where unknown),
-    and whether it is the brake of a filter step over its time budget (None: cannot be told, as in a tlog)."""
+    and whether it is the brake of a filter step over its time budget."""
 
     t_s: float
     u_ned: np.ndarray
     u_des_ned: np.ndarray | None = None
-    over_budget: bool | None = None
+    over_budget: bool = False
 
     @classmethod
     def of(cls, t_s: float, cmd) -> SentCommand | None:
-        """From a companion.control.core.Command; None when it sent nothing or its demand is unknown."""
+        """From a companion.control.core.Command; None when it sent nothing or carries no demand (the daemon's
+        own brakes when no decision came in time at all: not the control law's, and not judged as flips)."""
         wanted = cmd.u_des_ned if cmd.u_des_ned is not None else (cmd.demand.accel_ned if cmd.demand else None)
         if cmd.u_ned is None or wanted is None:
             return None
@@ -371,7 +373,7 @@ class PushResult:
     hold_speed_mps: float = math.nan
     estimate_error_max_m: float = math.nan
     estimate_velocity_error_rms_mps: float = math.nan
-    over_budget_brakes: int | None = 0  # None: not told apart from the others (all in the flips)
+    over_budget_brakes: int = 0
 
     def clear(self) -> bool:
         """The robot sphere never touched the true obstacle and used at most half of eps."""
@@ -389,16 +391,12 @@ class PushResult:
     def safe(self) -> bool:
         return self.clear() and self.settled()
 
-    def _over_budget_text(self) -> str:
-        if self.over_budget_brakes is None:
-            return "brakes over the filter's time budget not told apart: all counted"
-        return f"{self.over_budget_brakes} brakes over the filter's time budget left out"
-
     def line(self) -> str:
         return (f"{self.case} on {self.vehicle}: min clearance {self.min_clearance_m:+.3f} m, eps used "
                 f"{100 * self.eps_used:.0f} %, speed at the obstacle after settling {self.settle_speed_mps:.3f} m/s "
                 f"(instantaneous peak {self.settle_peak_mps:.3f}; on the axes the pilot holds {self.hold_speed_mps:.3f}), "
-                f"{self.sign_changes_per_s:.2f} command sign changes/s ({self._over_budget_text()}), "
+                f"{self.sign_changes_per_s:.2f} command sign changes/s "
+                f"({self.over_budget_brakes} brakes over the filter's time budget left out), "
                 f"centre reached the surface: {self.centre_reached_surface}, "
                 f"top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples), "
                 f"estimate off the truth by up to {self.estimate_error_max_m:.3f} m, "
@@ -443,7 +441,7 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
                       settle_speed, settle_peak, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
                       float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s), hold_speed,
                       *estimate_error(trace, pilot.estimates, pilot.t_push, pilot.t_end),
-                      None if any(c.over_budget is None for c in pushing) else sum(c.over_budget for c in pushing))
+                      sum(c.over_budget for c in pushing))
 
 
 def estimate_error(trace: Trace, estimates: list, t0: float, t1: float) -> tuple[float, float]:
@@ -517,16 +515,26 @@ def daemon_process(vehicle_url: str, start_map: EllipsoidSet | None, workdir: Pa
 
 
 def commands_in_tlog(tlog: Path, component: int = 191) -> list:
-    """The daemon's acceleration setpoints in its tlog as SentCommands (neither the demand nor a brake over
-    the filter's time budget can be told there)."""
+    """The daemon's acceleration setpoints in its tlog as SentCommands (the demand is not there). A brake over the
+    filter's time budget is told by the safety-state text the daemon sent the ground stations just before it
+    (written to the tlog in the order sent): a command is marked while the last one said the filter was too slow.
+    The daemon's own brakes when no decision came in time at all (decision_overruns) send no text: they count."""
     from pymavlink import mavutil
 
+    too_slow_text = telemetry.transition_text(
+        Transition(SafetyState.FILTERING, SafetyState.DEGRADED, f"filter {FILTER_TOO_SLOW}: braking")).text
+    state_texts = tuple(f"SafeSplat {s.value}:" for s in SafetyState)
     wall_to_mono = time.monotonic() - time.time()
-    out = []
+    out, too_slow = [], False
     reader = mavutil.mavlink_connection(str(tlog), dialect="common")
-    while (m := reader.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
-        if m.get_srcComponent() == component:
-            out.append(SentCommand(m._timestamp + wall_to_mono, np.array([m.afx, m.afy, m.afz])))
+    while (m := reader.recv_match(type=["SET_POSITION_TARGET_LOCAL_NED", "STATUSTEXT"])) is not None:
+        if m.get_srcComponent() != component:
+            continue
+        if m.get_type() == "STATUSTEXT":
+            if m.text.startswith(state_texts):
+                too_slow = m.text == too_slow_text
+            continue
+        out.append(SentCommand(m._timestamp + wall_to_mono, np.array([m.afx, m.afy, m.afz]), over_budget=too_slow))
     return out
 
 

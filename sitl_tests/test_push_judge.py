@@ -94,8 +94,38 @@ def test_brakes_over_the_filter_time_budget_are_counted_apart_from_the_control_l
     same = judge(case, _hover_at(2.68, t), pilot, law, robot_radius_m=0.25, epsilon_m=0.05)
     assert same.over_budget_brakes == 0 and math.isclose(same.sign_changes_per_s, 2 * 17 / 17.0), same.line()
     assert same.oscillates(), same.line()
-    # From a tlog, where a brake over the budget cannot be told apart: every flip counts, and the line says so.
-    untold = [c._replace(over_budget=None) for c in starved]
-    tlog = judge(case, _hover_at(2.68, t), pilot, untold, robot_radius_m=0.25, epsilon_m=0.05)
-    assert tlog.over_budget_brakes is None and tlog.sign_changes_per_s == same.sign_changes_per_s, tlog.line()
-    assert "not told apart" in tlog.line()
+
+
+def test_in_a_tlog_the_brakes_after_a_too_slow_text_are_marked_and_nothing_else(tmp_path):
+    """A tlog as the daemon writes it (companion.link.tlog): its setpoints (191), its safety-state texts, another
+    STATUSTEXT of its own, and a ground station's setpoint, which is not the daemon's."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from companion.control import telemetry
+    from companion.control.safety_state import FILTER_TOO_SLOW, SafetyState, Transition
+    from companion.link.tlog import TlogWriter
+    from sitl_tests.push_flights import commands_in_tlog
+
+    daemon, gcs = mavlink.MAVLink(None, srcSystem=1, srcComponent=191), mavlink.MAVLink(None, srcSystem=255,
+                                                                                          srcComponent=190)
+
+    def setpoint(ax):
+        return mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, ax, 0, 0, 0, 0)
+
+    def state(new, reason):
+        return telemetry.transition_text(Transition(SafetyState.FILTERING, new, reason))
+
+    sequence = [(daemon, setpoint(1.0)), (daemon, state(SafetyState.DEGRADED, f"filter {FILTER_TOO_SLOW}: braking")),
+                (daemon, setpoint(-2.0)), (gcs, setpoint(9.0)), (daemon, telemetry.statustext("SafeSplat refused x", 4)),
+                (daemon, setpoint(-1.5)), (daemon, state(SafetyState.FILTERING, "filtering setpoints")),
+                (daemon, setpoint(1.0)), (daemon, state(SafetyState.DEGRADED, "filter could not decide: braking")),
+                (daemon, setpoint(-3.0))]
+    path = tmp_path / "daemon.tlog"
+    w = TlogWriter(path)
+    for k, (mav, msg) in enumerate(sequence):
+        w.write(msg.pack(mav), t_unix_s=1.7e9 + 0.01 * k)
+    w.close()
+    got = commands_in_tlog(path)
+    assert [c.u_ned[0] for c in got] == [1.0, -2.0, -1.5, 1.0, -3.0]
+    assert [c.over_budget for c in got] == [False, True, True, False, False]
+    assert all(np.diff([c.t_s for c in got]) > 0)

@@ -10,7 +10,7 @@ from companion.control.core import ControlCore, ControlGains
 from companion.control.safety_state import SafetyState, SafetyStateMachine
 from companion.control.setpoints import ACCEL_ONLY_MASK
 from companion.control.state_intake import StateIntake, euler_to_quat_wxyz
-from filter import FilterConfig, FilterResult, SafetyFilter
+from filter import STATUS_OVER_BUDGET, FilterConfig, FilterResult, SafetyFilter
 
 from .maps import combine, wall
 
@@ -151,8 +151,21 @@ def test_filter_error_degrades_to_braking_and_never_passes_the_command(monkeypat
 
     monkeypatch.setattr(core.filter, "filter", broken)
     cmd, _ = core.on_setpoint(accel((4.0, 0, 0)), 0.0)
-    assert cmd.state is SafetyState.DEGRADED
+    assert cmd.state is SafetyState.DEGRADED and "filter could not decide" in cmd.transition.reason
     assert cmd.u_ned[0] == pytest.approx(-2.0)  # -k v, not the 4 m/s^2 asked for
+
+
+def test_a_filter_over_its_time_budget_degrades_to_braking_and_says_it_was_too_slow(monkeypatch):
+    core = _core()
+    core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
+    monkeypatch.setattr(core.filter, "filter", lambda p, v, u, d=None, resting=True: core.filter.brake(
+        v, STATUS_OVER_BUDGET))
+    cmd, _ = core.on_setpoint(accel((4.0, 0, 0)), 0.0)
+    assert cmd.state is SafetyState.DEGRADED and cmd.transition.reason == "filter too slow: braking"
+    assert cmd.u_ned[0] == pytest.approx(-2.0)
+    monkeypatch.undo()
+    cmd = core.tick(0.02)  # the next step decides: filtering again
+    assert cmd.state is SafetyState.FILTERING and cmd.transition.reason == "filtering setpoints"
 
 
 def test_velocity_setpoint_is_reconverted_with_the_newest_state_every_tick():

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from companion.control.safety_state import SafetyInputs, SafetyState, SafetyStateMachine
+from companion.control.safety_state import FILTER_FAILED, FILTER_TOO_SLOW, SafetyInputs, SafetyState, SafetyStateMachine
 
 
 def _sm():
@@ -32,7 +32,8 @@ def test_starts_idle_and_filters_once_everything_is_fresh():
         (dict(odometry_age_s=0.5), "odometry stale"),
         (dict(odometry_age_s=1.6), "odometry stale"),  # within the 1.5 s brake window past the timeout
         (dict(map_ready=False), "no map"),
-        (dict(filter_error=True), "filter could not decide"),
+        (dict(filter_error=FILTER_FAILED), "filter could not decide"),
+        (dict(filter_error=FILTER_TOO_SLOW), "filter too slow"),
     ],
 )
 def test_missing_inputs_degrade_to_braking(kw, reason):

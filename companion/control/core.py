@@ -15,10 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from filter import FilterResult, SafetyFilter
+from filter import STATUS_OVER_BUDGET, FilterResult, SafetyFilter
 from filter.actuation import ActuationModel, StatePredictor
 
-from companion.control.safety_state import SafetyInputs, SafetyState, SafetyStateMachine, Transition
+from companion.control.safety_state import (FILTER_FAILED, FILTER_TOO_SLOW, SafetyInputs, SafetyState,
+                                            SafetyStateMachine, Transition)
 from companion.control.setpoints import Demand, demand_from_local_setpoint, local_setpoint_kind
 from companion.control.speed_governor import SpeedGovernor
 from companion.control.state_intake import StateIntake
@@ -191,7 +192,11 @@ class ControlCore:
                         self.filter.forget_sides()
                     result = self.filter.filter(p, v, u_des, d, resting)
             # The filter braking for "cannot stop before the barrier" is a decision, not an error.
-            error = result is None or (result.status.startswith("braking") and "cannot stop" not in result.status)
+            error = ""
+            if result is not None and result.status == STATUS_OVER_BUDGET:
+                error = FILTER_TOO_SLOW
+            elif result is None or (result.status.startswith("braking") and "cannot stop" not in result.status):
+                error = FILTER_FAILED
             inputs = SafetyInputs(inputs.filter_enabled, inputs.setpoint_age_s, inputs.odometry_age_s,
                                   inputs.map_ready, filter_error=error)
         transition = self.machine.step(inputs)

@@ -10,7 +10,7 @@ States and what the daemon sends to the vehicle while in them:
 |              | longer than that window                                           |                                 |
 | filtering    | setpoints fresh, odometry fresh, a map, the filter deciding       | filtered setpoints              |
 | degraded     | setpoints fresh but odometry stale (for up to `brake_hover_s`),   | braking setpoints u = -k v      |
-|              | no map, or the filter errored                                     | (v propagated while blind)      |
+|              | no map, or the filter could not decide (too slow, or it failed)   | (v propagated while blind)      |
 | braking      | the setpoint stream stopped less than `brake_hover_s` ago         | braking setpoints u = -k v      |
 
 Transitions are evaluated on every safety tick from `SafetyInputs`; each change is returned as a
@@ -50,6 +50,12 @@ class SafetyState(str, enum.Enum):
         return self in (SafetyState.DEGRADED, SafetyState.BRAKING)
 
 
+#: SafetyInputs.filter_error: the step ran over the filter's time budget (the host is too slow for the map), or
+#: it failed (bad input, a solver failure).
+FILTER_TOO_SLOW = "too slow"
+FILTER_FAILED = "could not decide"
+
+
 @dataclass(frozen=True)
 class SafetyInputs:
     """What the state machine looks at, ages in seconds (math.inf: never received)."""
@@ -58,7 +64,7 @@ class SafetyInputs:
     setpoint_age_s: float
     odometry_age_s: float
     map_ready: bool
-    filter_error: bool = False
+    filter_error: str = ""  # why the filter could not decide: FILTER_TOO_SLOW or FILTER_FAILED ("": it decided)
 
 
 @dataclass(frozen=True)
@@ -107,5 +113,5 @@ class SafetyStateMachine:
         if not i.map_ready:
             return SafetyState.DEGRADED, "no map: braking"
         if i.filter_error:
-            return SafetyState.DEGRADED, "filter could not decide: braking"
+            return SafetyState.DEGRADED, f"filter {i.filter_error}: braking"
         return SafetyState.FILTERING, "filtering setpoints"
