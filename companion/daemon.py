@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import structlog
 from pymavlink.dialects.v20 import common as mavlink
 
-from filter import EllipsoidSet, SafetyFilter
+from filter import STATUS_OVER_BUDGET, EllipsoidSet, SafetyFilter
 
 from companion.config import DaemonConfig
 from companion.control import telemetry
@@ -104,6 +104,7 @@ class DaemonCounters:
     setpoints_modified: int = 0  # commands sent that differ from the pilot's demand
     stale_setpoints: int = 0  # setpoints dropped: older than control.setpoint_timeout_s when taken
     decision_overruns: int = 0  # ticks that braked: no decision within the budget, or it failed
+    filter_too_slow: int = 0  # commands that braked: the filter step ran over filter.time_budget_s
     recoveries: int = 0  # commands that brought the vehicle back through a surface it had crossed (filter)
     loop_late_max_ms: float = 0.0  # the latest the loop watch's timer fired (LOOP_PROBE_S), ms
     loop_blocks: int = 0  # loop watch timers that fired LOOP_BLOCK_S late or later
@@ -370,8 +371,10 @@ class Daemon:
         if cmd.u_ned is None:
             return
         self.counters.setpoints_modified += cmd.changed
-        if cmd.result is not None and cmd.result.status.startswith("recovering"):
-            self._recovering(cmd.result.status)
+        status = cmd.result.status if cmd.result is not None else ""
+        if status.startswith("recovering"):
+            self._recovering(status)
+        self.counters.filter_too_slow += status == STATUS_OVER_BUDGET
         sp = acceleration_setpoint(cmd.u_ned, cmd.demand, self._time_boot_ms(), *self._target_autopilot())
         self._send_own(sp, VEHICLE)
         self.counters.commands_sent += 1

@@ -418,3 +418,28 @@ def test_the_daemon_counts_a_recovery_and_tells_the_ground_station():
     assert daemon.counters.recoveries == 2
     texts = [m.text for m, name in sent if m.get_type() == "STATUSTEXT" and "crossed a surface" in m.text]
     assert len(texts) == 1 and all(name == "gcs" for m, name in sent if m.get_type() == "STATUSTEXT")
+
+
+def test_the_daemon_counts_filter_steps_over_the_time_budget_and_says_the_filter_is_too_slow(monkeypatch):
+    from companion.config import config_from_dict
+    from companion.daemon import Daemon
+
+    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14983"},
+                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14982"}]})
+    daemon = Daemon(cfg, combine(wall(2.0, (-1, 1), (-2, 0))))
+    daemon.core.map_ready = True
+    sent = []
+    daemon._send_own = lambda msg, name: sent.append((msg, name))
+    t = daemon.clock()
+    daemon.core.intake.update(odometry((0.0, 0, -1), (1.0, 0, 0)), t)
+    daemon.core.on_setpoint(accel((2.0, 0, 0)), t)
+    daemon._apply(daemon.core.tick(t))
+    monkeypatch.setattr(daemon.core.filter, "filter", lambda p, v, u, d=None, resting=True: daemon.core.filter.brake(
+        v, STATUS_OVER_BUDGET))
+    for k in (1, 2):
+        daemon._apply(daemon.core.tick(t + 0.02 * k))
+    assert daemon.counters.filter_too_slow == 2 and daemon.counters_snapshot()["daemon"]["filter_too_slow"] == 2
+    texts = [m.text for m, name in sent if m.get_type() == "STATUSTEXT"]
+    assert texts[-1] == "SafeSplat degraded: filter too slow: braking", texts
+    setpoints = [m for m, name in sent if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    assert len(setpoints) == 3 and setpoints[-1].afx < 0  # braking against the 1 m/s, not the 2 m/s^2 asked for
