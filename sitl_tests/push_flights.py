@@ -517,7 +517,8 @@ def daemon_process(vehicle_url: str, start_map: EllipsoidSet | None, workdir: Pa
 def commands_in_tlog(tlog: Path, component: int = 191) -> list:
     """The daemon's acceleration setpoints in its tlog as SentCommands (the demand is not there). A brake over the
     filter's time budget is told by the safety-state text the daemon sent the ground stations just before it
-    (written to the tlog in the order sent): a command is marked while the last one said the filter was too slow.
+    (written to the tlog in the order sent): a command is marked while the last one said the filter was too slow
+    (a degraded state that changes its reason sends no new text, so its brakes stay marked until the next change).
     The daemon's own brakes when no decision came in time at all (decision_overruns) send no text: they count."""
     from pymavlink import mavutil
 

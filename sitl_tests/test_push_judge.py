@@ -59,7 +59,8 @@ def test_a_swing_at_the_wall_or_a_flipping_command_is_a_limit_cycle_and_a_held_v
     case = CASES["wall_0"]
     t = np.arange(0.0, 20.0, 0.01)
     pilot = PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0, t_end=19.0)
-    steady = [SentCommand(tk, np.array([-0.3, 0.0, 0.0]), np.array([9.0, 0.0, 0.0])) for tk in np.arange(2.0, 19.0, 0.05)]
+    steady = [SentCommand(tk, np.array([-0.3, 0.0, 0.0]), np.array([9.0, 0.0, 0.0]))
+              for tk in np.arange(2.0, 19.0, 0.05)]
     held = judge(case, _hover_at(2.68, t), pilot, steady, robot_radius_m=0.25, epsilon_m=0.05)
     assert not held.oscillates(), held.line()
     # +-8 cm at 0.5 Hz: +-0.25 m/s, 0.23 m/s averaged over 0.5 s.
@@ -115,11 +116,12 @@ def test_in_a_tlog_the_brakes_after_a_too_slow_text_are_marked_and_nothing_else(
     def state(new, reason):
         return telemetry.transition_text(Transition(SafetyState.FILTERING, new, reason))
 
-    sequence = [(daemon, setpoint(1.0)), (daemon, state(SafetyState.DEGRADED, f"filter {FILTER_TOO_SLOW}: braking")),
-                (daemon, setpoint(-2.0)), (gcs, setpoint(9.0)), (daemon, telemetry.statustext("SafeSplat refused x", 4)),
-                (daemon, setpoint(-1.5)), (daemon, state(SafetyState.FILTERING, "filtering setpoints")),
-                (daemon, setpoint(1.0)), (daemon, state(SafetyState.DEGRADED, "filter could not decide: braking")),
-                (daemon, setpoint(-3.0))]
+    sequence = [(daemon, setpoint(1.0)),
+                (daemon, state(SafetyState.DEGRADED, f"filter {FILTER_TOO_SLOW}: braking")),
+                (daemon, setpoint(-2.0)), (gcs, setpoint(9.0)),
+                (daemon, telemetry.statustext("SafeSplat refused x", 4)), (daemon, setpoint(-1.5)),
+                (daemon, state(SafetyState.FILTERING, "filtering setpoints")), (daemon, setpoint(1.0)),
+                (daemon, state(SafetyState.DEGRADED, "filter could not decide: braking")), (daemon, setpoint(-3.0))]
     path = tmp_path / "daemon.tlog"
     w = TlogWriter(path)
     for k, (mav, msg) in enumerate(sequence):

@@ -89,6 +89,26 @@ def _core(emap=None):
     return core
 
 
+def _daemon_config(vehicle_port: int):
+    """A daemon's config: the vehicle on udpin vehicle_port, one ground station "gcs" on the port below it."""
+    from companion.config import config_from_dict
+
+    return config_from_dict({"vehicle": {"url": f"udpin:127.0.0.1:{vehicle_port}"},
+                             "ground_stations": [{"name": "gcs", "url": f"udpin:127.0.0.1:{vehicle_port - 1}"}]})
+
+
+def _daemon_at_a_wall(vehicle_port: int):
+    """A daemon (not started) with a wall 2 m north in its map, and the list its own messages go to instead of
+    the links: (message, endpoint name)."""
+    from companion.daemon import Daemon
+
+    daemon = Daemon(_daemon_config(vehicle_port), combine(wall(2.0, (-1, 1), (-2, 0))))
+    daemon.core.map_ready = True
+    sent = []
+    daemon._send_own = lambda msg, name: sent.append((msg, name))
+    return daemon, sent
+
+
 def test_far_from_obstacles_the_setpoint_goes_out_unchanged():
     core = _core()
     core.intake.update(odometry((-3, 0, -1), (0.5, 0, 0)), 0.0)
@@ -210,12 +230,10 @@ def test_daemon_counter_snapshot_has_every_link_and_stage():
 
 
 def test_a_frame_that_does_not_decode_is_dropped_unless_the_table_relays_its_id_undecoded(monkeypatch):
-    from companion.config import config_from_dict
     from companion.daemon import Daemon
     from companion.link.frames import FrameSplitter
 
-    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14995"},
-                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14994"}]})
+    cfg = _daemon_config(14995)
     daemon = Daemon(cfg, None)
     mav = mavlink.MAVLink(None, srcSystem=245, srcComponent=190)
     frame = FrameSplitter().feed(accel((3.0, 0, 0)).pack(mav), final=True)[0]
@@ -238,12 +256,10 @@ def test_a_frame_that_does_not_decode_is_dropped_unless_the_table_relays_its_id_
 
 def test_status_file_round_trip_through_safer_splat_status(tmp_path, capsys):
     from companion.cli import main
-    from companion.config import config_from_dict
     from companion.daemon import Daemon
     from companion.service.status_file import write_status
 
-    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14993"},
-                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14992"}]})
+    cfg = _daemon_config(14993)
     path = tmp_path / "status.json"
     write_status(str(path), {"state": "idle", **Daemon(cfg, None).counters_snapshot()})
     assert main(["status", str(path)]) == 0
@@ -257,12 +273,10 @@ def test_status_file_round_trip_through_safer_splat_status(tmp_path, capsys):
 def test_only_the_autopilot_gives_the_vehicle_state():
     """PX4 forwards a VIO's own ODOMETRY (another component, another frame) on the companion's link:
     the daemon must not take it, nor any other component's, as the vehicle's state."""
-    from companion.config import config_from_dict
     from companion.daemon import VEHICLE, Daemon
     from companion.link.frames import FrameSplitter
 
-    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14991"},
-                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14990"}]})
+    cfg = _daemon_config(14991)
     daemon = Daemon(cfg, None)
 
     def frame_from(compid, msg):
@@ -286,12 +300,10 @@ def test_a_setpoint_that_waited_longer_than_its_timeout_is_dropped_never_execute
     old demand as if it were fresh: it is dropped and counted; a fresh one is stored for the decision."""
     import asyncio
 
-    from companion.config import config_from_dict
     from companion.daemon import Daemon
     from companion.link.frames import FrameSplitter
 
-    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14989"},
-                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14988"}]})
+    cfg = _daemon_config(14989)
     daemon = Daemon(cfg, None)
     raw = accel((3.0, 0, 0)).pack(mavlink.MAVLink(None, srcSystem=245, srcComponent=190))
 
@@ -361,11 +373,9 @@ def test_a_decision_that_raises_brakes_the_vehicle_and_is_counted():
     command: the tick gets the braking command u = -k v, counted as an overrun."""
     import asyncio
 
-    from companion.config import config_from_dict
     from companion.daemon import Daemon
 
-    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14987"},
-                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14986"}]})
+    cfg = _daemon_config(14987)
     daemon = Daemon(cfg, None)
     daemon.core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), daemon.clock())
 
@@ -398,15 +408,7 @@ def test_an_estimator_reset_drops_the_record_of_sides():
 
 
 def test_the_daemon_counts_a_recovery_and_tells_the_ground_station():
-    from companion.config import config_from_dict
-    from companion.daemon import Daemon
-
-    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14985"},
-                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14984"}]})
-    daemon = Daemon(cfg, combine(wall(2.0, (-1, 1), (-2, 0))))
-    daemon.core.map_ready = True
-    sent = []
-    daemon._send_own = lambda msg, name: sent.append((msg, name))
+    daemon, sent = _daemon_at_a_wall(14985)
     t = daemon.clock()
     daemon.core.intake.update(odometry((1.5, 0, -1), (0, 0, 0)), t)
     daemon.core.on_setpoint(accel((0.0, 0, 0)), t)
@@ -421,15 +423,7 @@ def test_the_daemon_counts_a_recovery_and_tells_the_ground_station():
 
 
 def test_the_daemon_counts_filter_steps_over_the_time_budget_and_says_the_filter_is_too_slow(monkeypatch):
-    from companion.config import config_from_dict
-    from companion.daemon import Daemon
-
-    cfg = config_from_dict({"vehicle": {"url": "udpin:127.0.0.1:14983"},
-                            "ground_stations": [{"name": "gcs", "url": "udpin:127.0.0.1:14982"}]})
-    daemon = Daemon(cfg, combine(wall(2.0, (-1, 1), (-2, 0))))
-    daemon.core.map_ready = True
-    sent = []
-    daemon._send_own = lambda msg, name: sent.append((msg, name))
+    daemon, sent = _daemon_at_a_wall(14983)
     t = daemon.clock()
     daemon.core.intake.update(odometry((0.0, 0, -1), (1.0, 0, 0)), t)
     daemon.core.on_setpoint(accel((2.0, 0, 0)), t)
