@@ -5,7 +5,7 @@ Pure numerical code: numpy, scipy and piqp only; no I/O.
 
 from . import distance
 from .ellipsoids import EllipsoidSet, SanitiseReport
-from .safety_filter import STATUS_OVER_BUDGET, VARIANTS, FilterConfig, FilterResult, SafetyFilter
+from .safety_filter import STATUS_OVER_BUDGET, VARIANTS, FilterConfig, FilterResult, SafetyFilter, error_margin_m
 
 __all__ = ["EllipsoidSet", "FilterConfig", "FilterResult", "STATUS_OVER_BUDGET", "SafetyFilter", "SanitiseReport",
-           "VARIANTS", "distance"]
+           "VARIANTS", "distance", "error_margin_m"]

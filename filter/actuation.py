@@ -122,6 +122,11 @@ class StatePredictor:
         self.observer_baseline_s = observer_baseline_s
         #: The estimated extra acceleration d, m/s^2 NED (zero without the observer).
         self.disturbance = np.zeros(3)
+        #: The observer's last sample less the estimate before it (m/s^2 NED): what neither the model nor d
+        #: explains over the last interval, and that interval's length (s); NaN before the first sample.
+        self.residual = np.full(3, np.nan)
+        self.residual_span_s = math.nan
+        self.samples = 0  # observer samples taken
         self._measured: deque[tuple[float, np.ndarray]] = deque()
         self._step = _AxisStep(model, step_s)
         k = model.drag_per_s
@@ -218,6 +223,8 @@ class StatePredictor:
             t += h
         k = self.model.drag_per_s
         sample = (v - vm) / ((1.0 - math.exp(-k * span)) / k if k > 0 else span)  # a constant d, through the drag
+        self.residual, self.residual_span_s = sample - self.disturbance, span
+        self.samples += 1
         w = min(span / T, 1.0)
         lim = self.observer_limit_mps2
         self.disturbance = np.clip(self.disturbance + w * (sample - self.disturbance), -lim, lim)

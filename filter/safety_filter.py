@@ -198,9 +198,19 @@ class FilterConfig:
     @property
     def robust_margin_m(self) -> float:
         """The room the barrier keeps for the tracking and estimate errors, m (see the fields)."""
-        k = self.alpha * self.beta
-        return (self.tracking_error_mps2 + (self.alpha + self.beta) * self.estimate_velocity_error_mps) / k \
-            + self.estimate_error_m
+        return error_margin_m(self.alpha, self.beta, self.tracking_error_mps2, self.estimate_error_m,
+                              self.estimate_velocity_error_mps)
+
+
+def error_margin_m(alpha: float, beta: float, tracking_error_mps2: float = 0.0, position_error_m: float = 0.0,
+                   velocity_error_mps: float = 0.0) -> float:
+    """The room (m) the barrier keeps for bounded errors: an acceleration error delta (m/s^2), a position error
+    E_p (m) and a velocity error E_v (m/s) of the estimate, each along a surface's normal (FilterConfig's fields):
+
+        delta / (alpha beta) + E_p + (alpha + beta) E_v / (alpha beta).
+    """
+    k = alpha * beta
+    return (tracking_error_mps2 + (alpha + beta) * velocity_error_mps) / k + position_error_m
 
 
 @dataclass
@@ -377,7 +387,8 @@ class SafetyFilter:
         """Build the new map's index, then swap it in with one reference assignment."""
         self._map = _PreparedMap(ellipsoids, self.config, self.robot)
 
-    def filter(self, position_ned, velocity_ned, u_des, disturbance_ned=None, resting: bool = True) -> FilterResult:
+    def filter(self, position_ned, velocity_ned, u_des, disturbance_ned=None, resting: bool = True,
+               margin_m: float = 0.0) -> FilterResult:
         """Filter the desired acceleration u_des (m/s^2 NED) at position (m) and velocity (m/s) NED.
 
         disturbance_ned (m/s^2 NED, optional): an acceleration the vehicle gets besides the command (an
@@ -387,7 +398,13 @@ class SafetyFilter:
 
         resting: the vehicle may be resting on a surface (landed, taking off or landing, or not known):
         the push-out of recover_inside_barrier then skips what it rests on. False (PX4 says it is in the
-        air): the floor pushes out like any surface."""
+        air): the floor pushes out like any surface.
+
+        margin_m (m, >= 0): room the barrier keeps this step beyond the configured margins (an estimate
+        worse than configured, `error_margin_m` of its bounds): the robot is inflated by it, in the filter
+        frame by stretch x margin_m, which covers a world-frame offset of margin_m in every direction. The
+        rows, the pruning balls and the stopping check all take the inflated robot, so every dropped row is
+        still certified; the "cannot stop" check keeps measuring to the robot inflated by eps only."""
         p = np.asarray(position_ned, dtype=np.float64).reshape(-1)
         v = np.asarray(velocity_ned, dtype=np.float64).reshape(-1)
         ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
@@ -399,10 +416,13 @@ class SafetyFilter:
         d = np.zeros(3) if disturbance_ned is None else np.asarray(disturbance_ned, dtype=np.float64).reshape(-1)
         if d.shape != (3,) or not np.isfinite(d).all() or np.abs(d).max() > self.config.accel_limit_mps2:
             return self.brake(v, "braking: non-finite or out-of-box disturbance")
+        if not (isinstance(margin_m, (int, float)) and math.isfinite(margin_m) and margin_m >= 0.0):
+            return self.brake(v, "braking: non-finite or negative margin")
         try:
             m = self._map
             warm = self._warm[1:] if self._warm is not None and self._warm[0] is m else None
-            step = _Step(self, m, p, v, ud, d, time.perf_counter() + self.config.time_budget_s, resting)
+            step = _Step(self, m, p, v, ud, d, time.perf_counter() + self.config.time_budget_s, resting,
+                         float(margin_m))
             result = step.run(warm)
             if result.status in ("filtered", "relaxed", "unchanged", "clipped"):
                 self._warm = (m, step.binding(result), result.u)
@@ -438,8 +458,10 @@ class _Step:
     """One filter step: the state in the filter frame, the rows evaluated so far, and the solve."""
 
     def __init__(self, sf: SafetyFilter, m: _PreparedMap, p: np.ndarray, v: np.ndarray, ud: np.ndarray,
-                 d: np.ndarray, deadline_s: float = math.inf, resting: bool = True):
+                 d: np.ndarray, deadline_s: float = math.inf, resting: bool = True, margin_m: float = 0.0):
         self.sf, self.m, self.c, self.robot = sf, m, sf.config, sf.robot
+        #: The robot's radius in the filter frame this step: the configured one inflated by margin_m.
+        self.rho = sf.robot.rho + sf.robot.stretch * margin_m
         self.deadline_s = deadline_s
         self._last_check_s = time.perf_counter()
         self._longest_piece_s = 0.0  # the longest work between two deadline checks so far, s
@@ -503,7 +525,7 @@ class _Step:
             # Last step's binding rows, plus what meets the ball of last step's command (where this
             # step's answer usually lands), evaluated in one batch.
             warm_active, u_last = warm
-            centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last) + self.d_f, robot.rho,
+            centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last) + self.d_f, self.rho,
                                         c.alpha, c.beta)
             self.evaluate(self.near(centre, radius))
             self.evaluate(warm_active)
@@ -516,7 +538,7 @@ class _Step:
                 if failed:
                     return self.sf.brake(self.v, f"braking: {failed}")
             if every is None:
-                centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u) + self.d_f, robot.rho,
+                centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u) + self.d_f, self.rho,
                                             c.alpha, c.beta)
                 cand = self.near(centre, radius)
             else:
@@ -529,7 +551,7 @@ class _Step:
         if every is not None:
             return self.solve_all(every)
         u_max_filter = robot.stretch * math.sqrt(3.0) * c.accel_limit_mps2 + float(np.linalg.norm(self.d_f))
-        centre, radius = static_ball(self.p_f, self.v_f, u_max_filter, robot.rho, c.alpha, c.beta)
+        centre, radius = static_ball(self.p_f, self.v_f, u_max_filter, self.rho, c.alpha, c.beta)
         return self.solve_all(m.index.query(centre, radius))
 
     def violated_rows(self, cand: np.ndarray, centre: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -584,7 +606,7 @@ class _Step:
             dist = self.m.curvature(new, self.p_f, self.v_f)
             a_world = self.robot.rows_to_world(dist.grad)
             support = self.supports(new, a_world)
-            rows = cbf_rows(dist, self.v_f, self.robot.rho, c.alpha, c.beta, c.recover_inside_barrier,
+            rows = cbf_rows(dist, self.v_f, self.rho, c.alpha, c.beta, c.recover_inside_barrier,
                             c.push_out_limit_mps2, support if self.resting else None)
             if self.d.any():  # the rows hold for the vehicle's acceleration u + d: a (u + d) >= b
                 rows = rows._replace(b=rows.b - a_world @ self.d)
@@ -676,7 +698,7 @@ class _Step:
         side, whose barrier the robot is inside (h < 0, exact) and which is not the surface a resting robot
         rests on has been crossed; the direction back is the sum of their recorded normals."""
         m, robot = self.m, self.robot
-        reach = robot.rho + SIDE_RECORD_M
+        reach = self.rho + SIDE_RECORD_M
         if m.index is not None:
             idx = self.near(self.p_f, reach)
         else:
@@ -688,7 +710,7 @@ class _Step:
         normal = m.rot[idx, :, 2]
         offset = np.einsum("ki,ki->k", normal, self.p_f - m.means[idx])
         side = np.where(offset >= 0, 1, -1).astype(np.int8)
-        clear = np.abs(offset) - m.axes[idx, 2] >= robot.rho
+        clear = np.abs(offset) - m.axes[idx, 2] >= self.rho
         m.sides[idx[clear]] = side[clear]
         recorded = m.sides[idx]
         suspect = ~clear & (recorded != 0) & (recorded != side)
@@ -744,13 +766,13 @@ class _Step:
         tol = c.stop_speed_tolerance_mps * robot.min_stretch
         if speed <= tol:
             return False
-        reach = robot.rho + (speed * speed - tol * tol) / (2.0 * a_brake)
+        reach = self.rho + (speed * speed - tol * tol) / (2.0 * a_brake)
         # Nearest first, in balls of doubling radius up to the reach: the obstacle that cannot be
         # stopped short of is usually in the first. Each ball's newcomers are tested in chunks with the
         # deadline checked between them, so no piece of the work is long (at a huge speed every
         # ellipsoid of a large map is within reach).
         seen = np.zeros(m.n, dtype=bool)
-        radius = robot.rho + 0.5
+        radius = self.rho + 0.5
         while True:
             radius = min(radius, reach)
             idx = np.arange(m.n) if m.index is None else self.near(self.p_f, radius)
