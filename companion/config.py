@@ -31,7 +31,7 @@ from pydantic import BeforeValidator, Field, PlainValidator, TypeAdapter, Valida
 
 from filter import FilterConfig
 
-from companion.control.settings import ControlConfig, PolicyConfig, UnseenSpaceConfig
+from companion.control.settings import ControlConfig, EstimateConfig, ModelWatchConfig, PolicyConfig, UnseenSpaceConfig
 from companion.link.settings import (KEY_SOURCES, CompanionConfig, GroundStationConfig, SigningConfig, VehicleConfig,
                                      named_stations)
 from companion.link.url import LinkUrl
@@ -121,6 +121,8 @@ class DaemonConfig:
     sensors: Section[SensorsConfig] = Field(default_factory=SensorsConfig)
     mapping: Section[MappingConfig] = Field(default_factory=MappingConfig)
     unseen_space: Section[UnseenSpaceConfig] = Field(default_factory=UnseenSpaceConfig)
+    estimate: Section[EstimateConfig] = Field(default_factory=EstimateConfig)
+    model_watch: Section[ModelWatchConfig] = Field(default_factory=ModelWatchConfig)
 
     def __post_init__(self):
         _check_cross_fields(self)

@@ -54,8 +54,11 @@ from filter import STATUS_OVER_BUDGET, EllipsoidSet, SafetyFilter
 from companion.config import DaemonConfig
 from companion.control import telemetry
 from companion.control.core import Command, ControlCore, ControlGains, state_predictor
+from companion.control.estimate_guard import EstimateGuard
 from companion.control.gcs_policy import Action, Context, undecoded_verdict, verdict
 from companion.control.global_frame import GlobalReference, local_from_global
+from companion.control.model_watch import TEXT as MODEL_WATCH_TEXT
+from companion.control.model_watch import ModelWatch
 from companion.control.refusals import refusal_answer
 from companion.control.safety_state import SafetyStateMachine
 from companion.control.setpoints import acceleration_setpoint
@@ -150,6 +153,11 @@ class Daemon:
             predictor=state_predictor(c),
             odometry_latency_s=c.odometry_latency_s,
             unseen=self.unseen,
+            estimate=EstimateGuard(cfg.estimate.sigmas, cfg.estimate.max_margin_m, cfg.estimate.creep_speed_mps,
+                                   cfg.estimate.unreported, cfg.estimate.report_timeout_s, f.alpha, f.beta,
+                                   f.estimate_error_m, f.estimate_velocity_error_mps),
+            model_watch=ModelWatch(f.tracking_error_mps2, cfg.model_watch.window_s, cfg.model_watch.widen_margin_m,
+                                   cfg.model_watch.speed_limit_mps) if cfg.model_watch.enabled else None,
         )
         self.core.map_ready = start_map is not None
         self.gcs_names = [g.name for g in cfg.ground_stations]
@@ -180,8 +188,10 @@ class Daemon:
         self.perception = Perception(cfg, self.update_map, clock, self.vehicle_free_m)
         self.unseen.expect_record = self.perception.enabled and no_depth_report(self.perception.sources) is None
         self._unseen_said = None  # the guard state last announced
-        if (c.speed_governor and self.perception.enabled) or u.mode != "ignore":
-            self.core.governor = SpeedGovernor(c.reveal_distance_m, f.robot_radius_m + f.epsilon_m, f.accel_limit_mps2,
+        self._estimate_said: str | None = None  # the estimate verdict's state last announced
+        self._model_watch_said = False
+        # The speed limits (unseen space, the estimate, the model watch, the map's lag) shape the demand through it.
+        self.core.governor = SpeedGovernor(c.reveal_distance_m, f.robot_radius_m + f.epsilon_m, f.accel_limit_mps2,
                                                c.speed_governor_gain_per_s, c.min_speed_limit_mps)
         if c.speed_governor and self.perception.enabled:
             self.core.map_lag_s = self.perception.map_lag_s
@@ -245,6 +255,8 @@ class Daemon:
         if kind in _STATE_MESSAGES:
             self.counters.state_messages += 1
             self.intake.update(msg, now)
+        if kind in ("ODOMETRY", "ESTIMATOR_STATUS"):
+            self.core.estimate.update(msg, now)
         elif kind in _GLOBAL_REFERENCE_MESSAGES:
             self.global_ref.update(msg)
         elif kind == "EXTENDED_SYS_STATE":
@@ -549,6 +561,7 @@ class Daemon:
             h_min = res.h_min if res is not None else float("nan")
             du = cmd.intervention_mps2 if cmd is not None else 0.0
             unseen = self._unseen_state()
+            self._announce_vehicle_watch()
             for m in telemetry.named_values(self._time_boot_ms(), h_min, du, self.safety_filter.map_size,
                                             self.clock() - self._map_time, unseen.code if unseen else math.nan):
                 for name in self.gcs_names:
@@ -570,6 +583,22 @@ class Daemon:
             self.say(state.text, "warning" if state is OUTSIDE else "info")
         return state
 
+    def _announce_vehicle_watch(self) -> None:
+        """Say each change of the estimate guard's verdict, and the model watch's latch once (logged too)."""
+        v = self.core.estimate_verdict
+        if v is not None and v.state != self._estimate_said:
+            self._estimate_said = v.state
+            log.info("estimate_guard", state=v.state, margin_m=round(v.margin_m, 3),
+                     position_sigma_m=v.position_sigma_m, velocity_sigma_mps=v.velocity_sigma_mps)
+            self.say(v.text, "info" if v.state == "trusted" else "warning")
+        watch = self.core.model_watch
+        if watch is not None and watch.latched and not self._model_watch_said:
+            self._model_watch_said = True
+            log.warning("model_watch_latched", excess_mps2=round(watch.excess_mps2, 3),
+                        tracking_error_mps2=watch.tracking_error_mps2, widen_margin_m=watch.widen_margin_m,
+                        speed_limit_mps=watch.speed_limit_mps)
+            self.say(MODEL_WATCH_TEXT, "critical")
+
     def counters_snapshot(self) -> dict:
         """Per-endpoint link counters, relay counters and the daemon's own, as plain dicts."""
         return {
@@ -583,6 +612,8 @@ class Daemon:
             "speed_governor": {"enabled": self.core.governor is not None, "limited_ticks": self.core.speed_limited,
                                "errors": self.core.governor_errors, "last_error": self.core.last_governor_error},
             "state_rejected": dict(self.intake.rejected),
+            "estimate": self._estimate_counters(),
+            "model_watch": self._model_watch_counters(),
             "global_reference": {"origin_known": self.global_ref.origin is not None,
                                  "home_known": self.global_ref.home_down_m is not None,
                                  "origin_changes": self.global_ref.origin_changes,
@@ -590,6 +621,18 @@ class Daemon:
             "signing": {name: sg.counters.as_dict() for name, sg in self.signing.items()},
             "perception": self.perception.counters(),
         }
+
+    def _estimate_counters(self) -> dict:
+        g, v = self.core.estimate, self.core.estimate_verdict
+        return {"state": None if v is None else v.state, "margin_m": None if v is None else round(v.margin_m, 4),
+                "reports": g.reports, "rejected": g.rejected}
+
+    def _model_watch_counters(self) -> dict:
+        w = self.core.model_watch
+        if w is None:
+            return {"enabled": False}
+        return {"enabled": True, "latched": w.latched, "samples": w.samples, "excess_mps2": round(w.excess_mps2, 4),
+                "excess_max_mps2": round(w.excess_max_mps2, 4)}
 
     async def _log_counters(self) -> None:
         while True:

@@ -318,6 +318,43 @@ unseen_space:
   # seen nothing within its range, or a dark or absorbing surface close by), 0..50.
   no_return_free_m: 0.0
 
+# The room the barrier keeps for the state estimate's error, from the uncertainty the vehicle reports with it
+# (companion.control.estimate_guard): ODOMETRY's position and velocity variances, ESTIMATOR_STATUS's position
+# accuracy. The robot is inflated by sigmas x (the largest position sigma + (alpha + beta) / (alpha beta) x
+# the largest velocity sigma), never less than filter.estimate_error_m / estimate_velocity_error_mps keep; in
+# the air that margin never shrinks until the vehicle has landed. An estimator's sigma is optimistic: PX4 SITL's
+# EKF2 on GPS reported 0.21 m and 0.10 m/s while it was up to 0.57 m and 0.76 m/s off the truth (README, 'Your
+# vehicle', says how to measure yours).
+estimate:
+  # Standard deviations of the reported uncertainty the barrier keeps room for, in (0, 10].
+  sigmas: 3.0
+  # A margin beyond this is an estimate too poor for the map: the margin is kept and the speed is held to
+  # creep_speed_mps (until landed). m, in (0, 10].
+  max_margin_m: 0.5
+  # The speed an uncertain or unreported estimate allows, m/s, in (0, 5].
+  creep_speed_mps: 0.3
+  # A vehicle that reports no uncertainty (NaN covariances, no ESTIMATOR_STATUS): creep (held to the creep
+  # speed; the filter's estimate_* keys are the only margin) or configured (those keys are trusted at full
+  # speed: for an estimate whose error was measured and configured there).
+  unreported: creep
+  # A report older than this is not used (the estimate is then unreported), s, in (0, 60].
+  report_timeout_s: 3.0
+
+# In flight, the vehicle against the actuation model the filter assumes (control.actuation_*;
+# companion.control.model_watch): the acceleration the model and the disturbance estimate do not explain,
+# its noise share taken out, over a window; when it exceeds filter.tracking_error_mps2 for a whole window
+# the watch latches until the daemon restarts: widen_margin_m more room, the speed held to speed_limit_mps,
+# one STATUSTEXT, counted.
+model_watch:
+  # true or false.
+  enabled: true
+  # The window, s, in [0.5, 60].
+  window_s: 2.0
+  # Room added once latched, m, in [0, 5].
+  widen_margin_m: 0.2
+  # The speed allowed once latched, m/s, in (0, 10].
+  speed_limit_mps: 1.0
+
 # Telemetry to the ground stations.
 telemetry:
   # Rate of NAMED_VALUE_FLOAT (h_min, intervention size, map size, map age), Hz, in (0, 50].

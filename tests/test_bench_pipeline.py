@@ -29,7 +29,7 @@ class _Core:
 
 
 class _Filter:
-    def filter(self, p, v, u, d=None, resting=True):
+    def filter(self, p, v, u, d=None, resting=True, margin=0.0):
         return SimpleNamespace(n_candidates=7)
 
 

@@ -166,7 +166,7 @@ def test_filter_error_degrades_to_braking_and_never_passes_the_command(monkeypat
     core = _core()
     core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
 
-    def broken(p, v, u, d=None, resting=True):
+    def broken(p, v, u, d=None, resting=True, margin=0.0):
         return FilterResult(np.zeros(3), True, NAN, 0, 0, "braking: filter error RuntimeError: injected")
 
     monkeypatch.setattr(core.filter, "filter", broken)
@@ -178,7 +178,7 @@ def test_filter_error_degrades_to_braking_and_never_passes_the_command(monkeypat
 def test_a_filter_over_its_time_budget_degrades_to_braking_and_says_it_was_too_slow(monkeypatch):
     core = _core()
     core.intake.update(odometry((0, 0, -1), (1.0, 0, 0)), 0.0)
-    monkeypatch.setattr(core.filter, "filter", lambda p, v, u, d=None, resting=True: core.filter.brake(
+    monkeypatch.setattr(core.filter, "filter", lambda p, v, u, d=None, resting=True, margin=0.0: core.filter.brake(
         v, STATUS_OVER_BUDGET))
     cmd, _ = core.on_setpoint(accel((4.0, 0, 0)), 0.0)
     assert cmd.state is SafetyState.DEGRADED and cmd.transition.reason == "filter too slow: braking"
@@ -428,7 +428,7 @@ def test_the_daemon_counts_filter_steps_over_the_time_budget_and_says_the_filter
     daemon.core.intake.update(odometry((0.0, 0, -1), (1.0, 0, 0)), t)
     daemon.core.on_setpoint(accel((2.0, 0, 0)), t)
     daemon._apply(daemon.core.tick(t))
-    monkeypatch.setattr(daemon.core.filter, "filter", lambda p, v, u, d=None, resting=True: daemon.core.filter.brake(
+    monkeypatch.setattr(daemon.core.filter, "filter", lambda p, v, u, d=None, resting=True, margin=0.0: daemon.core.filter.brake(
         v, STATUS_OVER_BUDGET))
     for k in (1, 2):
         daemon._apply(daemon.core.tick(t + 0.02 * k))

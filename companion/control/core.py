@@ -21,6 +21,8 @@ from filter.actuation import ActuationModel, StatePredictor
 from companion.control.safety_state import (FILTER_FAILED, FILTER_TOO_SLOW, SafetyInputs, SafetyState,
                                             SafetyStateMachine, Transition)
 from companion.control.setpoints import Demand, demand_from_local_setpoint, local_setpoint_kind
+from companion.control.estimate_guard import EstimateGuard, EstimateVerdict
+from companion.control.model_watch import ModelWatch
 from companion.control.speed_governor import SpeedGovernor
 from companion.control.state_intake import StateIntake
 
@@ -79,6 +81,10 @@ class ControlCore:
     demand is held to `companion.control.speed_governor`'s limit before the filter sees it. unseen
     (`companion.control.unseen_space.UnseenSpace`): outside observed space the limit is its creep speed (the
     governor shapes the demand to it; map_lag_s may then be None). `unseen_state` is its last verdict.
+    estimate (`companion.control.estimate_guard.EstimateGuard`): the filter keeps its margin for the estimate's
+    reported error, and its speed limit holds (`estimate_verdict`: the last). model_watch
+    (`companion.control.model_watch.ModelWatch`): fed the predictor's residuals; once latched, its margin and
+    speed limit hold too.
 
     predictor (filter.actuation.StatePredictor): every command sent is recorded in it (`sent`), and the filter
     decides on the state the command will meet when it starts to act (the measured state, taken
@@ -89,7 +95,7 @@ class ControlCore:
     def __init__(self, safety_filter: SafetyFilter, machine: SafetyStateMachine, intake: StateIntake,
                  gains: ControlGains, filter_enabled: bool = True, governor: SpeedGovernor | None = None,
                  map_lag_s=None, predictor: StatePredictor | None = None, odometry_latency_s: float = 0.0,
-                 unseen=None):
+                 unseen=None, estimate: EstimateGuard | None = None, model_watch: ModelWatch | None = None):
         self.filter = safety_filter
         self.machine = machine
         self.intake = intake
@@ -99,6 +105,10 @@ class ControlCore:
         self.map_lag_s = map_lag_s
         self.unseen = unseen
         self.unseen_state = None
+        self.estimate = estimate
+        self.estimate_verdict: EstimateVerdict | None = None  # the last tick's
+        self.model_watch = model_watch
+        self._watched = 0  # predictor.samples the model watch has seen
         self.predictor = predictor
         self.odometry_latency_s = odometry_latency_s
         self._observed_s = -math.inf  # arrival time of the last state the predictor's observer took
@@ -155,9 +165,17 @@ class ControlCore:
             if demand is not None:
                 u_des = demand.accel_ned
                 try:
-                    limit = math.inf
+                    limit, margin = math.inf, 0.0
+                    in_air = self.intake.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+                    if self.estimate is not None:
+                        self.estimate_verdict = self.estimate.verdict(now_s, in_air)
+                        margin += self.estimate_verdict.extra_margin_m
+                        limit = min(limit, self.estimate_verdict.speed_limit_mps)
+                    if self.model_watch is not None:
+                        margin += self.model_watch.extra_margin_m
+                        limit = min(limit, self.model_watch.limit_mps)
                     if self.governor is not None and self.map_lag_s is not None:
-                        limit = self.governor.limit_mps(self.map_lag_s(now_s))
+                        limit = min(limit, self.governor.limit_mps(self.map_lag_s(now_s), margin))
                     if self.unseen is not None:
                         self.unseen_state = self.unseen.state(vs.position_ned, vs.velocity_ned)
                         limit = min(limit, self.unseen.speed_limit_mps(self.unseen_state))
@@ -175,6 +193,7 @@ class ControlCore:
                         if received_s != self._observed_s:
                             self._observed_s = received_s
                             self.predictor.observe(t_state, v)
+                            self._watch(t_state)
                         p, v = self.predictor.predict(p, v, t_state, now_s)
                         d = self.predictor.disturbance
                         if local_setpoint_kind(setpoint.type_mask) != "acceleration_setpoint":
@@ -190,7 +209,7 @@ class ControlCore:
                         # The estimate jumped: which side of each surface it was on is not known any more.
                         self._resets_seen = self.intake.estimator_resets
                         self.filter.forget_sides()
-                    result = self.filter.filter(p, v, u_des, d, resting)
+                    result = self.filter.filter(p, v, u_des, d, resting, margin)
             # The filter braking for "cannot stop before the barrier" is a decision, not an error.
             error = ""
             if result is not None and result.status == STATUS_OVER_BUDGET:
@@ -206,6 +225,15 @@ class ControlCore:
         if state.sends_brake:
             return Command(state, self._brake(now_s), None, demand, result, transition, v_lim)
         return Command(state, result.u, demand.accel_ned, demand, result, transition, v_lim)
+
+    def _watch(self, t_state_s: float) -> None:
+        """Hand the model watch the predictor's newest residual, if it took a sample."""
+        pr, watch = self.predictor, self.model_watch
+        if watch is None or pr.samples == self._watched:
+            return
+        self._watched = pr.samples
+        sv = self.estimate_verdict.velocity_sigma_mps if self.estimate_verdict is not None else math.nan
+        watch.observe(t_state_s, pr.residual, pr.residual_span_s, sv)
 
     def _brake(self, now_s: float) -> np.ndarray:
         """u = -k v scaled into the acceleration box.

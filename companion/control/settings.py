@@ -72,3 +72,25 @@ class UnseenSpaceConfig:
     voxel_m: Real = num(0.1, 0.02, 1.0, unit="m")
     max_range_m: Real = num(4.0, 0.2, 50.0, unit="m")
     no_return_free_m: Real = num(0.0, 0.0, 50.0, unit="m")
+
+
+@section
+class EstimateConfig:
+    """The room the barrier keeps for the state estimate's error, from the uncertainty the vehicle reports
+    (companion.control.estimate_guard)."""
+
+    sigmas: Real = num(3.0, 0.0, 10.0, lo_open=True, unit="standard deviations")
+    max_margin_m: Real = num(0.5, 0.0, 10.0, lo_open=True, unit="m")
+    creep_speed_mps: Real = num(0.3, 0.0, 5.0, lo_open=True, unit="m/s")
+    unreported: Literal["creep", "configured"] = "creep"
+    report_timeout_s: Real = num(3.0, 0.0, 60.0, lo_open=True, unit="s")
+
+
+@section
+class ModelWatchConfig:
+    """In flight, the vehicle against its actuation model (companion.control.model_watch)."""
+
+    enabled: Bool = True
+    window_s: Real = num(2.0, 0.5, 60.0, unit="s")
+    widen_margin_m: Real = num(0.2, 0.0, 5.0, unit="m")
+    speed_limit_mps: Real = num(1.0, 0.0, 10.0, lo_open=True, unit="m/s")

@@ -43,10 +43,11 @@ class SpeedGovernor:
     gain_per_s: float
     min_speed_mps: float
 
-    def limit_mps(self, lag_s: float) -> float:
-        """v_lim for a mapping lag of lag_s seconds (negative counts as 0); an unknown (non-finite) lag
+    def limit_mps(self, lag_s: float, margin_m: float = 0.0) -> float:
+        """v_lim for a mapping lag of lag_s seconds (negative counts as 0), with margin_m (m) of room kept
+        beyond rho this step (the estimate's error: D - rho shrinks by it); an unknown (non-finite) lag
         gives the floor."""
-        room = self.reveal_distance_m - self.rho_m
+        room = self.reveal_distance_m - self.rho_m - margin_m
         if not math.isfinite(lag_s) or room <= 0:
             return self.min_speed_mps
         lag = max(lag_s, 0.0)
