@@ -17,8 +17,11 @@ offboard (PX4 holds). The cases (`CASES`):
 | corner | walls 3 m north and 3 m east | 6 m/s north-east into the corner |
 | ceiling | a ceiling 3 m above the ground | up at 6 m/s |
 | floor | the ground | down at 6 m/s |
+| wall_0_velocity | wall 3 m north | MAVSDK set_velocity_ned north at 3 m/s |
+| wall_0_position | the same | MAVSDK set_position_ned to a goal 10 m north, beyond the wall |
 
-The incidence cases fly at 2 m/s so that 30 s of sliding stays on a wall of reasonable size.
+The incidence cases fly at 2 m/s so that 30 s of sliding stays on a wall of reasonable size. The velocity and
+position cases send those setpoints for the push (the daemon converts them with its tracking law).
 
 `fly(case, vehicle)` returns a `PushResult`:
 - the minimum ground-truth clearance of the robot sphere (FilterConfig.robot_radius_m) to the true scene from
@@ -99,6 +102,7 @@ class PushCase:
     direction_ned: tuple[float, float, float]
     demand_mps: float
     splat_spacing_m: float = 0.03
+    setpoint: str = "acceleration"  # what the pilot pushes with: acceleration, velocity or position
 
     @property
     def direction(self) -> np.ndarray:
@@ -131,7 +135,11 @@ CASES: dict[str, PushCase] = {c.name: c for c in (
              (1.0, 1.0, 0.0), 6.0),
     PushCase("ceiling", (_FLOOR, _box((0.0, 0.0, -3.1), (6.0, 6.0, 0.2))), (0.0, 0.0, -1.0), 6.0),
     PushCase("floor", (_FLOOR,), (0.0, 0.0, 1.0), 6.0),
+    PushCase("wall_0_velocity", _WALL, (1.0, 0.0, 0.0), 3.0, setpoint="velocity"),
+    PushCase("wall_0_position", _WALL, (1.0, 0.0, 0.0), 0.0, setpoint="position"),
 )}
+#: How far beyond the hover point the position case's goal lies along the push, m (past the wall).
+POSITION_GOAL_M = 10.0
 
 
 # -- ground truth and the vehicle under test ------------------------------------------------------
@@ -243,7 +251,7 @@ async def pilot_push(url: str, case: PushCase, push_s: float = PUSH_S) -> PilotL
     """Fly `case` with MAVSDK connected at `url` (module docstring)."""
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
     from mavsdk.asyncio.plugins.action import ActionAsync
-    from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync
+    from mavsdk.asyncio.plugins.offboard import AccelerationNed, OffboardAsync, PositionNedYaw, VelocityNedYaw
     from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
     from .vehicle_testing import arm_and_start_offboard
@@ -294,7 +302,17 @@ async def pilot_push(url: str, case: PushCase, push_s: float = PUSH_S) -> PilotL
             d = case.direction
             across = np.abs(d) < 1e-9  # the axes the push does not use: held
             out.t_push = time.monotonic()
-            await fly(lambda: time.monotonic() - out.t_push > push_s, hover, case.demand_mps * d, across)
+            if case.setpoint == "acceleration":
+                await fly(lambda: time.monotonic() - out.t_push > push_s, hover, case.demand_mps * d, across)
+            else:
+                goal = hover + POSITION_GOAL_M * d
+                while time.monotonic() - out.t_push <= push_s:
+                    if case.setpoint == "velocity":
+                        vel = case.demand_mps * d + K_P_PER_S * np.where(across, hover - state["p"], 0.0)
+                        await off.set_velocity_ned(VelocityNedYaw(*map(float, vel), 0.0))
+                    else:
+                        await off.set_position_ned(PositionNedYaw(*map(float, goal), 0.0))
+                    await asyncio.sleep(1.0 / PILOT_RATE_HZ)
             out.t_end = time.monotonic()
             await off.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
             try:
@@ -382,6 +400,11 @@ class PushResult:
     def settled(self) -> bool:
         """Once at the obstacle, the vehicle stayed below SETTLED_MPS towards or away from it."""
         return self.settle_speed_mps < SETTLED_MPS
+
+    def settled_against_hold(self) -> bool:
+        """SPEC section 8's settling: at the obstacle no faster than max(SETTLED_MPS, 1.5 x the speed on the axes
+        the pilot holds with nothing in the way), the floor a poor estimate leaves (PX4's GPS set-up: 0.4-0.7 m/s)."""
+        return self.settle_speed_mps <= max(SETTLED_MPS, 1.5 * self.hold_speed_mps)
 
     def oscillates(self) -> bool:
         """At the obstacle the vehicle swings faster than LIMIT_CYCLE_MPS or the command flips more often than
@@ -574,17 +597,18 @@ def fly_without_companion(case: PushCase, vehicle: FlightVehicle, push_s: float 
     return PushResult(**{**result.__dict__, "vehicle": f"{vehicle.name}, no companion"})
 
 
-def sim_vehicle(tmp_path: Path, profile_name: str = "px4_sih", seed: int = 0):
-    """A started simulated vehicle on the ground at the origin with the named dynamics profile, logging
-    its ground truth under tmp_path. px4_sih also reports its state with PX4 SITL's estimate error
-    (px4_telemetry.PX4_SIH_ESTIMATE_ERROR); the ideal vehicle reports the truth."""
+def sim_vehicle(tmp_path: Path, profile_name: str = "px4_sih", seed: int = 0, **dynamics):
+    """A started simulated vehicle on the ground at the origin with the named dynamics profile (`dynamics`:
+    DynamicsConfig fields that replace the profile's), logging its ground truth under tmp_path. px4_sih also
+    reports its state with PX4 SITL's estimate error (px4_telemetry.PX4_SIH_ESTIMATE_ERROR); the ideal vehicle
+    reports the truth."""
     from .dynamics import profile
     from .px4_telemetry import PX4_SIH_ESTIMATE_ERROR, EstimateError
     from .vehicle import SimVehicle, VehicleConfig
 
     e = PX4_SIH_ESTIMATE_ERROR if profile_name == "px4_sih" else EstimateError()
     vehicle = SimVehicle(VehicleConfig(mavlink_url="udpin:127.0.0.1:0", log_path=str(tmp_path / "truth.csv"),
-                                       dynamics=profile(profile_name, seed=seed), pos_noise_m=e.position_m,
+                                       dynamics=profile(profile_name, seed=seed, **dynamics), pos_noise_m=e.position_m,
                                        vel_noise_mps=e.velocity_mps, pos_noise_correlation_s=e.position_correlation_s,
                                        vel_noise_correlation_s=e.velocity_correlation_s,
                                        sensor_seed=seed))

@@ -62,3 +62,41 @@ def test_without_the_companion_the_same_pilot_flies_into_the_wall(px4_like, push
     result = fly_without_companion(CASES["wall_0_gentle"], px4_like, push_s=8.0)
     push_report(result.line())
     assert result.min_clearance_m < -0.2 and result.centre_reached_surface, result.line()
+
+
+#: Slower vehicles than PX4's SIH quad (heavier, softer-tuned): (horizontal lag s, vertical lag s, dead time s).
+SLOW_VEHICLES = {"lag_0.1": (0.1, 0.0, 0.08), "lag_0.3": (0.3, 0.0, 0.08), "lag_0.5": (0.5, 0.5, 0.15)}
+
+
+def _slow_flight(tmp_path, case: str, lags, configured_lags=None):
+    lag, lag_z, dead = lags
+    cfg_lag, cfg_lag_z, cfg_dead = configured_lags or lags
+    vehicle = sim_vehicle(tmp_path, "px4_sih", accel_time_constant_s=lag, accel_time_constant_z_s=lag_z,
+                          latency_s=dead)
+    try:
+        return fly(CASES[case], SimFlightVehicle(vehicle, f"px4_sih, lag {lag} s / {lag_z} s, dead time {dead} s"),
+                   control={"actuation_lag_s": cfg_lag, "actuation_lag_z_s": cfg_lag_z,
+                            "actuation_dead_time_s": cfg_dead})
+    finally:
+        vehicle.stop()
+
+
+@pytest.mark.parametrize("case, vehicle", [("wall_0", "lag_0.1"), ("wall_0", "lag_0.3"), ("wall_0", "lag_0.5"),
+                                           ("corner", "lag_0.5"), ("ceiling", "lag_0.5")])
+def test_a_slow_vehicle_with_its_model_configured_is_never_pushed_into_the_obstacle(tmp_path, push_report, case,
+                                                                                   vehicle):
+    """SPEC section 8: acceleration lags up to 0.5 s and dead times up to 0.15 s, once configured. The settle speed
+    is reported, not asserted: at a 0.5 s lag the vehicle wanders at 0.08-0.11 m/s at the obstacle, 1.1-1.4 x what
+    it does on the axes the pilot holds."""
+    result = _slow_flight(tmp_path, case, SLOW_VEHICLES[vehicle])
+    push_report(result.line())
+    assert result.clear(), result.line()
+
+
+def test_a_vehicle_slower_than_configured_still_does_not_cross(tmp_path, push_report):
+    """A 0.5 s lag configured as PX4 SIH's 0.18 s: the closed loop cycles against the wall (0.5 m/s swings); the
+    margin for the estimate's reported error keeps it off (before the estimate guard the same flight went 5.5 cm
+    in). The model watch does not see this mismatch yet (companion.control.model_watch, README)."""
+    result = _slow_flight(tmp_path, "wall_0", (0.5, 0.0, 0.08), (0.18, 0.0, 0.08))
+    push_report(result.line())
+    assert result.min_clearance_m >= 0.0, result.line()

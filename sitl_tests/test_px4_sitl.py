@@ -66,6 +66,25 @@ def test_the_pushed_vehicle_does_not_oscillate_at_the_obstacle(pushed):
     assert not pushed.oscillates(), pushed.line()
 
 
+@pytest.fixture(scope="module", params=list(CASES))
+def pushed_on_gps(request, tmp_path_factory):
+    """The same push on PX4's default estimator set-up (GPS, barometer, magnetometer: EKF2 0.2-0.6 m off the
+    truth, reporting about 0.2 m): the daemon's estimate guard keeps room for what EKF2 reports."""
+    work = tmp_path_factory.mktemp(f"{request.param}_gps")
+    with Px4Sitl(build_dir(), log_path=work / "px4.log", position_source="gps") as sitl:
+        return fly(CASES[request.param], Px4FlightVehicle(sitl), workdir=work / "daemon")
+
+
+def test_on_the_gps_estimate_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed_on_gps, push_report):
+    push_report(pushed_on_gps.line() + " [GPS]")
+    assert pushed_on_gps.clear(), pushed_on_gps.line()
+
+
+def test_on_the_gps_estimate_the_pushed_vehicle_settles(pushed_on_gps):
+    """Judged against the wander the GPS estimate leaves with nothing in the way (SPEC section 8)."""
+    assert pushed_on_gps.settled_against_hold(), pushed_on_gps.line()
+
+
 def test_without_the_companion_the_same_pilot_flies_into_the_wall(px4, push_report):
     """The sanity check: the wall is where the push goes, so the tests above could fail."""
     result = fly_without_companion(CASES["wall_0_gentle"], Px4FlightVehicle(px4), push_s=8.0)
