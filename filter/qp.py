@@ -27,7 +27,7 @@ except ImportError:  # pragma: no cover - exercised where no C compiler was avai
 
 #: Relative tolerance on a row a^T u >= b: satisfied if a^T u - b >= -ROW_TOLERANCE * (1 + |b| + |a||u|).
 ROW_TOLERANCE = 1e-7
-_DENSE_MAX_ROWS = 200  # larger slack QPs (the `full` variant) use piqp's sparse solver
+_DENSE_MAX_ROWS = 64  # larger slack QPs use piqp's sparse solver (at 128 rows: 2.7 ms against 9 ms dense)
 _BOX_TOLERANCE = 1e-6  # interior-point solutions sit up to ~1e-8 outside; they are clipped
 
 
@@ -224,8 +224,12 @@ def solve_slack(u_des: np.ndarray, a: np.ndarray, b: np.ndarray, u_max: float, p
         p = np.asfortranarray(np.diag(p_diag))
         g = np.asfortranarray(np.hstack([a, np.eye(m)]))
     else:
-        p = sparse.diags(p_diag).tocsc()
-        g = sparse.hstack([sparse.csc_matrix(a), sparse.identity(m)]).tocsc()
+        p = sparse.diags(p_diag, format="csc")
+        # [a | I] column by column: three dense columns, then one entry per slack (scipy's hstack costs ms).
+        data = np.concatenate([a.T.ravel(), np.ones(m)])
+        rows = np.concatenate([np.tile(np.arange(m), 3), np.arange(m)])
+        g = sparse.csc_matrix((data, rows, np.concatenate([m * np.arange(4), 3 * m + 1 + np.arange(m)])),
+                              shape=(m, m + 3))
     outcome = _run(p, c, g, b, lower, upper)
     return outcome if outcome.u is None else QPOutcome(outcome.u[:3].copy(), outcome.status)
 

@@ -500,6 +500,13 @@ class _Step:
         d = self.m.means[idx] - centre
         return idx[np.einsum("ki,ki->k", d, d) <= (radius + self.m.radii[idx]) ** 2]
 
+    def deepest(self, idx: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        """The `eval_batch` ellipsoids of `idx` (sorted) reaching deepest into a ball about `centre`, sorted."""
+        if idx.size <= self.c.eval_batch:
+            return idx
+        reach = qp.row_norms(self.m.means[idx] - centre) - self.m.radii[idx]
+        return np.sort(idx[np.argpartition(reach, self.c.eval_batch)[: self.c.eval_batch]])
+
     def activate(self, active: np.ndarray, fresh: np.ndarray) -> np.ndarray:
         """The active set (sorted) grown by `fresh` (unique, none active yet); marks their cached rows.
         The rows binding at the last answer and the most violated fresh row are the next QP's guess."""
@@ -523,18 +530,22 @@ class _Step:
             self.evaluate(every)  # the `full` variant's cost model: every ellipsoid, every step
         elif warm is not None:
             # Last step's binding rows, plus what meets the ball of last step's command (where this
-            # step's answer usually lands), evaluated in one batch.
+            # step's answer usually lands), evaluated in one batch: at most eval_batch of it, those reaching
+            # deepest (a robot inflated by a large margin meets tens of thousands; the rounds below
+            # evaluate the rest as they need it).
             warm_active, u_last = warm
             centre, radius = query_ball(self.p_f, self.v_f, robot.to_filter_frame(u_last) + self.d_f, self.rho,
                                         c.alpha, c.beta)
-            self.evaluate(self.near(centre, radius))
+            self.evaluate(self.deepest(self.near(centre, radius), centre))
             self.evaluate(warm_active)
             active = self.activate(active, warm_active)
             self.guess = warm_active
-        u, relaxed = self.u_box, False
+        u = self.u_box
         for rounds in range(1, c.max_refinements + 1):
             if active.size:
-                u, relaxed, failed = self.solve_rows(active)
+                u, failed = self.solve_rows(active)
+                if failed == "infeasible":
+                    return self.solve_relaxed()
                 if failed:
                     return self.sf.brake(self.v, f"braking: {failed}")
             if every is None:
@@ -545,7 +556,7 @@ class _Step:
                 centre, cand = self.p_f, every
             fresh = self.violated_rows(cand, centre, u)
             if fresh.size == 0:
-                return self.result(u, relaxed, active, rounds)
+                return self.result(u, False, active, rounds)
             active = self.activate(active, fresh)
         # The active set did not settle: one QP over every ellipsoid that can ever bind here (P2).
         if every is not None:
@@ -563,11 +574,7 @@ class _Step:
         """
         c, cache = self.c, self.cache
         while True:
-            new = cache.missing(cand)
-            if new.size > c.eval_batch:
-                reach = qp.row_norms(self.m.means[new] - centre) - self.m.radii[new]
-                new = np.sort(new[np.argpartition(reach, c.eval_batch)[: c.eval_batch]])
-            self.evaluate(new)
+            self.evaluate(self.deepest(cache.missing(cand), centre))
             done = cache.stamps[cand] == cache.stamp
             complete = bool(done.all())
             known = cand if complete else cand[done]
@@ -640,34 +647,59 @@ class _Step:
     def solve_all(self, idx: np.ndarray) -> FilterResult:
         self.evaluate(idx)
         self.guess = idx[:0]
-        u, relaxed, failed = self.solve_rows(idx)
+        u, failed = self.solve_rows(idx)
+        if failed == "infeasible":
+            return self.solve_relaxed()
         if failed:
             return self.sf.brake(self.v, f"braking: {failed}")
-        return self.result(u, relaxed, idx, 1)
+        return self.result(u, False, idx, 1)
 
     def solve_rows(self, idx: np.ndarray):
-        """QP over the cached rows of ellipsoids `idx` (sorted); returns (u, relaxed, failure reason or '').
+        """The hard QP over the cached rows of ellipsoids `idx` (sorted); returns (u, failure reason or '',
+        "infeasible" when no command in the box keeps every row).
 
         u is `self.u_box` itself (not a copy) when that already satisfies the rows. The rows binding at
         the answer become the next solve's guess."""
         pos = self.cache.lookup(idx)
         a, b = self.cache.a[pos], self.cache.b[pos]
         if qp.row_slack(a, b, self.u_box).min(initial=np.inf) >= -1.0:
-            return self.u_box, False, ""
-        lim = self.c.accel_limit_mps2  # u_box violates a row here, so the QP is needed
-        self.check_time()
-        hard = qp.solve_hard(self.u_box, a, b, lim, np.searchsorted(idx, self.guess))
+            return self.u_box, ""
+        self.check_time()  # u_box violates a row here, so the QP is needed
+        hard = qp.solve_hard(self.u_box, a, b, self.c.accel_limit_mps2, np.searchsorted(idx, self.guess))
         if hard.status == "optimal":
             self.guess = idx[qp.row_slack(a, b, hard.u) < _BINDING_SLACK]
-            return hard.u, False, ""
+            return hard.u, ""
+        return None, hard.status
+
+    def solve_relaxed(self) -> FilterResult:
+        """The slack QP's least-violating command, once the hard QP has proven infeasible (rows are only added
+        within a step, so it stays so): over the `slack_max_rows` rows most violated at the desired command.
+
+        Every row violated there meets the ball of (P1) at that command, and a row's violation grows with how
+        deep into that ball its ellipsoid reaches (for a point, the row is |y - q|^2 >= rho'^2), so of the
+        ellipsoids meeting it the `eval_batch` reaching deepest are evaluated (by every variant alike) and the
+        rows are the most violated of them. One evaluation and one small QP: rounds that each proved the
+        infeasibility again took piqp tens of ms per proof, and a ball deep inside a barrier inflated by a
+        large margin holds tens of thousands of ellipsoids."""
+        c, m = self.c, self.m
+        centre, radius = query_ball(self.p_f, self.v_f, self.robot.to_filter_frame(self.u_box) + self.d_f,
+                                    self.rho, c.alpha, c.beta)
+        if m.index is None:
+            d = m.means - centre
+            cand = np.flatnonzero(np.einsum("ki,ki->k", d, d) <= (radius + m.radii) ** 2)
+        else:
+            cand = self.near(centre, radius)
+        cand = self.deepest(cand, centre)
+        pos = self.evaluate(cand)
+        a, b, rows = self.cache.a[pos], self.cache.b[pos], cand
+        if len(b) > c.slack_max_rows:
+            worst = np.sort(np.argpartition(qp.row_slack(a, b, self.u_box), c.slack_max_rows)[: c.slack_max_rows])
+            rows, a, b = cand[worst], a[worst], b[worst]
         self.check_time()
-        if len(b) > self.c.slack_max_rows:  # the most violated at the desired command
-            worst = np.argpartition(qp.row_slack(a, b, self.u_box), self.c.slack_max_rows)[: self.c.slack_max_rows]
-            a, b = a[worst], b[worst]
-        soft = qp.solve_slack(self.u_box, a, b, lim, self.c.slack_penalty)
-        if soft.status == "optimal":
-            return soft.u, True, ""
-        return None, False, f"QP {hard.status}; slack QP {soft.status}"
+        soft = qp.solve_slack(self.u_box, a, b, c.accel_limit_mps2, c.slack_penalty)
+        if soft.status != "optimal":
+            return self.sf.brake(self.v, f"braking: QP infeasible; slack QP {soft.status}")
+        return self.result(soft.u, True, rows, 1)
 
     def result(self, u, relaxed: bool, active: np.ndarray, rounds: int) -> FilterResult:
         cache = self.cache

@@ -14,6 +14,12 @@ box. Such states once made one step take 4-7 s (the slack QP ran to piqp's itera
 filter's time budget (FilterConfig.time_budget_s) now ends them with braking. The report gives the
 sweep's worst step and its outcomes, and the worst step of all.
 
+A vehicle whose estimate is poor flies with the robot inflated by a margin (`companion.control.estimate_guard`, up to
+~1 m on PX4's GPS set-up), and a margin that grows near a surface leaves the state deep inside the inflated
+barrier, where the bounded QP is infeasible and thousands of ellipsoids meet the robot. The margin sweep times
+MARGIN_STEPS consecutive steps (drifting 1 cm a step at the obstacle, at 0.3 m/s) from half of each margin of
+MARGINS_M inside each obstacle of cell (0,0)'s inflated barrier, pushing at it at the box: its step times and outcomes are reported beside the rest.
+
 With `frontier`, the map also holds the frontier of observed free space as the filter gets it with
 `unseen_space: block` (`companion.control.unseen_space`): the record is the 10 cm voxels of cell (0,0)'s 4 x 4 x 2 m
 box (the flight's) whose centre is more than 0.15 m from every surface, as depth carving leaves it, and its
@@ -42,6 +48,10 @@ SPEED_MPS = 2.0
 ADVERSARIAL_TARGETS_NED = ((1.0, 0.0, -1.0), (0.3, 1.0, -1.0), (-1.0, -1.0, -1.0), (-1.0, 1.0, -1.0))
 ADVERSARIAL_RANGES_M = (0.3, 1.0, 3.0)
 ADVERSARIAL_SPEEDS_MPS = (2.0, 5.0, 8.0, 20.0, 1e3, 1e6, 1e30)
+#: The margin sweep (module docstring): margins (m), how deep into each the steps start (share), steps each.
+MARGINS_M = (0.5, 1.0)
+MARGIN_DEPTH_SHARE = 0.5
+MARGIN_STEPS = 10
 
 
 def adversarial_sweep(sf: SafetyFilter, accel_limit: float) -> tuple[list[float], dict[str, int]]:
@@ -57,6 +67,29 @@ def adversarial_sweep(sf: SafetyFilter, accel_limit: float) -> tuple[list[float]
                 sf.forget_sides()  # each state is a flight of its own, not the continuation of the last
                 t = time.perf_counter()
                 res = sf.filter(p, speed * heading, accel_limit * heading)
+                times.append(time.perf_counter() - t)
+                outcomes[res.status] = outcomes.get(res.status, 0) + 1
+    return times, outcomes
+
+
+def margin_sweep(sf: SafetyFilter, scene, accel_limit: float, robot_m: float) -> tuple[list[float], dict[str, int]]:
+    """Step times (s) and outcome counts of the margin sweep (module docstring); robot_m: the robot's radius
+    and eps, m."""
+    times, outcomes = [], {}
+    start = np.array([0.0, 0.0, -1.0])
+    for margin in MARGINS_M:
+        for target in ADVERSARIAL_TARGETS_NED:
+            heading = np.asarray(target) - start
+            heading /= np.linalg.norm(heading)
+            # On the ray to the obstacle, the point where the clearance is the robot plus half the margin.
+            ray = start + np.linspace(0.0, 3.0, 3001)[:, None] * heading
+            clearance = scene.signed_distance(ray)
+            first = int(np.argmax(clearance <= robot_m + MARGIN_DEPTH_SHARE * margin))
+            sf.forget_sides()
+            for i in range(MARGIN_STEPS):
+                p = ray[first] + 0.01 * i * heading
+                t = time.perf_counter()
+                res = sf.filter(p, 0.3 * heading, accel_limit * heading, None, False, margin)
                 times.append(time.perf_counter() - t)
                 outcomes[res.status] = outcomes.get(res.status, 0) + 1
     return times, outcomes
@@ -113,6 +146,8 @@ def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue, fr
             p, v = p + v * DT_S + 0.5 * res.u * DT_S**2, v + res.u * DT_S
     rss_pruned_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     adv_times, adv_outcomes = adversarial_sweep(pruned, config.accel_limit_mps2)
+    margin_times, margin_outcomes = margin_sweep(pruned, scene, config.accel_limit_mps2,
+                                                 config.robot_radius_m + config.epsilon_m)
 
     # No time budget for the reference: its answers are compared, not flown (it takes ~100 ms a step).
     full = SafetyFilter(emap, FilterConfig(**{**asdict(config), "variant": "full", "time_budget_s": float("inf")}))
@@ -149,7 +184,11 @@ def _run_size(n_gaussians: int, full_steps: int, config: FilterConfig, queue, fr
         "adversarial_states": len(adv_times),
         "adversarial_max_ms": round(float(np.max(adv_times)) * ms, 3),
         "adversarial_outcomes": adv_outcomes,
-        "worst_ms": round(float(max(np.max(times), np.max(adv_times))) * ms, 3),
+        "margin_states": len(margin_times),
+        "margin_p50_ms": round(float(np.percentile(margin_times, 50)) * ms, 3),
+        "margin_max_ms": round(float(np.max(margin_times)) * ms, 3),
+        "margin_outcomes": margin_outcomes,
+        "worst_ms": round(float(max(np.max(times), np.max(adv_times), np.max(margin_times))) * ms, 3),
     })
 
 
@@ -186,14 +225,16 @@ def format_table(report: dict) -> str:
         f"alpha={c['alpha']} beta={c['beta']} r={c['robot_radius_m']} eps={c['epsilon_m']} "
         f"a_max={c['accel_limit_mps2']}",
         f"{'gaussians':>10} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'cand':>7} {'rows':>6} "
-        f"{'full p50':>9} {'speedup':>8} {'|du|max':>9} {'RSS MB':>7} {'build s':>8} {'adv max':>8} {'worst':>8}",
+        f"{'full p50':>9} {'speedup':>8} {'|du|max':>9} {'RSS MB':>7} {'build s':>8} {'adv max':>8} {'margin':>13} "
+        f"{'worst':>8}",
     ]
     for r in report["sizes"]:
         lines.append(
             f"{r['gaussians']:>10} {r['pruned_p50_ms']:>8.3f} {r['pruned_p99_ms']:>8.3f} {r['pruned_max_ms']:>8.3f} "
             f"{r['candidates_mean']:>7.1f} {r['constraints_mean']:>6.2f} {r['full_p50_ms']:>9.1f} "
             f"{r['speedup_p50']:>7.0f}x {r['max_abs_diff_vs_full_mps2']:>9.1e} {r['peak_rss_pruned_mb']:>7.0f} "
-            f"{r['map_build_s']:>8.2f} {r['adversarial_max_ms']:>8.2f} {r['worst_ms']:>8.2f}"
+            f"{r['map_build_s']:>8.2f} {r['adversarial_max_ms']:>8.2f} "
+            f"{r['margin_p50_ms']:>6.2f}/{r['margin_max_ms']:>6.2f} {r['worst_ms']:>8.2f}"
         )
     if "p50_ratio_largest_vs_smallest" in report:
         lines.append(f"p50 ratio largest/smallest map: {report['p50_ratio_largest_vs_smallest']}")
@@ -202,8 +243,11 @@ def format_table(report: dict) -> str:
     lines.append(f"adv = the adversarial sweep ({report['sizes'][0]['adversarial_states']} states, speeds "
                  f"{ADVERSARIAL_SPEEDS_MPS[0]:g} to {ADVERSARIAL_SPEEDS_MPS[-1]:g} m/s at each obstacle); worst = the "
                  f"slowest step of all, ms; time budget {c.get('time_budget_s', 0) * 1e3:.0f} ms")
+    lines.append(f"margin = p50 / max ms of the margin sweep ({report['sizes'][0]['margin_states']} steps inside the "
+                 f"barrier inflated by {', '.join(f'{m:g}' for m in MARGINS_M)} m, pushing at each obstacle)")
     for r in report["sizes"]:
-        lines.append(f"  {r['gaussians']} Gaussians, adversarial outcomes: {r['adversarial_outcomes']}")
+        lines.append(f"  {r['gaussians']} Gaussians, adversarial outcomes: {r['adversarial_outcomes']}; "
+                     f"margin sweep: {r['margin_outcomes']}")
     if report["sizes"] and report["sizes"][0].get("frontier_discs"):
         lines.append(f"each map also holds {report['sizes'][0]['frontier_discs']} frontier discs of observed space "
                      "(unseen_space block), not counted in 'gaussians'")

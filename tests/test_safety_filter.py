@@ -10,7 +10,7 @@ from filter import EllipsoidSet, FilterConfig, SafetyFilter, qp
 from filter.barrier import cbf_rows
 from filter.distance import point_ellipsoid
 
-from .maps import clutter, combine, cylinder, wall
+from .maps import _frames_to_quats, clutter, combine, cylinder, wall
 
 
 def _cluttered_scene(seed):
@@ -561,3 +561,31 @@ def test_a_landed_robot_below_the_floor_splats_is_not_pushed_up_but_one_in_the_a
     assert not landed.status.startswith("recovering") and np.allclose(landed.u, 0.0), landed
     flying = sf.filter(below, np.zeros(3), np.zeros(3), resting=False)
     assert flying.status.startswith("recovering") and flying.u[2] < 0, flying
+
+
+def _corner(spacing: float = 0.03):
+    """Walls x = 1 and y = 1, 6 m by 3 m each, of flat splats `spacing` apart (40,000 at 3 cm)."""
+    means, quats, scales = wall(1.0, (-3, 3), (-3, 0), spacing=spacing)
+    turned = means[:, [1, 0, 2]]
+    n = len(turned)
+    return combine((means, quats, scales),
+                   (turned, _frames_to_quats(np.tile([0.0, 1, 0], (n, 1)), np.tile([1.0, 0, 0], (n, 1))), scales))
+
+
+def test_deep_inside_a_barrier_inflated_by_a_large_margin_the_step_answers_from_a_bounded_set_of_rows():
+    """A margin that grew near a corner (an estimate gone poor) leaves the state deep inside the inflated
+    barrier, where the bounded QP is infeasible and thousands of ellipsoids meet the robot. The step answers
+    with the slack QP's command, out of the corner, after evaluating a few batches (not the ~13,000 the ball
+    holds; evaluating them all and proving the infeasibility round after round took 100-900 ms), and the
+    `full` variant, which evaluates every ellipsoid, gives the same command."""
+    emap = _corner()
+    cfg = FilterConfig(time_budget_s=math.inf)
+    pruned, full = SafetyFilter(emap, cfg), SafetyFilter(emap, FilterConfig(variant="full", time_budget_s=math.inf))
+    for x in (0.2, 0.21, 0.22):  # 0.5 m inside the barrier of rho = 0.3 + 1.0 m, still closing in
+        p, v, u_des = [x, x, -1.5], [0.3, 0.3, 0.0], [5.0, 5.0, 0.0]
+        a, b = pruned.filter(p, v, u_des, None, False, 1.0), full.filter(p, v, u_des, None, False, 1.0)
+        assert a.status == b.status == "relaxed"
+        assert a.u[0] < -1.0 and a.u[1] < -1.0  # out of the corner
+        np.testing.assert_allclose(a.u, b.u, atol=1e-6, rtol=0)
+        assert a.n_constraints <= cfg.slack_max_rows
+        assert a.n_candidates <= 4 * cfg.eval_batch < b.n_candidates
