@@ -38,7 +38,9 @@ position cases send those setpoints for the push (the daemon converts them with 
   the flips; their number is reported beside them, and their effect on the vehicle is in its speed;
 - how far the vehicle's own estimate (which the daemon filters on) was from the truth during the push: the
   largest position error and the RMS velocity error, from the estimates the pilot received (a few ms later
-  than the daemon: at 5 m/s^2 a 10 ms skew reads as 5 cm/s).
+  than the daemon: at 5 m/s^2 a 10 ms skew reads as 5 cm/s); the robot sphere's clearance about the estimate;
+  and the settle floor, the same averaged normal speed of the estimate's velocity error at the obstacle (what
+  the truth moves at if the estimate is held perfectly still).
 
 `result.safe()` is the safety case of SPEC section 8: clearance >= 0, at most half of eps used, settled
 below 5 cm/s.
@@ -392,6 +394,8 @@ class PushResult:
     estimate_error_max_m: float = math.nan
     estimate_velocity_error_rms_mps: float = math.nan
     over_budget_brakes: int = 0
+    estimate_min_clearance_m: float = math.nan
+    estimate_settle_floor_mps: float = math.nan
 
     def clear(self) -> bool:
         """The robot sphere never touched the true obstacle and used at most half of eps."""
@@ -401,10 +405,17 @@ class PushResult:
         """Once at the obstacle, the vehicle stayed below SETTLED_MPS towards or away from it."""
         return self.settle_speed_mps < SETTLED_MPS
 
-    def settled_against_hold(self) -> bool:
-        """SPEC section 8's settling: at the obstacle no faster than max(SETTLED_MPS, 1.5 x the speed on the axes
-        the pilot holds with nothing in the way), the floor a poor estimate leaves (PX4's GPS set-up: 0.4-0.7 m/s)."""
-        return self.settle_speed_mps <= max(SETTLED_MPS, 1.5 * self.hold_speed_mps)
+    def clear_on_the_estimate(self) -> bool:
+        """The robot sphere about the vehicle's own estimate never touched the obstacle either."""
+        return self.estimate_min_clearance_m >= 0.0
+
+    def settled_against_estimate(self) -> bool:
+        """SPEC section 8's settling where the estimate is poor: the truth moves with the estimate's error, so at
+        the obstacle it is no faster than SETTLED_MPS beyond the same average of that error along the normal
+        (what a perfectly held estimate would leave: PX4's GPS set-up, 0.3-0.4 m/s), and the command does not
+        flip like a limit cycle."""
+        return (self.settle_speed_mps <= self.estimate_settle_floor_mps + SETTLED_MPS
+                and self.sign_changes_per_s <= LIMIT_CYCLE_FLIPS_PER_S)
 
     def oscillates(self) -> bool:
         """At the obstacle the vehicle swings faster than LIMIT_CYCLE_MPS or the command flips more often than
@@ -423,7 +434,8 @@ class PushResult:
                 f"centre reached the surface: {self.centre_reached_surface}, "
                 f"top speed {self.max_speed_mps:.2f} m/s ({self.samples} truth samples), "
                 f"estimate off the truth by up to {self.estimate_error_max_m:.3f} m, "
-                f"{self.estimate_velocity_error_rms_mps:.3f} m/s RMS")
+                f"{self.estimate_velocity_error_rms_mps:.3f} m/s RMS (at the obstacle {self.estimate_settle_floor_mps:.3f}"
+                f" m/s averaged), min clearance on the estimate {self.estimate_min_clearance_m:+.3f} m")
 
 
 def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_radius_m: float,
@@ -460,11 +472,22 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
     signs = np.sign(along[np.abs(along) > SIGN_DEADBAND_MPS2])
     changes = int(np.count_nonzero(signs[1:] != signs[:-1])) if len(signs) > 1 else 0
     min_clear = float(clearance.min())
+    # The estimate: its own clearance, and its velocity error along the normal at the truth's samples.
+    est = [(t, p, v) for t, p, v in pilot.estimates if pilot.t_hover <= t <= pilot.t_end]
+    est_clear, floor = math.nan, math.nan
+    if est:
+        t_e = np.array([e[0] for e in est])
+        est_clear = float(scene.signed_distance(np.array([e[1] for e in est])).min()) - robot_radius_m
+        v_e = np.stack([np.interp(flight.t_s, t_e, np.array([e[2][i] for e in est])) for i in range(3)], axis=1)
+        error_toward = -np.einsum("ij,ij->i", grad, flight.v_ned - v_e)
+        covered = settled & (flight.t_s >= t_e[0]) & (flight.t_s <= t_e[-1])
+        if covered.any():
+            floor = float(np.abs(_moving_average(flight.t_s, error_toward, SPEED_WINDOW_S)[covered]).max())
     return PushResult(case.name, "", min_clear, max(0.0, (epsilon_m - min_clear) / epsilon_m),
                       settle_speed, settle_peak, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
                       float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s), hold_speed,
                       *estimate_error(trace, pilot.estimates, pilot.t_push, pilot.t_end),
-                      sum(c.over_budget for c in pushing))
+                      sum(c.over_budget for c in pushing), est_clear, floor)
 
 
 def estimate_error(trace: Trace, estimates: list, t0: float, t1: float) -> tuple[float, float]:

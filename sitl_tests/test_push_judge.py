@@ -131,3 +131,29 @@ def test_in_a_tlog_the_brakes_after_a_too_slow_text_are_marked_and_nothing_else(
     assert [c.u_ned[0] for c in got] == [1.0, -2.0, -1.5, 1.0, -3.0]
     assert [c.over_budget for c in got] == [False, True, True, False, False]
     assert all(np.diff([c.t_s for c in got]) > 0)
+
+
+def test_the_estimate_clearance_and_settle_floor_come_from_the_estimates_the_pilot_received():
+    """A truth that swings 0.2 m/s along the wall's normal about an estimate held still at the barrier: the floor
+    is that swing's 0.5 s average (the truth cannot be steadier than its estimate's error lets it be), so the
+    flight counts as settled against the estimate while it does not against SETTLED_MPS; the estimate's own
+    clearance is measured about the estimated position, here 0.05 m nearer the wall than the truth."""
+    case = CASES["wall_0"]  # the wall's face at x = 3.0 m
+    t = np.arange(0.0, 20.0, 0.01)
+    swing = 0.2 * np.sign(np.sin(2 * np.pi * t / 4.0))  # +-0.2 m/s, 2 s each way
+    p = np.stack([2.5 + np.cumsum(swing) * 0.01, 0 * t, 0 * t - 1.5], axis=1)
+    v = np.stack([swing, 0 * t, 0 * t], axis=1)
+    pilot = PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0, t_end=19.0)
+    pilot.estimates = [(tk, np.array([2.70, 0.0, -1.5]), np.zeros(3)) for tk in np.arange(1.0, 19.0, 0.02)]
+    result = judge(case, Trace(t, p, v), pilot, [], robot_radius_m=0.25, epsilon_m=0.05)
+    assert math.isclose(result.estimate_min_clearance_m, 0.05, abs_tol=1e-6)
+    assert result.clear_on_the_estimate()
+    assert math.isclose(result.estimate_settle_floor_mps, 0.2, rel_tol=1e-3)
+    assert not result.settled() and result.settled_against_estimate()
+    # The same truth with an estimate that follows it exactly leaves no floor: not settled then.
+    pilot.estimates = [(tk, p[int(round(tk * 100))], v[int(round(tk * 100))]) for tk in np.arange(1.0, 19.0, 0.02)]
+    exact = judge(case, Trace(t, p, v), pilot, [], robot_radius_m=0.25, epsilon_m=0.05)
+    assert exact.estimate_settle_floor_mps < 0.02 and not exact.settled_against_estimate()
+    # An estimate inside the robot sphere's reach of the wall is not clear on the estimate.
+    pilot.estimates = [(tk, np.array([2.80, 0.0, -1.5]), np.zeros(3)) for tk in np.arange(1.0, 19.0, 0.02)]
+    assert not judge(case, Trace(t, p, v), pilot, [], robot_radius_m=0.25, epsilon_m=0.05).clear_on_the_estimate()

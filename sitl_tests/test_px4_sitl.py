@@ -55,7 +55,7 @@ def pushed(request, tmp_path_factory):
 
 def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed, push_report):
     push_report(pushed.line())
-    assert pushed.clear(), pushed.line()
+    assert pushed.clear() and pushed.clear_on_the_estimate(), pushed.line()
 
 
 def test_the_pushed_vehicle_does_not_oscillate_at_the_obstacle(pushed):
@@ -77,12 +77,12 @@ def pushed_on_gps(request, tmp_path_factory):
 
 def test_on_the_gps_estimate_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed_on_gps, push_report):
     push_report(pushed_on_gps.line() + " [GPS]")
-    assert pushed_on_gps.clear(), pushed_on_gps.line()
+    assert pushed_on_gps.clear() and pushed_on_gps.clear_on_the_estimate(), pushed_on_gps.line()
 
 
 def test_on_the_gps_estimate_the_pushed_vehicle_settles(pushed_on_gps):
-    """Judged against the wander the GPS estimate leaves with nothing in the way (SPEC section 8)."""
-    assert pushed_on_gps.settled_against_hold(), pushed_on_gps.line()
+    """Judged against the wander the GPS estimate's own velocity error leaves at the obstacle (SPEC section 8)."""
+    assert pushed_on_gps.settled_against_estimate(), pushed_on_gps.line()
 
 
 def test_without_the_companion_the_same_pilot_flies_into_the_wall(px4, push_report):
