@@ -51,6 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--width", type=int, default=640)
     rd.add_argument("--height", type=int, default=480)
     rd.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view, deg (default 90)")
+    idf = sub.add_parser("identify", help="fit the vehicle's actuation model and error sizes to a flight log; "
+                                          "print the config block")
+    idf.add_argument("log", help="the daemon's tlog (telemetry.tlog_path) or a PX4 ULog (.ulg)")
+    idf.add_argument("--component-id", type=int, default=191,
+                     help="the daemon's MAVLink component id in a tlog (companion.component_id, default 191)")
     rn = sub.add_parser("run", help="run the companion daemon")
     rn.add_argument("--config", required=True, help="the YAML config file (see config/default.yaml)")
     for register in command_plugins():
@@ -148,6 +153,27 @@ def _map_commands(args) -> int:
         return 2
 
 
+def _identify(path: str, component_id: int) -> int:
+    """`safer-splat identify`: 0 with a block to use, 1 when the model does not explain the flight, 2 when the log
+    cannot be read or holds too little."""
+    from companion.identify.fit import FitError, fit_actuation, fit_estimate
+    from companion.identify.flight_log import FlightLogError, read_flight_log
+    from companion.identify.report import config_block, quality_lines
+
+    try:
+        log = read_flight_log(path, component_id)
+        act, est = fit_actuation(log), fit_estimate(log)
+    except (FlightLogError, FitError) as exc:
+        print(f"safer-splat: {exc}", file=sys.stderr)
+        return 2
+    lines = quality_lines(act, est)
+    print(config_block(log.source, act, est))
+    print()
+    for line in lines:
+        print(line)
+    return 1 if any(line.startswith("WARNING") for line in lines) else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "handler", None) is not None:  # a command a plugin added
@@ -168,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
         return _run_daemon(args.config)
     if args.command == "status":
         return _print_status(args.file)
+    if args.command == "identify":
+        return _identify(args.log, args.component_id)
     if args.command in ("map", "render"):
         return _map_commands(args)
     return 2
