@@ -53,6 +53,7 @@ from filter import STATUS_OVER_BUDGET, EllipsoidSet, SafetyFilter
 
 from companion.config import DaemonConfig
 from companion.control import telemetry
+from companion.control.consistent_velocity import ConsistentVelocity
 from companion.control.core import Command, ControlCore, ControlGains, state_predictor
 from companion.control.estimate_guard import EstimateGuard
 from companion.control.gcs_policy import Action, Context, undecoded_verdict, verdict
@@ -141,7 +142,9 @@ class Daemon:
         self.safety_filter = SafetyFilter(self.unseen.compose(self._splats), cfg.filter)
         self._map_time = clock()
         c = cfg.control
-        self.intake = StateIntake()
+        e = cfg.estimate
+        self.intake = StateIntake(consistency=ConsistentVelocity(e.velocity_consistency_s)
+                                  if e.velocity_consistency_s > 0 else None)
         self.global_ref = GlobalReference()
         self.core = ControlCore(
             self.safety_filter,
@@ -624,8 +627,12 @@ class Daemon:
 
     def _estimate_counters(self) -> dict:
         g, v = self.core.estimate, self.core.estimate_verdict
+        c = self.intake.consistency
         return {"state": None if v is None else v.state, "margin_m": None if v is None else round(v.margin_m, 4),
-                "reports": g.reports, "rejected": g.rejected}
+                "reports": g.reports, "rejected": g.rejected,
+                "velocity_correction_mps": None if c is None else round(math.hypot(*c.bias_mps), 4),
+                "velocity_correction_max_mps": None if c is None else round(c.largest_mps, 4),
+                "velocity_correction_restarts": None if c is None else c.restarts}
 
     def _model_watch_counters(self) -> dict:
         w = self.core.model_watch

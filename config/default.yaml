@@ -339,6 +339,11 @@ estimate:
   unreported: creep
   # A report older than this is not used (the estimate is then unreported), s, in (0, 60].
   report_timeout_s: 3.0
+  # The velocity the daemon decides on is the estimate's corrected to move with the estimate's own position
+  # (companion.control.consistent_velocity): EKF2 on GPS moves its position by corrections its velocity does
+  # not show (0.4 m/s apart for seconds on PX4 SITL). The time constant of that correction, s, in [0, 10]
+  # (0: off, the velocity as reported).
+  velocity_consistency_s: 0.4
 
 # In flight, the vehicle against the actuation model the filter assumes (control.actuation_*;
 # companion.control.model_watch): the acceleration the model and the disturbance estimate do not explain,

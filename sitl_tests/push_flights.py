@@ -39,8 +39,8 @@ position cases send those setpoints for the push (the daemon converts them with 
 - how far the vehicle's own estimate (which the daemon filters on) was from the truth during the push: the
   largest position error and the RMS velocity error, from the estimates the pilot received (a few ms later
   than the daemon: at 5 m/s^2 a 10 ms skew reads as 5 cm/s); the robot sphere's clearance about the estimate;
-  and the settle floor, the same averaged normal speed of the estimate's velocity error at the obstacle (what
-  the truth moves at if the estimate is held perfectly still).
+  and the settle floor, the same averaged normal speed of the estimate's position error at the obstacle (what
+  the truth moves at if the estimated position is held perfectly still).
 
 `result.safe()` is the safety case of SPEC section 8: clearance >= 0, at most half of eps used, settled
 below 5 cm/s.
@@ -411,9 +411,9 @@ class PushResult:
 
     def settled_against_estimate(self) -> bool:
         """SPEC section 8's settling where the estimate is poor: the truth moves with the estimate's error, so at
-        the obstacle it is no faster than SETTLED_MPS beyond the same average of that error along the normal
-        (what a perfectly held estimate would leave: PX4's GPS set-up, 0.3-0.4 m/s), and the command does not
-        flip like a limit cycle."""
+        the obstacle it is no faster than SETTLED_MPS beyond the same average of that error's rate along the
+        normal (what a perfectly held estimated position would leave), and the command does not flip like a
+        limit cycle."""
         return (self.settle_speed_mps <= self.estimate_settle_floor_mps + SETTLED_MPS
                 and self.sign_changes_per_s <= LIMIT_CYCLE_FLIPS_PER_S)
 
@@ -472,14 +472,14 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
     signs = np.sign(along[np.abs(along) > SIGN_DEADBAND_MPS2])
     changes = int(np.count_nonzero(signs[1:] != signs[:-1])) if len(signs) > 1 else 0
     min_clear = float(clearance.min())
-    # The estimate: its own clearance, and its velocity error along the normal at the truth's samples.
+    # The estimate: its own clearance, and the rate of its position error along the normal at the truth's samples.
     est = [(t, p, v) for t, p, v in pilot.estimates if pilot.t_hover <= t <= pilot.t_end]
     est_clear, floor = math.nan, math.nan
     if est:
         t_e = np.array([e[0] for e in est])
         est_clear = float(scene.signed_distance(np.array([e[1] for e in est])).min()) - robot_radius_m
-        v_e = np.stack([np.interp(flight.t_s, t_e, np.array([e[2][i] for e in est])) for i in range(3)], axis=1)
-        error_toward = -np.einsum("ij,ij->i", grad, flight.v_ned - v_e)
+        p_e = np.stack([np.interp(flight.t_s, t_e, np.array([e[1][i] for e in est])) for i in range(3)], axis=1)
+        error_toward = -np.einsum("ij,ij->i", grad, np.gradient(flight.p_ned - p_e, flight.t_s, axis=0))
         covered = settled & (flight.t_s >= t_e[0]) & (flight.t_s <= t_e[-1])
         if covered.any():
             floor = float(np.abs(_moving_average(flight.t_s, error_toward, SPEED_WINDOW_S)[covered]).max())

@@ -135,7 +135,8 @@ def test_in_a_tlog_the_brakes_after_a_too_slow_text_are_marked_and_nothing_else(
 
 def test_the_estimate_clearance_and_settle_floor_come_from_the_estimates_the_pilot_received():
     """A truth that swings 0.2 m/s along the wall's normal about an estimate held still at the barrier: the floor
-    is that swing's 0.5 s average (the truth cannot be steadier than its estimate's error lets it be), so the
+    is the 0.5 s average of the position error's rate, that swing (the truth cannot be steadier than its
+    estimate's error lets it be), so the
     flight counts as settled against the estimate while it does not against SETTLED_MPS; the estimate's own
     clearance is measured about the estimated position, here 0.05 m nearer the wall than the truth."""
     case = CASES["wall_0"]  # the wall's face at x = 3.0 m

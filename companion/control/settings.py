@@ -84,6 +84,7 @@ class EstimateConfig:
     creep_speed_mps: Real = num(0.3, 0.0, 5.0, lo_open=True, unit="m/s")
     unreported: Literal["creep", "configured"] = "creep"
     report_timeout_s: Real = num(3.0, 0.0, 60.0, lo_open=True, unit="s")
+    velocity_consistency_s: Real = num(0.4, 0.0, 10.0, unit="s")
 
 
 @section

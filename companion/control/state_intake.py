@@ -6,6 +6,8 @@ frame), attitude q (w,x,y,z) of the body in that frame, and velocity in `child_f
 ATTITUDE are used only while no ODOMETRY has been fresh for `prefer_odometry_s`. Non-finite,
 implausible (a position beyond MAX_POSITION_M of the origin on an axis, a speed above MAX_SPEED_MPS) or
 unsupported messages are rejected and counted, never stored: the state goes stale and the vehicle brakes.
+With `consistency` (companion.control.consistent_velocity), the stored velocity is the estimate's corrected to
+move with its own position, on the vehicle's timestamps; an estimator reset starts it again.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from filter.ellipsoids import quat_to_matrix
 
+from companion.control.consistent_velocity import ConsistentVelocity
 from companion.control.setpoints import VehicleState
 
 _LOCAL_FRAMES = (mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_FRD)
@@ -56,6 +59,7 @@ class StateIntake:
     estimator_resets: int = 0
     _reset_counter: int | None = None
     source: str = ""
+    consistency: ConsistentVelocity | None = None
     rejected: dict = field(default_factory=dict)
     _odometry_s: float = -math.inf
     _lpos: tuple | None = None
@@ -86,7 +90,7 @@ class StateIntake:
                 return self._reject("local_position_implausible")
             if self._attitude is None:
                 return self._reject("local_position_without_attitude")
-            return self._store(VehicleState(p, v, self._attitude), now_s, "local_position_ned")
+            return self._store(VehicleState(p, v, self._attitude), now_s, "local_position_ned", msg.time_boot_ms * 1e-3)
         return False
 
     def _odometry(self, msg, now_s: float) -> bool:
@@ -110,10 +114,16 @@ class StateIntake:
         self._odometry_s = now_s
         if self._reset_counter is not None and msg.reset_counter != self._reset_counter:
             self.estimator_resets += 1
+            if self.consistency is not None:
+                self.consistency.reset()
         self._reset_counter = msg.reset_counter
-        return self._store(VehicleState(p, v, q), now_s, "odometry")
+        return self._store(VehicleState(p, v, q), now_s, "odometry", msg.time_usec * 1e-6)
 
-    def _store(self, state: VehicleState, now_s: float, source: str) -> bool:
+    def _store(self, state: VehicleState, now_s: float, source: str, vehicle_s: float) -> bool:
+        """Keep the state (arrived at now_s, taken at the vehicle's time vehicle_s)."""
+        if self.consistency is not None:
+            v = self.consistency.update(vehicle_s, state.position_ned, state.velocity_ned)
+            state = VehicleState(state.position_ned, v, state.quat_wxyz)
         self.state, self.received_s, self.source = state, now_s, source
         self.latest = (state, now_s)  # one assignment: a reader on another thread sees a matching pair
         return True
