@@ -104,7 +104,7 @@ class PushCase:
     direction_ned: tuple[float, float, float]
     demand_mps: float
     splat_spacing_m: float = 0.03
-    setpoint: str = "acceleration"  # what the pilot pushes with: acceleration, velocity or position
+    setpoint: str = "acceleration"  # what the pilot pushes with: acceleration, velocity, position; or excitation
 
     @property
     def direction(self) -> np.ndarray:
@@ -142,6 +142,13 @@ CASES: dict[str, PushCase] = {c.name: c for c in (
 )}
 #: How far beyond the hover point the position case's goal lies along the push, m (past the wall).
 POSITION_GOAL_M = 10.0
+#: The excitation flight for `safer-splat identify` (not a push: open space, the floor only): for EXCITATION_SLOT_S
+#: at a time the pilot flies one axis at the demand speed (north, east, down in turn; the vertical at
+#: EXCITATION_Z_SHARE of it; the sign flips every three slots) and holds the other two, so that every axis sees
+#: acceleration steps of up to the pilot's velocity gain x the speed.
+EXCITATION = PushCase("excitation", (_FLOOR,), (1.0, 0.0, 0.0), 1.0, setpoint="excitation")
+EXCITATION_SLOT_S = 1.2
+EXCITATION_Z_SHARE = 0.5
 
 
 # -- ground truth and the vehicle under test ------------------------------------------------------
@@ -306,6 +313,15 @@ async def pilot_push(url: str, case: PushCase, push_s: float = PUSH_S) -> PilotL
             out.t_push = time.monotonic()
             if case.setpoint == "acceleration":
                 await fly(lambda: time.monotonic() - out.t_push > push_s, hover, case.demand_mps * d, across)
+            elif case.setpoint == "excitation":  # velocity steps along each axis in turn, the others held
+                k = 0
+                while time.monotonic() - out.t_push <= push_s:
+                    axis, sign = k % 3, (1.0 if (k // 3) % 2 == 0 else -1.0)
+                    v_ff = np.zeros(3)
+                    v_ff[axis] = sign * case.demand_mps * (EXCITATION_Z_SHARE if axis == 2 else 1.0)
+                    slot_end = time.monotonic() + EXCITATION_SLOT_S
+                    await fly(lambda: time.monotonic() > slot_end, hover, v_ff, np.arange(3) != axis)
+                    k += 1
             else:
                 goal = hover + POSITION_GOAL_M * d
                 while time.monotonic() - out.t_push <= push_s:
