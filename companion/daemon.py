@@ -160,7 +160,9 @@ class Daemon:
                                    cfg.estimate.unreported, cfg.estimate.report_timeout_s, f.alpha, f.beta,
                                    f.estimate_error_m, f.estimate_velocity_error_mps),
             model_watch=ModelWatch(f.tracking_error_mps2, cfg.model_watch.window_s, cfg.model_watch.widen_margin_m,
-                                   cfg.model_watch.speed_limit_mps) if cfg.model_watch.enabled else None,
+                                   cfg.model_watch.speed_limit_mps, state_predictor(c, cfg.model_watch.slower_lag_s)
+                                   if cfg.model_watch.slower_lag_s > 0 else None,
+                                   cfg.model_watch.compare_window_s) if cfg.model_watch.enabled else None,
         )
         self.core.map_ready = start_map is not None
         self.gcs_names = [g.name for g in cfg.ground_stations]
@@ -597,7 +599,8 @@ class Daemon:
         watch = self.core.model_watch
         if watch is not None and watch.latched and not self._model_watch_said:
             self._model_watch_said = True
-            log.warning("model_watch_latched", excess_mps2=round(watch.excess_mps2, 3),
+            log.warning("model_watch_latched", reason=watch.reason, excess_mps2=round(watch.excess_mps2, 3),
+                        rival_z=round(watch.rival_z, 2),
                         tracking_error_mps2=watch.tracking_error_mps2, widen_margin_m=watch.widen_margin_m,
                         speed_limit_mps=watch.speed_limit_mps)
             self.say(MODEL_WATCH_TEXT, "critical")
@@ -638,8 +641,9 @@ class Daemon:
         w = self.core.model_watch
         if w is None:
             return {"enabled": False}
-        return {"enabled": True, "latched": w.latched, "samples": w.samples, "excess_mps2": round(w.excess_mps2, 4),
-                "excess_max_mps2": round(w.excess_max_mps2, 4)}
+        return {"enabled": True, "latched": w.latched, "reason": w.reason, "samples": w.samples,
+                "excess_mps2": round(w.excess_mps2, 4), "excess_max_mps2": round(w.excess_max_mps2, 4),
+                "rival_z": None if math.isnan(w.rival_z) else round(w.rival_z, 2)}
 
     async def _log_counters(self) -> None:
         while True:

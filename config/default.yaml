@@ -349,7 +349,10 @@ estimate:
 # companion.control.model_watch): the acceleration the model and the disturbance estimate do not explain,
 # its noise share taken out, over a window; when it exceeds filter.tracking_error_mps2 for a whole window
 # the watch latches until the daemon restarts: widen_margin_m more room, the speed held to speed_limit_mps,
-# one STATUSTEXT, counted.
+# one STATUSTEXT, counted. It also flies a rival model, the configured one with slower_lag_s more lag, on the
+# same commands and measurements, and latches the same way when over compare_window_s the rival explains the
+# flight better, and not by chance (the mean difference of their squared residuals 4 standard errors above
+# zero): a vehicle slower than configured.
 model_watch:
   # true or false.
   enabled: true
@@ -359,6 +362,10 @@ model_watch:
   widen_margin_m: 0.2
   # The speed allowed once latched, m/s, in (0, 10].
   speed_limit_mps: 1.0
+  # The rival's extra lag on every axis, s, in [0, 2] (0: no rival).
+  slower_lag_s: 0.3
+  # The window the two models are compared over, s, in [1, 120].
+  compare_window_s: 10.0
 
 # Telemetry to the ground stations.
 telemetry:

@@ -61,6 +61,7 @@ import numpy as np
 
 from companion.config import config_from_dict
 from companion.control import telemetry
+from companion.control.model_watch import TEXT as MODEL_WATCH_TEXT
 from companion.control.safety_state import FILTER_TOO_SLOW, SafetyState, Transition
 from filter import STATUS_OVER_BUDGET, EllipsoidSet
 
@@ -412,6 +413,7 @@ class PushResult:
     over_budget_brakes: int = 0
     estimate_min_clearance_m: float = math.nan
     estimate_settle_floor_mps: float = math.nan
+    model_watch_latched: bool | None = None  # the daemon's model watch latched in the flight (None: not known)
 
     def clear(self) -> bool:
         """The robot sphere never touched the true obstacle and used at most half of eps."""
@@ -601,6 +603,18 @@ def commands_in_tlog(tlog: Path, component: int = 191) -> list:
     return out
 
 
+def texts_in_tlog(tlog: Path, component: int = 191) -> list[str]:
+    """The STATUSTEXTs the daemon (its component) sent, in order."""
+    from pymavlink import mavutil
+
+    reader = mavutil.mavlink_connection(str(tlog), dialect="common")
+    out = []
+    while (m := reader.recv_match(type="STATUSTEXT")) is not None:
+        if m.get_srcComponent() == component:
+            out.append(m.text)
+    return out
+
+
 def fly(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S, workdir: Path | None = None,
         **daemon_overrides) -> PushResult:
     """One push flight of `case` with the daemon between the MAVSDK pilot and `vehicle` (started): in a
@@ -612,7 +626,8 @@ def fly(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S, workdir:
             pilot = asyncio.run(pilot_push(f"udpout://127.0.0.1:{port}", case, push_s))
             time.sleep(0.3)
         result = judge(case, vehicle.trace(), pilot, commands_in_tlog(tlog), f.robot_radius_m, f.epsilon_m)
-        return PushResult(**{**result.__dict__, "vehicle": vehicle.name})
+        return PushResult(**{**result.__dict__, "vehicle": vehicle.name,
+                             "model_watch_latched": MODEL_WATCH_TEXT in texts_in_tlog(tlog)})
     commands: list = []
 
     def record(cmd):
@@ -624,7 +639,9 @@ def fly(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S, workdir:
         time.sleep(0.3)  # the last truth samples of the push
         f = daemon.cfg.filter
         result = judge(case, vehicle.trace(), pilot, commands, f.robot_radius_m, f.epsilon_m)
-    return PushResult(**{**result.__dict__, "vehicle": vehicle.name})
+        watch = daemon.core.model_watch
+    return PushResult(**{**result.__dict__, "vehicle": vehicle.name,
+                         "model_watch_latched": None if watch is None else watch.latched})
 
 
 def fly_without_companion(case: PushCase, vehicle: FlightVehicle, push_s: float = PUSH_S,

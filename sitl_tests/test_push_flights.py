@@ -87,16 +87,19 @@ def test_a_slow_vehicle_with_its_model_configured_is_never_pushed_into_the_obsta
                                                                                    vehicle):
     """SPEC section 8: acceleration lags up to 0.5 s and dead times up to 0.15 s, once configured. The settle speed
     is reported, not asserted: at a 0.5 s lag the vehicle wanders at 0.08-0.11 m/s at the obstacle, 1.1-1.4 x what
-    it does on the axes the pilot holds."""
+    it does on the axes the pilot holds. The vehicle is the configured one: the model watch stays quiet."""
     result = _slow_flight(tmp_path, case, SLOW_VEHICLES[vehicle])
-    push_report(result.line())
+    push_report(result.line() + f", model watch latched: {result.model_watch_latched}")
     assert result.clear(), result.line()
+    assert result.model_watch_latched is False, result.line()
 
 
-def test_a_vehicle_slower_than_configured_still_does_not_cross(tmp_path, push_report):
+def test_a_vehicle_slower_than_configured_is_noticed_and_does_not_cross(tmp_path, push_report):
     """A 0.5 s lag configured as PX4 SIH's 0.18 s: the closed loop cycles against the wall (0.5 m/s swings); the
     margin for the estimate's reported error keeps it off (before the estimate guard the same flight went 5.5 cm
-    in). The model watch does not see this mismatch yet (companion.control.model_watch, README)."""
+    in), and the model watch's slower rival tells the vehicle is not the configured one (it latches: more room,
+    a lower speed; companion.control.model_watch)."""
     result = _slow_flight(tmp_path, "wall_0", (0.5, 0.0, 0.08), (0.18, 0.0, 0.08))
-    push_report(result.line())
+    push_report(result.line() + f", model watch latched: {result.model_watch_latched}")
     assert result.min_clearance_m >= 0.0, result.line()
+    assert result.model_watch_latched, result.line()

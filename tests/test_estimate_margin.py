@@ -2,14 +2,15 @@
 vehicle reports, the model watch, and the control core passing them on."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from companion.control.core import ControlCore, ControlGains
+from companion.control.core import ControlCore, ControlGains, state_predictor
 from companion.control.estimate_guard import EstimateGuard
-from companion.control.model_watch import ModelWatch
+from companion.control.model_watch import RIVAL_Z, ModelWatch
 from companion.control.safety_state import SafetyStateMachine
 from companion.control.speed_governor import SpeedGovernor
 from companion.control.state_intake import StateIntake
@@ -225,3 +226,56 @@ def test_a_latched_watch_widens_the_margin_and_limits_the_speed():
     assert watch.latched
     after, _ = core.on_setpoint(accel((1.0, 0, 0)), 0.0)
     assert after.speed_limit_mps == 1.0 and after.u_ned[0] < before.u_ned[0]
+
+
+# -- the model watch's slower rival ------------------------------------------------------------------
+
+def _watched_flight(true_lag_s: float, seconds: float = 40.0, noise_mps: float = 0.04, seed: int = 0,
+                    step_mps2: float = 2.0):
+    """A vehicle with `true_lag_s` (dead time 80 ms, drag 1 /s; forward Euler at 1 ms, independent of the predictors)
+    flown by acceleration steps of up to step_mps2 per axis, watched against the configured 0.18 s model and its rival 0.3 s slower, as the
+    control core feeds them (every command sent, every measured velocity at 30 Hz with white noise). Returns the
+    watch, the time it latched (None: never) and the largest rival_z seen."""
+    control = SimpleNamespace(actuation_dead_time_s=0.08, actuation_lag_s=0.18, actuation_lag_z_s=0.18,
+                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0)
+    configured = state_predictor(control)
+    watch = ModelWatch(0.45, 2.0, 0.2, 1.0, state_predictor(control, 0.3), 10.0)
+    rng = np.random.default_rng(seed)
+    a, v, u, sent, change_at, latched_at, z_max = np.zeros(3), np.zeros(3), np.zeros(3), [], 0.0, None, -math.inf
+    for n in range(int(seconds / 0.001)):
+        t = n * 0.001
+        if n % 20 == 0:  # a command every 20 ms: random steps held 0.5-1.5 s
+            if t >= change_at:
+                u, change_at = rng.uniform(-step_mps2, step_mps2, 3), t + rng.uniform(0.5, 1.5)
+            configured.command(t, u)
+            watch.sent(t, u)
+            sent.append((t, u.copy()))
+        while len(sent) > 1 and sent[1][0] <= t - 0.08:
+            sent.pop(0)
+        acting = sent[0][1] if sent and sent[0][0] <= t - 0.08 else np.zeros(3)
+        a += 0.001 * (acting - a) / true_lag_s
+        v += 0.001 * (a - 1.0 * v)
+        if n % 33 == 0:
+            measured = v + rng.normal(0, noise_mps, 3)
+            taken = configured.samples
+            configured.observe(t, measured)
+            watch.measured(t, measured)
+            if configured.samples != taken:
+                if watch.observe(t, configured.residual, configured.residual_span_s, noise_mps):
+                    latched_at = t
+                z_max = max(z_max, watch.rival_z) if math.isfinite(watch.rival_z) else z_max
+    return watch, latched_at, z_max
+
+
+def test_the_rival_tells_a_vehicle_slower_than_configured_and_not_the_configured_one():
+    """A 0.5 s lag configured as 0.18 s: the excess stays under the noise (the reported 0.04 m/s taken out), but the
+    rival, 0.3 s slower, explains the flight better on the same measurements and the watch latches within its
+    first full window; the configured vehicle leaves the rival the larger residual over the whole flight."""
+    slow, at, _ = _watched_flight(0.5)
+    assert slow.latched and slow.reason == "slower" and at < 15.0 and slow.rival_z > RIVAL_Z
+    right, at, _ = _watched_flight(0.18)
+    assert not right.latched and at is None and right.rival_z < 0.0
+    # Holding position (corrections of at most 0.3 m/s^2: little that tells the models apart), two minutes of the
+    # noise never latch it.
+    hover, at, z_max = _watched_flight(0.18, seconds=120.0, step_mps2=0.3)
+    assert not hover.latched and z_max < RIVAL_Z

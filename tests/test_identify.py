@@ -96,6 +96,10 @@ def test_identify_prints_the_config_block_and_a_vehicle_that_ignores_its_command
     _fly(tmp_path / "bad.tlog", seconds=20.0, follows_model=False)
     assert main(["identify", str(tmp_path / "bad.tlog")]) == 1
     assert "WARNING: the model explains less than" in capsys.readouterr().out
+    # A vertical lag beyond the fit's range (5 s: a vehicle that barely follows vertical commands).
+    _fly(tmp_path / "slow_z.tlog", seconds=20.0, lags=(0.30, 0.22, 5.0))
+    assert main(["identify", str(tmp_path / "slow_z.tlog")]) == 1
+    assert "WARNING: the fit stopped at the end of the range of lag z" in capsys.readouterr().out
 
 
 def test_logs_that_hold_no_flight_are_refused_with_the_reason(tmp_path, capsys):

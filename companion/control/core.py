@@ -37,10 +37,11 @@ class ControlGains:
     accel_limit_mps2: float
 
 
-def state_predictor(control) -> StatePredictor:
-    """The predictor of config `control` (its actuation_* and disturbance_* keys)."""
-    model = ActuationModel(control.actuation_dead_time_s, control.actuation_lag_s, control.actuation_lag_z_s,
-                           control.actuation_drag_per_s)
+def state_predictor(control, extra_lag_s: float = 0.0) -> StatePredictor:
+    """The predictor of config `control` (its actuation_* and disturbance_* keys), with extra_lag_s more lag on
+    every axis (the model watch's slower rival)."""
+    model = ActuationModel(control.actuation_dead_time_s, control.actuation_lag_s + extra_lag_s,
+                           control.actuation_lag_z_s + extra_lag_s, control.actuation_drag_per_s)
     return StatePredictor(model, observer_time_constant_s=control.disturbance_time_constant_s,
                           observer_limit_mps2=control.disturbance_limit_mps2)
 
@@ -139,8 +140,11 @@ class ControlCore:
     def sent(self, now_s: float, u_ned) -> None:
         """The command the vehicle was sent at now_s (None: nothing; PX4 flies its own mode), for the
         predictor's model of what is acting on the vehicle."""
+        u = np.zeros(3) if u_ned is None else u_ned
         if self.predictor is not None:
-            self.predictor.command(now_s, np.zeros(3) if u_ned is None else u_ned)
+            self.predictor.command(now_s, u)
+        if self.model_watch is not None:
+            self.model_watch.sent(now_s, u)
 
     def braking(self, now_s: float, why: str) -> Command:
         """A braking command decided without the filter (it did not answer in time): u = -k v."""
@@ -193,6 +197,8 @@ class ControlCore:
                         if received_s != self._observed_s:
                             self._observed_s = received_s
                             self.predictor.observe(t_state, v)
+                            if self.model_watch is not None:
+                                self.model_watch.measured(t_state, v)
                             self._watch(t_state)
                         p, v = self.predictor.predict(p, v, t_state, now_s)
                         d = self.predictor.disturbance

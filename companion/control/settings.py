@@ -95,3 +95,5 @@ class ModelWatchConfig:
     window_s: Real = num(2.0, 0.5, 60.0, unit="s")
     widen_margin_m: Real = num(0.2, 0.0, 5.0, unit="m")
     speed_limit_mps: Real = num(1.0, 0.0, 10.0, lo_open=True, unit="m/s")
+    slower_lag_s: Real = num(0.3, 0.0, 2.0, unit="s")
+    compare_window_s: Real = num(10.0, 1.0, 120.0, unit="s")

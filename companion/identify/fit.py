@@ -41,6 +41,9 @@ COMMAND_STALE_S = 0.2  # a command older than this is no longer in force (the da
 ESTIMATE_GAP_S = 0.25  # a longer gap between estimates ends a stretch
 MAX_DEAD_TIME_S = 0.25
 COARSE_S = 0.02  # the dead time's first grid; then GRID_S within COARSE_S of its best
+#: Bounds of (tau_x, tau_y, tau_z s, k 1/s, b_x, b_y, b_z m/s^2) in the least squares.
+LOWER, UPPER = (0, 0, 0, 0, -3, -3, -3), (2, 2, 2, 5, 3, 3, 3)
+_NAMES = ("lag x", "lag y", "lag z", "drag", "bias x", "bias y", "bias z")
 TRACKING_WINDOW_S = 0.5
 MIN_SCORED_S = 5.0  # less flight than this under commands is too little to fit
 
@@ -54,7 +57,7 @@ class ActuationFit:
     """dead_time_s L, lag_s (tau_x, tau_y, tau_z), drag_per_s k, bias_mps2 (3,): the model; explained (3,): R^2 of
     the windows' velocity change per axis; residual_rms_mps (3,); tracking_error_mps2: the 99th percentile of the
     residual acceleration (module docstring); scored_s: the flight time the fit is scored on; cost_by_dead_time:
-    (L, RMS residual) over the grid."""
+    (L, RMS residual) over the grid; at_bounds: the parameters the fit left at an upper bound (UPPER)."""
 
     dead_time_s: float
     lag_s: tuple[float, float, float]
@@ -65,6 +68,7 @@ class ActuationFit:
     tracking_error_mps2: float
     scored_s: float
     cost_by_dead_time: tuple[tuple[float, float], ...]
+    at_bounds: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -107,8 +111,8 @@ def fit_actuation(log: FlightLog) -> ActuationFit:
         if dead in costs or not 0.0 <= dead <= MAX_DEAD_TIME_S + 1e-9:
             return
         commands = [_commands_at(log, s.t - dead) for s in stretches]
-        res = least_squares(lambda x: _residuals(x, stretches, commands)[0], x0,
-                            bounds=([0, 0, 0, 0, -3, -3, -3], [2, 2, 2, 5, 3, 3, 3]), x_scale=[0.1] * 4 + [0.5] * 3)
+        res = least_squares(lambda x: _residuals(x, stretches, commands), x0, bounds=(LOWER, UPPER),
+                            x_scale=[0.1] * 4 + [0.5] * 3)
         costs[dead] = math.sqrt(2.0 * res.cost / max(res.fun.size, 1))
         if best is None or res.cost < best[1].cost:
             best = (dead, res, commands)
@@ -120,14 +124,15 @@ def fit_actuation(log: FlightLog) -> ActuationFit:
     for dead in np.arange(centre - COARSE_S, centre + COARSE_S + 1e-9, GRID_S):
         at(dead)
     dead, res, commands = best
-    _, per_axis, change, tracking = _residuals(res.x, stretches, commands, detail=True)
+    d = _residuals(res.x, stretches, commands, detail=True)
     x = res.x
     return ActuationFit(dead, (float(x[0]), float(x[1]), float(x[2])), float(x[3]),
                         (float(x[4]), float(x[5]), float(x[6])),
-                        tuple(float(1.0 - r / c) if c > 0 else math.nan for r, c in zip(per_axis, change)),
-                        tuple(float(math.sqrt(r / n)) for r, n in zip(per_axis, [tracking[1]] * 3)),
-                        float(np.percentile(tracking[0], 99)) if tracking[0].size else math.nan, scored,
-                        tuple(sorted(costs.items())))
+                        tuple(float(1.0 - r / c) if c > 0 else math.nan for r, c in zip(d.squares, d.change)),
+                        tuple(float(math.sqrt(r / d.samples)) for r in d.squares),
+                        float(np.percentile(d.tracking, 99)) if d.tracking.size else math.nan, scored,
+                        tuple(sorted(costs.items())),
+                        tuple(n for n, v, hi in zip(_NAMES, x, UPPER) if v >= hi - 1e-6))
 
 
 def fit_estimate(log: FlightLog) -> EstimateFit | None:
@@ -187,16 +192,26 @@ def _commands_at(log: FlightLog, t: np.ndarray) -> np.ndarray:
     return np.where(((k >= 0) & np.isfinite(u).all(axis=1))[:, None], np.nan_to_num(u), 0.0)
 
 
+@dataclass(frozen=True)
+class _Detail:
+    """Of the windows at the fit: per-axis sums of squares of the velocity residual (squares) and of the velocity
+    change (change), samples per axis, and the tracking residuals (m/s^2, flattened)."""
+
+    squares: np.ndarray
+    change: np.ndarray
+    samples: int
+    tracking: np.ndarray
+
+
 def _residuals(x, stretches: list[_Stretch], commands: list[np.ndarray], detail: bool = False):
-    """Velocity residuals of the windows (flattened); with detail also the per-axis sums of squares, of the
-    velocity change, and the tracking residuals (accelerations, count)."""
+    """The windows' velocity residuals (flattened, for the least squares), or with detail their _Detail."""
     taus, k, bias = x[:3], x[3], x[4:7]
     beta = math.exp(-k * GRID_S)
     gain = (1.0 - beta) / k if k > 1e-12 else GRID_S
     per_window = int(round(WINDOW_S / GRID_S))
     offsets = np.arange(1, per_window + 1)
-    res, sq, change, tracking, n = [], np.zeros(3), np.zeros(3), [], 0
     lag_track = int(round(TRACKING_WINDOW_S / GRID_S))
+    res, sq, change, tracking, n = [], np.zeros(3), np.zeros(3), [], 0
     for s, u in zip(stretches, commands):
         a = np.empty_like(u)
         for i in range(3):
@@ -208,9 +223,7 @@ def _residuals(x, stretches: list[_Stretch], commands: list[np.ndarray], detail:
                 a[:, i] = u[:, i]
         f = lfilter([0.0, gain], [1.0, -beta], a + bias, axis=0)
         idx = s.starts[:, None] + offsets[None, :]  # (windows, per_window)
-        decay = beta ** offsets
-        v0 = s.v[s.starts] - f[s.starts]
-        model = decay[None, :, None] * v0[:, None, :] + f[idx]
+        model = (beta ** offsets)[None, :, None] * (s.v[s.starts] - f[s.starts])[:, None, :] + f[idx]
         r = model - s.v[idx]
         res.append(r.ravel())
         if detail:
@@ -219,7 +232,6 @@ def _residuals(x, stretches: list[_Stretch], commands: list[np.ndarray], detail:
             n += r.shape[0] * r.shape[1]
             # The residual's change over TRACKING_WINDOW_S within each window, as an acceleration.
             tracking.append(np.abs(r[:, lag_track:, :] - r[:, :-lag_track, :]).ravel() / TRACKING_WINDOW_S)
-    flat = np.concatenate(res) if res else np.zeros(0)
     if not detail:
-        return (flat,)
-    return flat, sq, change, (np.concatenate(tracking) if tracking else np.zeros(0), max(n, 1))
+        return np.concatenate(res) if res else np.zeros(0)
+    return _Detail(sq, change, max(n, 1), np.concatenate(tracking) if tracking else np.zeros(0))

@@ -66,6 +66,9 @@ def quality_lines(act: ActuationFit, est: EstimateFit | None) -> list[str]:
         out.append(f"WARNING: the model explains less than {POOR_FIT:.0%} of the velocity change on some axis: the "
                    "vehicle does not follow this model (a log without enough motion, a wrong log, or a vehicle that "
                    "does not track acceleration setpoints); do not use the block")
+    if act.at_bounds:
+        out.append(f"WARNING: the fit stopped at the end of the range of {', '.join(act.at_bounds)}: this flight does not "
+                   "determine it (no motion on that axis) or the vehicle is far from the model")
     edge = max(act.cost_by_dead_time)[0]
     if act.dead_time_s >= edge:
         out.append("WARNING: the best dead time is at the end of the range searched: the vehicle responds later than "
