@@ -154,24 +154,31 @@ def _map_commands(args) -> int:
 
 
 def _identify(path: str, component_id: int) -> int:
-    """`safer-splat identify`: 0 with a block to use, 1 when the model does not explain the flight, 2 when the log
-    cannot be read or holds too little."""
+    """`safer-splat identify`: 0 with a block to use, 1 when the model does not explain the flight or only the
+    estimate's part could be fitted, 2 when the log cannot be read or holds too little for either."""
     from companion.identify.fit import FitError, fit_actuation, fit_estimate
     from companion.identify.flight_log import FlightLogError, read_flight_log
     from companion.identify.report import config_block, quality_lines
 
     try:
         log = read_flight_log(path, component_id)
-        act, est = fit_actuation(log), fit_estimate(log)
+        est = fit_estimate(log)
     except (FlightLogError, FitError) as exc:
         print(f"safer-splat: {exc}", file=sys.stderr)
         return 2
+    try:
+        act = fit_actuation(log)
+    except FitError as exc:
+        print(f"safer-splat: {exc}", file=sys.stderr)
+        if est is None:
+            return 2
+        act = None
     lines = quality_lines(act, est)
     print(config_block(log.source, act, est))
     print()
     for line in lines:
         print(line)
-    return 1 if any(line.startswith("WARNING") for line in lines) else 0
+    return 1 if act is None or any(line.startswith("WARNING") for line in lines) else 0
 
 
 def main(argv: list[str] | None = None) -> int:

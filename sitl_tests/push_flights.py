@@ -143,12 +143,15 @@ CASES: dict[str, PushCase] = {c.name: c for c in (
 )}
 #: How far beyond the hover point the position case's goal lies along the push, m (past the wall).
 POSITION_GOAL_M = 10.0
-#: The excitation flight for `safer-splat identify` (not a push: open space, the floor only): for EXCITATION_SLOT_S
-#: at a time the pilot flies one axis at the demand speed (north, east, down in turn; the vertical at
-#: EXCITATION_Z_SHARE of it; the sign flips every three slots) and holds the other two, so that every axis sees
-#: acceleration steps of up to the pilot's velocity gain x the speed.
-EXCITATION = PushCase("excitation", (_FLOOR,), (1.0, 0.0, 0.0), 1.0, setpoint="excitation")
-EXCITATION_SLOT_S = 1.2
+#: The excitation flight for `safer-splat identify` (not a push: open space, the floor only): doublets of acceleration
+#: along one axis at a time (north, east, down in turn; the sign flips every three), +demand then -demand (its
+#: demand_mps read as m/s^2) for
+#: EXCITATION_STEP_S each with no feedback (open loop: a pilot's feedback correlates the commands with what the
+#: model leaves out and biases the fit), the vertical at EXCITATION_Z_SHARE of it, then EXCITATION_HOLD_S of the
+#: pilot's position hold at the hover point.
+EXCITATION = PushCase("excitation", (_FLOOR,), (1.0, 0.0, 0.0), 2.0, setpoint="excitation")
+EXCITATION_STEP_S = 0.6
+EXCITATION_HOLD_S = 1.5
 EXCITATION_Z_SHARE = 0.5
 
 
@@ -314,14 +317,20 @@ async def pilot_push(url: str, case: PushCase, push_s: float = PUSH_S) -> PilotL
             out.t_push = time.monotonic()
             if case.setpoint == "acceleration":
                 await fly(lambda: time.monotonic() - out.t_push > push_s, hover, case.demand_mps * d, across)
-            elif case.setpoint == "excitation":  # velocity steps along each axis in turn, the others held
+            elif case.setpoint == "excitation":  # open-loop doublets along each axis in turn, then a hold
                 k = 0
                 while time.monotonic() - out.t_push <= push_s:
                     axis, sign = k % 3, (1.0 if (k // 3) % 2 == 0 else -1.0)
-                    v_ff = np.zeros(3)
-                    v_ff[axis] = sign * case.demand_mps * (EXCITATION_Z_SHARE if axis == 2 else 1.0)
-                    slot_end = time.monotonic() + EXCITATION_SLOT_S
-                    await fly(lambda: time.monotonic() > slot_end, hover, v_ff, np.arange(3) != axis)
+                    step = np.zeros(3)
+                    step[axis] = sign * case.demand_mps * (EXCITATION_Z_SHARE if axis == 2 else 1.0)
+                    for a in (step, -step):
+                        until = time.monotonic() + EXCITATION_STEP_S
+                        while time.monotonic() < until:
+                            out.commands.append((time.monotonic(), a))
+                            await off.set_acceleration_ned(AccelerationNed(*map(float, a)))
+                            await asyncio.sleep(1.0 / PILOT_RATE_HZ)
+                    until = time.monotonic() + EXCITATION_HOLD_S
+                    await fly(lambda: time.monotonic() > until, hover, np.zeros(3), all_axes)
                     k += 1
             else:
                 goal = hover + POSITION_GOAL_M * d

@@ -2,7 +2,7 @@
 
 MAVSDK pilots push at walls, a corner, a ceiling and the floor for 30 s (sitl_tests.push_flights); MAVSDK's
 action take-off and landing, an offboard take-off on velocity setpoints, a mission uploaded and downloaded but
-refused at its start; `safer-splat identify` on an excitation flight's ULog and tlog; MAVProxy and a raw pymavlink
+refused at its start; `safer-splat identify` on an excitation flight's tlog and ULog; MAVProxy and a raw pymavlink
 ground station (the autopilot found as 1:1, every parameter, mode changes), each compared with the same
 client straight to PX4. Every test starts a fresh PX4 (airframe defaults). Needs a PX4 SITL build
 (PX4_SITL_BUILD, README 'Real PX4 SITL'); `make test-px4` runs only these.
@@ -23,7 +23,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_tests.px4_sitl import ENABLE_HINT, Px4Sitl, build_dir
-from companion.identify.fit import fit_actuation, fit_estimate
+from companion.identify.fit import FitError, fit_actuation, fit_estimate
 from companion.identify.flight_log import read_flight_log
 from sitl_tests.dynamics import PROFILES
 from sitl_tests.push_flights import CASES, EXCITATION, Px4FlightVehicle, daemon_between, fly, fly_without_companion
@@ -104,29 +104,33 @@ def _newest_ulog(build: Path, since_s: float) -> Path:
     return max(logs, key=lambda p: p.stat().st_mtime)
 
 
-def test_identify_recovers_px4_sih_from_its_ulog_and_from_the_daemon_tlog(tmp_path, push_report):
-    """PX4 SIH against its calibration (dead time 80 ms, lag 0.184 s horizontally and ~0 vertically, drag 1.015 /s),
-    from the ULog (PX4's clock, SIH's truth in it: the estimate's error too) and from the daemon's tlog."""
+def test_identify_recovers_px4_sih_from_the_daemon_tlog_and_its_estimate_error_from_the_ulog(tmp_path, push_report):
+    """PX4 SIH against its calibration (dead time 80 ms, lag 0.184 s horizontally and ~0 vertically, drag 1.015 /s)
+    from the daemon's tlog of an excitation flight; PX4's ULog of the same flight logs trajectory_setpoint at 5 Hz
+    (the default logger profile), which identify refuses to time a response with, and gives the estimate's error
+    against SIH's truth."""
     started = time.time()
     with Px4Sitl(build_dir(), log_path=tmp_path / "px4.log") as sitl:
         fly(EXCITATION, Px4FlightVehicle(sitl), push_s=30.0, workdir=tmp_path / "daemon")
     ref = PROFILES["px4_sih"]
+    fit = fit_actuation(read_flight_log(tmp_path / "daemon" / "daemon.tlog"))
+    push_report(f"identify, PX4 SITL tlog: dead time {fit.dead_time_s:.3f} s, lag {fit.lag_s[0]:.3f} / "
+                f"{fit.lag_s[1]:.3f} / {fit.lag_s[2]:.3f} s, drag {fit.drag_per_s:.3f} /s, explained "
+                f"{' / '.join(f'{e:.3f}' for e in fit.explained)}")
+    assert fit.dead_time_s == pytest.approx(ref.latency_s, abs=0.015)
+    assert max(fit.lag_s[:2]) == pytest.approx(ref.accel_time_constant_s, rel=0.15)
+    assert fit.lag_s[2] < 0.06
+    assert fit.drag_per_s == pytest.approx(ref.drag_per_s, rel=0.15)
+    assert min(fit.explained) > 0.8
     ulog = read_flight_log(_newest_ulog(build_dir(), started))
-    for source, log in (("ULog", ulog), ("tlog", read_flight_log(tmp_path / "daemon" / "daemon.tlog"))):
-        fit = fit_actuation(log)
-        push_report(f"identify, PX4 SITL {source}: dead time {fit.dead_time_s:.3f} s, lag {fit.lag_s[0]:.3f} / "
-                    f"{fit.lag_s[1]:.3f} / {fit.lag_s[2]:.3f} s, drag {fit.drag_per_s:.3f} /s, explained "
-                    f"{' / '.join(f'{e:.3f}' for e in fit.explained)}")
-        assert fit.dead_time_s == pytest.approx(ref.latency_s, abs=0.015), source
-        assert max(fit.lag_s[:2]) == pytest.approx(ref.accel_time_constant_s, rel=0.15), source
-        assert fit.lag_s[2] < 0.06, source
-        assert fit.drag_per_s == pytest.approx(ref.drag_per_s, rel=0.15), source
-        assert min(fit.explained) > 0.8, source
+    with pytest.raises(FitError, match="logged every 200 ms"):
+        fit_actuation(ulog)
     est = fit_estimate(ulog)
     assert est is not None and est.samples > 1000  # SIH's truth is in the ULog
     push_report(f"identify, PX4 SITL ULog estimate error: position p99 {max(est.position_p99_m):.3f} m, velocity p99 "
                 f"{max(est.velocity_p99_mps):.3f} m/s, against reported sigmas {est.sigmas_p99[0]:.1f} / "
                 f"{est.sigmas_p99[1]:.1f}")
+    assert max(est.position_p99_m) < 0.1  # the vision feed's estimate: centimetres
 
 
 # -- take-off and landing -------------------------------------------------------------------------

@@ -8,6 +8,7 @@ daemon's acceleration setpoints at 50 Hz: random steps per axis held 0.5-1.5 s, 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 
@@ -114,3 +115,13 @@ def test_logs_that_hold_no_flight_are_refused_with_the_reason(tmp_path, capsys):
     # A tlog whose setpoints came from another component: nothing the daemon sent.
     with pytest.raises(FlightLogError, match="no acceleration setpoints sent by component 42"):
         read_flight_log(tmp_path / "short.tlog", component_id=42)
+
+
+def test_commands_logged_too_seldom_to_time_the_response_are_refused(tmp_path):
+    """PX4's default logger profile keeps trajectory_setpoint at 5 Hz: a dead time of tens of ms cannot be timed from
+    that, so the fit refuses rather than answer (the estimate's error can still be read from such a log)."""
+    _fly(tmp_path / "f.tlog", seconds=20.0)
+    log = read_flight_log(tmp_path / "f.tlog")
+    every_10th = dataclasses.replace(log, t_cmd_s=log.t_cmd_s[::10], u_ned=log.u_ned[::10])
+    with pytest.raises(FitError, match="logged every 200 ms"):
+        fit_actuation(every_10th)

@@ -46,6 +46,7 @@ LOWER, UPPER = (0, 0, 0, 0, -3, -3, -3), (2, 2, 2, 5, 3, 3, 3)
 _NAMES = ("lag x", "lag y", "lag z", "drag", "bias x", "bias y", "bias z")
 TRACKING_WINDOW_S = 0.5
 MIN_SCORED_S = 5.0  # less flight than this under commands is too little to fit
+MAX_COMMAND_PERIOD_S = 0.05  # commands logged less often than this cannot time a dead time of tens of ms
 
 
 class FitError(ValueError):
@@ -96,7 +97,13 @@ class _Stretch:
 
 
 def fit_actuation(log: FlightLog) -> ActuationFit:
-    """The ActuationFit of the flight (module docstring); FitError if it holds too little."""
+    """The ActuationFit of the flight (module docstring); FitError if it holds too little, or its commands were
+    logged too seldom to time the response."""
+    period = float(np.median(np.diff(log.t_cmd_s))) if log.t_cmd_s.size > 1 else math.inf
+    if period > MAX_COMMAND_PERIOD_S:
+        raise FitError(f"{log.source}: the acceleration commands are logged every {period * 1e3:.0f} ms, too seldom to "
+                       "time the vehicle's response (PX4's default logger profile logs trajectory_setpoint at 5 Hz): fit "
+                       "the daemon's tlog of the same flight, or have PX4 log trajectory_setpoint at its full rate")
     stretches = _stretches(log)
     scored = sum(len(s.starts) for s in stretches) * WINDOW_S
     if scored < MIN_SCORED_S:

@@ -4,13 +4,16 @@ estimate, and (in simulation) its true state, on one clock.
 Two sources:
   * the daemon's own tlog (`telemetry.tlog_path`): the acceleration setpoints the daemon sent (its component's
     SET_POSITION_TARGET_LOCAL_NED, acceleration type mask), the vehicle's LOCAL_POSITION_NED, its ODOMETRY
-    covariance and ESTIMATOR_STATUS accuracies, and EXTENDED_SYS_STATE for when it was in the air. States are
-    put on the daemon's clock by their time_boot_ms plus the smallest arrival offset seen (the link's jitter
-    removed, its smallest latency kept: it shows in the fitted dead time, which is where the daemon's
-    predictor wants it). No truth.
+    covariance, and EXTENDED_SYS_STATE for when it was in the air. States are put on the daemon's clock by their
+    time_boot_ms plus the lower envelope of the arrival offsets (the smallest in each ENVELOPE_S of the
+    vehicle's time, interpolated): the link's jitter removed, its smallest latency kept (it shows in the fitted
+    dead time, which is where the daemon's predictor wants it), and a vehicle clock that runs at another rate
+    followed (PX4 SITL's ran 0.7 % slow: 0.28 s over a 40 s flight). No truth.
   * a PX4 ULog: trajectory_setpoint's acceleration while PX4 flew it (position and velocity unset),
     vehicle_local_position (the estimate, with eph / epv / evh / evv), vehicle_land_detected, and in SITL
-    vehicle_local_position_groundtruth (SIH's truth), all on PX4's clock.
+    vehicle_local_position_groundtruth (SIH's truth), all on PX4's clock. PX4's default logger profile logs
+    trajectory_setpoint at 5 Hz, too coarse to time a dead time of tens of ms: such a log is refused for the
+    actuation fit (FitError, from `fit_actuation`'s check of `command_period_s`) and serves the estimate's error.
 
 Frames and units: NED, m, m/s, m/s^2, s.
 """
@@ -91,7 +94,7 @@ def from_tlog(path: Path, component_id: int = 191) -> FlightLog:
     if not cmds:
         raise FlightLogError(f"{path}: no acceleration setpoints sent by component {component_id}")
     s = np.array(states)
-    t = s[:, 0] + min(offsets)
+    t = s[:, 0] + _arrival_envelope(s[:, 0], np.array(offsets))
     order = np.argsort(t, kind="stable")
     c = np.array(cmds)
     in_air = np.array([a if a is not None else True for a in air]) if any(a is not None for a in air) \
@@ -142,6 +145,21 @@ def from_ulog(path: Path) -> FlightLog:
     sigma_v = np.maximum(est["evh"], est["evv"]).astype(np.float64) if "evh" in est else None
     return FlightLog(f"ULog {path.name}", sp["timestamp"] * 1e-6, u, t, p, v, in_air, truth_p, truth_v,
                      sigma_p, sigma_v)
+
+
+ENVELOPE_S = 2.0
+
+
+def _arrival_envelope(t_vehicle_s: np.ndarray, offsets_s: np.ndarray) -> np.ndarray:
+    """The lower envelope of arrival offsets (arrival - vehicle time) at each vehicle time (module docstring)."""
+    bins = np.floor((t_vehicle_s - t_vehicle_s.min()) / ENVELOPE_S).astype(int)
+    centres, lows = [], []
+    for b in np.unique(bins):
+        inside = bins == b
+        k = np.argmin(np.where(inside, offsets_s, np.inf))
+        centres.append(t_vehicle_s[k])
+        lows.append(offsets_s[k])
+    return np.interp(t_vehicle_s, centres, lows)
 
 
 def _largest_sigma(covariance) -> float:
