@@ -15,7 +15,7 @@ COMPANION = ROOT / "companion"
 
 #: The rooms of companion/ and the rooms each may import (their __init__ docstrings say the same).
 ROOMS = {"service": set(), "link": {"service"}, "control": {"service"}, "sensors": {"link", "service"},
-         "perception": {"sensors", "service"}}
+         "perception": {"sensors", "service"}, "identify": {"control"}}
 
 
 def imported_modules(path: Path) -> set[str]:
