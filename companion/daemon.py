@@ -600,7 +600,7 @@ class Daemon:
         if watch is not None and watch.latched and not self._model_watch_said:
             self._model_watch_said = True
             log.warning("model_watch_latched", reason=watch.reason, excess_mps2=round(watch.excess_mps2, 3),
-                        rival_z=round(watch.rival_z, 2),
+                        rival_z=None if math.isnan(watch.rival_z) else round(watch.rival_z, 2),
                         tracking_error_mps2=watch.tracking_error_mps2, widen_margin_m=watch.widen_margin_m,
                         speed_limit_mps=watch.speed_limit_mps)
             self.say(MODEL_WATCH_TEXT, "critical")

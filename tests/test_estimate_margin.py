@@ -279,3 +279,25 @@ def test_the_rival_tells_a_vehicle_slower_than_configured_and_not_the_configured
     # noise never latch it.
     hover, at, z_max = _watched_flight(0.18, seconds=120.0, step_mps2=0.3)
     assert not hover.latched and z_max < RIVAL_Z
+
+
+def test_the_core_feeds_the_watch_only_in_the_air():
+    """On the ground the vehicle does not follow its model (a take-off's first seconds pushed the excess to 3 m/s^2
+    on PX4's GPS set-up and latched the watch): residuals count only while PX4 says it is in the air."""
+    control = SimpleNamespace(actuation_dead_time_s=0.08, actuation_lag_s=0.18, actuation_lag_z_s=0.0,
+                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0)
+    counts = {}
+    for landed in (mavlink.MAV_LANDED_STATE_ON_GROUND, mavlink.MAV_LANDED_STATE_IN_AIR):
+        watch = ModelWatch(0.45, 2.0, 0.2, 1.0)
+        core = ControlCore(SafetyFilter(combine(wall(5.0, (-1, 1), (-2, 0))), FilterConfig()),
+                           SafetyStateMachine(0.5, 0.2, 1.5), StateIntake(), GAINS, model_watch=watch,
+                           predictor=state_predictor(control))
+        core.map_ready = True
+        core.intake.landed_state = landed
+        for k in range(60):  # 2 s of states at 30 Hz, a setpoint with each
+            t = k / 30.0
+            core.intake.update(_odometry((0.0, 0.0, -1.0), (0.0, 0.0, 0.0)), t)
+            cmd, _ = core.on_setpoint(accel((1.0, 0.0, 0.0)), t)
+            core.sent(t, cmd.u_ned)
+        counts[landed] = watch.samples
+    assert counts[mavlink.MAV_LANDED_STATE_ON_GROUND] == 0 and counts[mavlink.MAV_LANDED_STATE_IN_AIR] > 3

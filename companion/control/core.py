@@ -233,11 +233,14 @@ class ControlCore:
         return Command(state, result.u, demand.accel_ned, demand, result, transition, v_lim)
 
     def _watch(self, t_state_s: float) -> None:
-        """Hand the model watch the predictor's newest residual, if it took a sample."""
+        """Hand the model watch the predictor's newest residual, if it took a sample in the air (on the ground, or
+        not known to be off it, the vehicle does not follow the model: it rests on what it stands on)."""
         pr, watch = self.predictor, self.model_watch
         if watch is None or pr.samples == self._watched:
             return
         self._watched = pr.samples
+        if self.intake.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR:
+            return
         sv = self.estimate_verdict.velocity_sigma_mps if self.estimate_verdict is not None else math.nan
         watch.observe(t_state_s, pr.residual, pr.residual_span_s, sv)
 
