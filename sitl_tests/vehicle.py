@@ -218,16 +218,25 @@ class SimVehicle:
                 now = time.monotonic() - self._t0
                 wait = min(self._sim_t_s + dt - now, self.streams.next_due_s(now) - now, 0.02)
                 for msg, addr in self.link.recv(wait):
-                    self._handle(msg, time.monotonic() - self._t0)
+                    # Physics first catches up to the message's arrival: a starved loop must not apply a command to
+                    # steps that ran before it arrived (that would shorten the vehicle's dead time).
+                    received = time.monotonic() - self._t0
+                    self._advance(received)
+                    self._handle(msg, received)
                 now = time.monotonic() - self._t0
-                while self._sim_t_s + dt <= now:
-                    self._sim_t_s += dt
-                    self._tick(self._sim_t_s)
+                self._advance(now)
                 self._send_due(now)
                 with self._lock:
                     self._truth = self._snapshot()
         finally:
             self._shutdown()
+
+    def _advance(self, now_s: float) -> None:
+        """Integrate the physics in fixed steps up to now_s (s since start)."""
+        dt = self.config.dynamics.dt_s
+        while self._sim_t_s + dt <= now_s:
+            self._sim_t_s += dt
+            self._tick(self._sim_t_s)
 
     # --- commander --------------------------------------------------------------------------
 

@@ -11,9 +11,13 @@ estimate's slow drift and what the model leaves out do not pile up over the flig
 
     v(t) = exp(-k (t - t0)) (v(t0) - F(t0)) + F(t),     F' = -k F + a + b from the stretch's start,
 
-exact on a GRID_S grid for piecewise-constant inputs. tau_x, tau_y, tau_z, k and b are found by least squares
-(scipy) at each dead time L on a COARSE_S grid up to MAX_DEAD_TIME_S, then on a GRID_S grid about the best of
-those, and the L with the least residual is kept.
+exact on the grid of steps h = GRID_S for a command held over each step (the one in force at the step's
+middle): with alpha = exp(-h / tau), beta = exp(-k h), g = (1 - beta) / k and c = (alpha - beta) / (k - 1 / tau),
+
+    a[n+1] = alpha a[n] + (1 - alpha) u[n],     F[n+1] = beta F[n] + (g - c) u[n] + c a[n] + g b.
+
+tau_x, tau_y, tau_z, k and b are found by least squares (scipy) at each dead time L on a COARSE_S grid up to
+MAX_DEAD_TIME_S, then on a GRID_S grid about the best of those, and the L with the least residual is kept.
 How well the model explains the flight: per axis, the share of the windows' velocity change it explains (R^2)
 and the RMS velocity residual. What it leaves: the tracking error, the residual acceleration averaged over
 TRACKING_WINDOW_S (the observer of `control.disturbance_*` takes out slower errors), as its 99th percentile.
@@ -117,7 +121,7 @@ def fit_actuation(log: FlightLog) -> ActuationFit:
         dead = round(float(dead), 4)
         if dead in costs or not 0.0 <= dead <= MAX_DEAD_TIME_S + 1e-9:
             return
-        commands = [_commands_at(log, s.t - dead) for s in stretches]
+        commands = [_commands_at(log, s.t + 0.5 * GRID_S - dead) for s in stretches]  # held over each step
         res = least_squares(lambda x: _residuals(x, stretches, commands), x0, bounds=(LOWER, UPPER),
                             x_scale=[0.1] * 4 + [0.5] * 3)
         costs[dead] = math.sqrt(2.0 * res.cost / max(res.fun.size, 1))
@@ -220,15 +224,18 @@ def _residuals(x, stretches: list[_Stretch], commands: list[np.ndarray], detail:
     lag_track = int(round(TRACKING_WINDOW_S / GRID_S))
     res, sq, change, tracking, n = [], np.zeros(3), np.zeros(3), [], 0
     for s, u in zip(stretches, commands):
-        a = np.empty_like(u)
+        drive = np.empty_like(u)  # F's input over each grid step, integrated exactly (module docstring)
         for i in range(3):
             if taus[i] > 1e-9:
                 alpha = math.exp(-GRID_S / taus[i])
                 b_f, a_f = [0.0, 1.0 - alpha], [1.0, -alpha]
-                a[:, i] = lfilter(b_f, a_f, u[:, i], zi=lfilter_zi(b_f, a_f) * u[0, i])[0]
+                a = lfilter(b_f, a_f, u[:, i], zi=lfilter_zi(b_f, a_f) * u[0, i])[0]
+                rate = k - 1.0 / taus[i]
+                c = (alpha - beta) / rate if abs(rate) > 1e-9 else GRID_S * beta
+                drive[:, i] = (gain - c) * u[:, i] + c * a
             else:
-                a[:, i] = u[:, i]
-        f = lfilter([0.0, gain], [1.0, -beta], a + bias, axis=0)
+                drive[:, i] = gain * u[:, i]
+        f = lfilter([0.0, 1.0], [1.0, -beta], drive + gain * bias, axis=0)
         idx = s.starts[:, None] + offsets[None, :]  # (windows, per_window)
         model = (beta ** offsets)[None, :, None] * (s.v[s.starts] - f[s.starts])[:, None, :] + f[idx]
         r = model - s.v[idx]
