@@ -158,7 +158,8 @@ class Daemon:
             unseen=self.unseen,
             estimate=EstimateGuard(cfg.estimate.sigmas, cfg.estimate.max_margin_m, cfg.estimate.creep_speed_mps,
                                    cfg.estimate.unreported, cfg.estimate.report_timeout_s, f.alpha, f.beta,
-                                   f.estimate_error_m, f.estimate_velocity_error_mps),
+                                   f.estimate_error_m, f.estimate_velocity_error_mps,
+                                   max(c.actuation_lag_s, c.actuation_lag_z_s)),
             model_watch=ModelWatch(f.tracking_error_mps2, cfg.model_watch.window_s, cfg.model_watch.widen_margin_m,
                                    cfg.model_watch.speed_limit_mps, state_predictor(c, cfg.model_watch.slower_lag_s)
                                    if cfg.model_watch.slower_lag_s > 0 else None,

@@ -19,10 +19,35 @@ extra acceleration, see SafetyFilter.filter).
 `StatePredictor` keeps the commands sent and the model's acceleration a, and predicts the state at the
 moment a command chosen now starts to act (now + L) from a measured state (p, v) of an earlier moment:
 the commands already sent act over that interval, so the filter decides on the state its command will
-meet instead of one that is already L old when it arrives (a Smith predictor for the dead time). The lag
-is not inverted (that would need several times the acceleration box): the CBF gains are chosen for the
-closed loop's stability with it (see FilterConfig). Integration is exact for piecewise-constant commands
-on a grid of `step_s` (5 ms); the horizon is rounded to it.
+meet instead of one that is already L old when it arrives (a Smith predictor for the dead time).
+Integration is exact for piecewise-constant commands on a grid of `step_s` (5 ms); the horizon is rounded to it.
+
+The lag: the lookahead point. The rows of Eq. (11) hold for a double integrator, and a vehicle that reaches its
+commanded acceleration only through the lag is not one: a barrier held on its position lets it overshoot by about
+tau |v|, and no gain fixes that at tau = 0.5 s. `lookahead` gives the filter, per axis with that axis's tau, the
+point q and its velocity w (from the predicted a, v, p and the disturbance d)
+
+    q = p + tau v,      w = (1 - tau k) v + tau (a + d),
+
+which obey, for a constant d (da/dt = (u - a) / tau, dv/dt = a - k v + d),
+
+    dq/dt = v + tau (a - k v + d) = w,
+    dw/dt = (1 - tau k)(a - k v + d) + (u - a) = u - k w + d:
+
+the vehicle's own dynamics with the lag gone, a double integrator in u with the same drag and d, for every tau
+(the rows hold for it exactly; drag only slows an approach). The filter keeps the robot sphere about q out of
+the obstacles, and p follows q through a first-order low-pass, tau dp/dt + p = q:
+
+    p(t) = exp(-t / tau) p(0) + integral_0^t exp(-(t - s) / tau) q(s) ds / tau,
+
+a weighted average of p(0) and of q's path. A set that holds p(0) and q's path and is convex holds p(t): the free
+side of a wall, of a floor or a ceiling, and an inner corner where such surfaces meet, i.e. the half-spaces and
+their intersections that a push runs into. The sphere about p can cut an outer corner (a pillar's edge) that q's
+path went round, by at most the distance between them, tau |v|. Where the axes' lags differ (a multicopter
+changes its thrust faster than it tilts: tau_z < tau_xy), the average runs per axis with its own tau: exact for a
+vertical or horizontal surface; along a slanted one's normal n, p is ahead of that average by at most
+|tau_xy - tau_z| |n_z| times the largest recent |v_z|.
+The estimate's velocity error E_v reaches q as tau E_v (control.estimate_guard keeps it as room).
 """
 
 from __future__ import annotations
@@ -180,11 +205,30 @@ class StatePredictor:
 
     def predict(self, position_ned, velocity_ned, t_state_s: float, now_s: float) -> tuple[np.ndarray, np.ndarray]:
         """(p, v) at now_s + dead time, from the state measured at t_state_s (<= now_s)."""
+        x = self._predicted(position_ned, velocity_ned, t_state_s, now_s)
+        return x[:, 2].copy(), x[:, 1].copy()
+
+    def lookahead(self, position_ned, velocity_ned, t_state_s: float, now_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(q, w) at now_s + dead time (module docstring: the lookahead point), from the state measured at
+        t_state_s; (p, v) on axes without lag."""
+        x = self._predicted(position_ned, velocity_ned, t_state_s, now_s)
+        a, v, p = x[:, 0], x[:, 1], x[:, 2]
+        tau = self.lags_s
+        return p + tau * v, (1.0 - tau * self.model.drag_per_s) * v + tau * (a + self.disturbance)
+
+    @property
+    def lags_s(self) -> np.ndarray:
+        """The lag per NED axis (s)."""
+        m = self.model
+        return np.array([m.lag_s, m.lag_s, m.lag_z_s])
+
+    def _predicted(self, position_ned, velocity_ned, t_state_s: float, now_s: float) -> np.ndarray:
+        """The model's state (axis, (a, v, p)) at now_s + dead time from the state measured at t_state_s."""
         p = np.asarray(position_ned, dtype=np.float64).reshape(3)
         v = np.asarray(velocity_ned, dtype=np.float64).reshape(3)
         m, dt = self.model, self.step_s
         if m.is_ideal or not (np.isfinite(p).all() and np.isfinite(v).all()):
-            return p, v
+            return np.stack([np.zeros(3), v, p], axis=1)
         self._advance_accel(now_s)
         t = max(min(t_state_s, now_s), now_s - self.max_age_s)
         a = self._accel_at(t)
@@ -195,7 +239,7 @@ class StatePredictor:
             x[:, 2] += d * self._gd_p
             x[:, 1] += d * self._gd_v
             t += dt
-        return x[:, 2].copy(), x[:, 1].copy()
+        return x
 
     def observe(self, t_state_s: float, velocity_ned) -> np.ndarray:
         """Take a measured velocity (m/s NED) of time t_state_s; update and return the disturbance

@@ -13,9 +13,10 @@ from filter.actuation import ActuationModel, StatePredictor
 MODEL = ActuationModel(dead_time_s=0.08, lag_s=0.18, lag_z_s=0.0, drag_per_s=1.0)
 
 
-def _reference(model: ActuationModel, commands, p0, v0, t0, t1, d=np.zeros(3), dt=1e-5):
+def _reference(model: ActuationModel, commands, p0, v0, t0, t1, d=np.zeros(3), dt=1e-5, trace=None):
     """Euler at 10 us of da/dt = (u(t - L) - a) / tau, dv/dt = a - k v + d from (p0, v0, a(t0)) with a
-    at t0 itself integrated from zero over the commands before it."""
+    at t0 itself integrated from zero over the commands before it; (p, v) at t1, and with a list `trace` the
+    states (t, a, v, p, u(t - L)) appended every step."""
     def u_at(t):
         u = np.zeros(3)
         for tc, c in commands:
@@ -38,6 +39,8 @@ def _reference(model: ActuationModel, commands, p0, v0, t0, t1, d=np.zeros(3), d
         v = v + dt * (a - model.drag_per_s * v + d)
         p = p + dt * v
         t += dt
+        if trace is not None:
+            trace.append((t, a.copy(), v.copy(), p.copy(), target))
     return p, v
 
 
@@ -57,6 +60,47 @@ def test_prediction_over_the_dead_time_matches_a_fine_step_simulation(t_state, n
     # The predictor's grid (5 ms) puts command changes and the horizon to within half a step.
     np.testing.assert_allclose(v, v_ref, atol=0.03)
     np.testing.assert_allclose(p, p_ref, atol=0.002)
+
+
+SLOW = ActuationModel(dead_time_s=0.15, lag_s=0.5, lag_z_s=0.2, drag_per_s=1.0)
+
+
+def test_the_lookahead_point_is_p_plus_tau_v_of_the_predicted_state():
+    sp = StatePredictor(SLOW)
+    now = 0.9
+    for t, u in COMMANDS:
+        if t <= now:
+            sp.command(t, u)
+    p0, v0 = np.array([1.0, -2.0, -1.5]), np.array([0.7, -0.3, 0.2])
+    trace = []
+    _reference(SLOW, [c for c in COMMANDS if c[0] <= now], p0, v0, now, now + SLOW.dead_time_s, trace=trace)
+    _, a, v, p, _ = trace[-1]
+    tau, k = np.array([0.5, 0.5, 0.2]), SLOW.drag_per_s
+    q, w = sp.lookahead(p0, v0, now, now)
+    np.testing.assert_allclose(q, p + tau * v, atol=0.01)
+    np.testing.assert_allclose(w, (1.0 - tau * k) * v + tau * a, atol=0.03)
+    ideal = StatePredictor(ActuationModel())
+    assert [x.tolist() for x in ideal.lookahead(p0, v0, now, now)] == [p0.tolist(), v0.tolist()]
+
+
+def test_the_lookahead_point_moves_as_a_double_integrator_with_drag():
+    """The derivation of filter.actuation on the fine-step reference (any lag per axis, a constant extra
+    acceleration d): q' = w and w' = u(t - L) - k w + d."""
+    d = np.array([0.3, -0.2, 0.1])
+    tau, k = np.array([0.5, 0.5, 0.2]), SLOW.drag_per_s
+    trace = []
+    _reference(SLOW, COMMANDS, (0.0, 0.0, -1.0), (0.5, 0.0, 0.0), 0.0, 1.2, d=d, dt=1e-4, trace=trace)
+    t = np.array([x[0] for x in trace])
+    a, v, p, u = (np.array([x[i] for x in trace]) for i in (1, 2, 3, 4))
+    q = p + tau * v
+    w = (1.0 - tau * k) * v + tau * (a + d)
+    h = t[1] - t[0]
+    np.testing.assert_allclose(np.gradient(q, h, axis=0)[1:-1], w[1:-1], atol=2e-3)
+    steady = np.zeros(len(t), bool)  # away from the command steps
+    steady[1:-1] = (u[:-2] == u[1:-1]).all(axis=1) & (u[1:-1] == u[2:]).all(axis=1)
+    np.testing.assert_allclose(np.gradient(w, h, axis=0)[steady], (u - k * w + d)[steady], atol=2e-3)
+    assert steady.sum() > 0.99 * len(t)
+    assert np.abs(np.diff(w, axis=0)).max() < 0.01  # w is continuous across the steps: the lag's state is in it
 
 
 def test_the_ideal_model_predicts_nothing_and_bad_input_is_returned_as_is():

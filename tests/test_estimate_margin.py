@@ -95,6 +95,21 @@ def test_reported_sigmas_become_the_margin_beyond_the_floors():
     assert v.extra_margin_m == pytest.approx(want - 0.02) and v.speed_limit_mps == math.inf
 
 
+def test_the_lookahead_takes_the_lag_times_the_velocity_error_more():
+    """The filter decides on q = p + tau v (filter.actuation): its error is e_p + tau e_v, room the guard adds to the
+    reported margin and to the configured velocity floor alike."""
+    g = _guard(floor_position_m=0.02, floor_velocity_mps=0.05, lookahead_s=0.5, max_margin_m=5.0)
+    g.update(_odometry(pos_var=0.01 ** 2, vel_var=0.03 ** 2), 0.0)
+    v = g.verdict(0.1)
+    floors = error_margin_m(3.0, 3.0, 0.0, 0.02, 0.05)
+    assert v.margin_m == pytest.approx(error_margin_m(3.0, 3.0, 0.0, 0.03, 0.09) + 0.5 * 0.09)
+    assert v.extra_margin_m == pytest.approx(v.margin_m - floors)
+    g.update(_odometry(), 1.0)  # nothing reported: the floors, and the lag's room on the velocity floor
+    v = g.verdict(1.1)
+    assert v.state == "unknown" and v.extra_margin_m == pytest.approx(0.5 * 0.05)
+    assert v.margin_m == pytest.approx(floors + 0.5 * 0.05)
+
+
 def test_the_larger_of_odometry_and_estimator_status_counts():
     g = _guard(max_margin_m=5.0)
     g.update(_odometry(pos_var=0.2 ** 2, vel_var=0.1 ** 2), 0.0)

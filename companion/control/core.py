@@ -90,8 +90,8 @@ class ControlCore:
     predictor (filter.actuation.StatePredictor): every command sent is recorded in it (`sent`), and the filter
     decides on the state the command will meet when it starts to act (the measured state, taken
     `odometry_latency_s` before its arrival, propagated over the vehicle's dead time with the commands
-    already sent), with the predictor's estimate of the vehicle's extra acceleration in its rows; None: on
-    the measured state, as for a double integrator."""
+    already sent), taken to its lookahead point (the lag's, filter.actuation), with the predictor's estimate of
+    the vehicle's extra acceleration in its rows; None: on the measured state, as for a double integrator."""
 
     def __init__(self, safety_filter: SafetyFilter, machine: SafetyStateMachine, intake: StateIntake,
                  gains: ControlGains, filter_enabled: bool = True, governor: SpeedGovernor | None = None,
@@ -200,7 +200,8 @@ class ControlCore:
                             if self.model_watch is not None:
                                 self.model_watch.measured(t_state, v)
                             self._watch(t_state)
-                        p, v = self.predictor.predict(p, v, t_state, now_s)
+                        # The filter decides on the lookahead point, where the lag is gone (filter.actuation).
+                        p, v = self.predictor.lookahead(p, v, t_state, now_s)
                         d = self.predictor.disturbance
                         if local_setpoint_kind(setpoint.type_mask) != "acceleration_setpoint":
                             # The tracking law is the velocity loop now (PX4 runs none under acceleration

@@ -13,7 +13,9 @@ into the barrier (the steady state of a measurement-robust CBF, Cosner et al., 2
 
     margin = E_p + (alpha + beta) E_v / (alpha beta)                        (filter.error_margin_m)
 
-keeps the true robot sphere out of the surface. The bounds come from the vehicle's own report of its uncertainty,
+keeps the true robot sphere out of the surface. The filter decides on the lag's lookahead point q = p + tau v
+(filter.actuation), whose error is e_p + tau e_v, with its velocity's (1 - tau k) e_v: the margin takes tau E_v
+more (tau: the longest lag, `lookahead_s`), beyond the configured floors too. The bounds come from the vehicle's own report of its uncertainty,
 as standard deviations: PX4's ODOMETRY carries EKF2's position and velocity variances (pose_covariance[0, 6, 11],
 velocity_covariance[0, 6, 11]; NaN where unknown), ESTIMATOR_STATUS its horizontal and vertical position accuracy
 (pos_horiz_accuracy covers both horizontal axes, and EKF2 raises it while dead-reckoning). Taken isotropically
@@ -95,17 +97,18 @@ class EstimateGuard:
     `update(msg, now_s)` takes the autopilot's ODOMETRY and ESTIMATOR_STATUS (on the event loop); `verdict(now_s)`
     is read on the control thread (each report is stored as one tuple assignment). Reports older than
     `report_timeout_s` are not used. Arguments are the `estimate` config section's keys and the filter's gains
-    and configured floors."""
+    and configured floors; lookahead_s: the longest actuation lag (s)."""
 
     def __init__(self, sigmas: float, max_margin_m: float, creep_speed_mps: float, unreported: str,
                  report_timeout_s: float, alpha: float, beta: float, floor_position_m: float = 0.0,
-                 floor_velocity_mps: float = 0.0):
+                 floor_velocity_mps: float = 0.0, lookahead_s: float = 0.0):
         if unreported not in ("creep", "configured"):
             raise ValueError(f"unreported={unreported!r}: 'creep' or 'configured'")
         self.sigmas, self.max_margin_m, self.creep_speed_mps = sigmas, max_margin_m, creep_speed_mps
         self.unreported, self.report_timeout_s = unreported, report_timeout_s
         self.alpha, self.beta = alpha, beta
         self.floor_position_m, self.floor_velocity_mps = floor_position_m, floor_velocity_mps
+        self.lookahead_s = lookahead_s
         self._odometry = (math.nan, math.nan, -math.inf)  # (sigma_p, sigma_v, received_s)
         self._status = (math.nan, -math.inf)  # (the larger of ESTIMATOR_STATUS's accuracies, received_s)
         self._flight_worst: EstimateVerdict | None = None  # the verdict with the largest margin since take-off
@@ -153,14 +156,15 @@ class EstimateGuard:
         accuracy, status_s = self._status
         if now_s - status_s <= self.report_timeout_s and math.isfinite(accuracy):
             sp = accuracy if math.isnan(sp) else max(sp, accuracy)
-        floors = error_margin_m(self.alpha, self.beta, 0.0, self.floor_position_m, self.floor_velocity_mps)
+        floors = error_margin_m(self.alpha, self.beta, 0.0, self.floor_position_m, self.floor_velocity_mps)  # kept
         if math.isnan(sp) or math.isnan(sv):
             limit = self.creep_speed_mps if self.unreported == "creep" else math.inf
-            return EstimateVerdict("unknown", floors, 0.0, limit, sp, sv)
+            lookahead = self.lookahead_s * self.floor_velocity_mps
+            return EstimateVerdict("unknown", floors + lookahead, lookahead, limit, sp, sv)
         k = self.sigmas
         position_m = max(k * sp, self.floor_position_m)
         velocity_mps = max(k * sv, self.floor_velocity_mps)
-        margin = error_margin_m(self.alpha, self.beta, 0.0, position_m, velocity_mps)
+        margin = error_margin_m(self.alpha, self.beta, 0.0, position_m, velocity_mps) + self.lookahead_s * velocity_mps
         extra = max(margin - floors, 0.0)
         if margin > self.max_margin_m:
             return EstimateVerdict("uncertain", margin, extra, self.creep_speed_mps, sp, sv)
