@@ -53,7 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--hfov", type=float, default=90.0, help="horizontal field of view, deg (default 90)")
     idf = sub.add_parser("identify", help="fit the vehicle's actuation model and error sizes to a flight log; "
                                           "print the config block")
-    idf.add_argument("log", help="the daemon's tlog (telemetry.tlog_path) or a PX4 ULog (.ulg)")
+    idf.add_argument("log", nargs="?", help="the daemon's tlog (telemetry.tlog_path) or a PX4 ULog (.ulg)")
+    idf.add_argument("--px4-logger-topics", action="store_true",
+                     help="print the etc/logging/logger_topics.txt that has PX4 log what identify reads at full rate "
+                          "(it replaces PX4's default topic set while it is on the SD card), and exit")
     idf.add_argument("--component-id", type=int, default=191,
                      help="the daemon's MAVLink component id in a tlog (companion.component_id, default 191)")
     rn = sub.add_parser("run", help="run the companion daemon")
@@ -202,6 +205,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "status":
         return _print_status(args.file)
     if args.command == "identify":
+        if args.px4_logger_topics:
+            from companion.identify.flight_log import px4_logger_topics
+
+            print(px4_logger_topics(), end="")
+            return 0
+        if args.log is None:
+            print("safer-splat: identify needs a LOG (or --px4-logger-topics)", file=sys.stderr)
+            return 2
         return _identify(args.log, args.component_id)
     if args.command in ("map", "render"):
         return _map_commands(args)

@@ -253,11 +253,13 @@ class Px4Sitl:
     params: PX4 parameter overrides (name -> value), applied at start-up (PX4_PARAM_<NAME>).
     position_source: "vision" (default; the harness's VIO, see the module docstring) or "gps".
     log_path: PX4's console output (default: px4_<instance>.log in the build folder).
+    logger_topics: the lines of etc/logging/logger_topics.txt for this run (what PX4's logger records, replacing its
+        profile's set); None: the default profile (a file left by an earlier run is removed).
     """
 
     def __init__(self, build: Path, instance: int = 0, params: dict[str, float] | None = None,
                  position_source: str = "vision", vision_noise_m: float = 0.0, log_path: Path | None = None,
-                 ready_timeout_s: float = 90.0):
+                 ready_timeout_s: float = 90.0, logger_topics: str | None = None):
         if position_source not in ("vision", "gps"):
             raise ValueError(f"position_source {position_source!r}: 'vision' or 'gps'")
         self.build = Path(build)
@@ -267,6 +269,7 @@ class Px4Sitl:
         self.vision_noise_m = vision_noise_m
         self.log_path = Path(log_path) if log_path else self.build / f"px4_{instance}.log"
         self.ready_timeout_s = ready_timeout_s
+        self.logger_topics = logger_topics
         self.proc: subprocess.Popen | None = None
         self.relay: subprocess.Popen | None = None
         self.truth = TruthLog(self.log_path.with_name(self.log_path.stem + "_truth.bin"))
@@ -284,6 +287,11 @@ class Px4Sitl:
         self.rootfs.mkdir(parents=True, exist_ok=True)
         for name in ("parameters.bson", "parameters_backup.bson", "dataman"):
             (self.rootfs / name).unlink(missing_ok=True)
+        topics = self.rootfs / "etc" / "logging" / "logger_topics.txt"
+        topics.unlink(missing_ok=True)
+        if self.logger_topics is not None:
+            topics.parent.mkdir(parents=True, exist_ok=True)
+            topics.write_text(self.logger_topics)
         Path(f"/tmp/px4-sock-{i}").unlink(missing_ok=True)
         self.truth.path.unlink(missing_ok=True)
         relay = [sys.executable, "-m", "sitl_tests.px4_sitl", "--truth-port", str(self.ports.truth_peer),
@@ -354,6 +362,8 @@ class Px4Sitl:
             self._log_file.close()
             self._log_file = None
         Path(f"/tmp/px4-sock-{self.ports.instance}").unlink(missing_ok=True)
+        if self.logger_topics is not None:
+            (self.rootfs / "etc" / "logging" / "logger_topics.txt").unlink(missing_ok=True)
 
     def __enter__(self) -> "Px4Sitl":
         return self.start()

@@ -23,8 +23,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_tests.px4_sitl import ENABLE_HINT, Px4Sitl, build_dir
-from companion.identify.fit import FitError, fit_actuation, fit_estimate
-from companion.identify.flight_log import read_flight_log
+from companion.identify.fit import fit_actuation, fit_estimate
+from companion.identify.flight_log import px4_logger_topics, read_flight_log
 from sitl_tests.dynamics import PROFILES
 from sitl_tests.push_flights import CASES, EXCITATION, Px4FlightVehicle, daemon_between, fly, fly_without_companion
 from sitl_tests.vehicle_testing import RawClient
@@ -104,27 +104,27 @@ def _newest_ulog(build: Path, since_s: float) -> Path:
     return max(logs, key=lambda p: p.stat().st_mtime)
 
 
-def test_identify_recovers_px4_sih_from_the_daemon_tlog_and_its_estimate_error_from_the_ulog(tmp_path, push_report):
+def test_identify_recovers_px4_sih_from_the_daemon_tlog_and_from_its_ulog(tmp_path, push_report):
     """PX4 SIH against its calibration (dead time 80 ms, lag 0.184 s horizontally and ~0 vertically, drag 1.015 /s)
-    from the daemon's tlog of an excitation flight; PX4's ULog of the same flight logs trajectory_setpoint at 5 Hz
-    (the default logger profile), which identify refuses to time a response with, and gives the estimate's error
-    against SIH's truth."""
+    from the daemon's tlog of an excitation flight, and from PX4's ULog of the same flight with the logger set up as
+    `safer-splat identify --px4-logger-topics` says (trajectory_setpoint at full rate), which also gives the estimate's
+    error against SIH's truth."""
     started = time.time()
-    with Px4Sitl(build_dir(), log_path=tmp_path / "px4.log") as sitl:
+    with Px4Sitl(build_dir(), log_path=tmp_path / "px4.log", logger_topics=px4_logger_topics()) as sitl:
         fly(EXCITATION, Px4FlightVehicle(sitl), push_s=30.0, workdir=tmp_path / "daemon")
     ref = PROFILES["px4_sih"]
-    fit = fit_actuation(read_flight_log(tmp_path / "daemon" / "daemon.tlog"))
-    push_report(f"identify, PX4 SITL tlog: dead time {fit.dead_time_s:.3f} s, lag {fit.lag_s[0]:.3f} / "
-                f"{fit.lag_s[1]:.3f} / {fit.lag_s[2]:.3f} s, drag {fit.drag_per_s:.3f} /s, explained "
-                f"{' / '.join(f'{e:.3f}' for e in fit.explained)}")
-    assert fit.dead_time_s == pytest.approx(ref.latency_s, abs=0.015)
-    assert max(fit.lag_s[:2]) == pytest.approx(ref.accel_time_constant_s, rel=0.15)
-    assert fit.lag_s[2] < 0.06
-    assert fit.drag_per_s == pytest.approx(ref.drag_per_s, rel=0.15)
-    assert min(fit.explained) > 0.8
     ulog = read_flight_log(_newest_ulog(build_dir(), started))
-    with pytest.raises(FitError, match="logged every 200 ms"):
-        fit_actuation(ulog)
+    for name, log in (("tlog", read_flight_log(tmp_path / "daemon" / "daemon.tlog")), ("ULog", ulog)):
+        fit = fit_actuation(log)
+        push_report(f"identify, PX4 SITL {name}: dead time {fit.dead_time_s:.3f} s, lag {fit.lag_s[0]:.3f} / "
+                    f"{fit.lag_s[1]:.3f} / {fit.lag_s[2]:.3f} s, drag {fit.drag_per_s:.3f} /s, explained "
+                    f"{' / '.join(f'{e:.3f}' for e in fit.explained)}")
+        # The ULog times the command when PX4 takes it, the tlog when the daemon sends it: the link's time apart.
+        assert fit.dead_time_s == pytest.approx(ref.latency_s, abs=0.015), name
+        assert max(fit.lag_s[:2]) == pytest.approx(ref.accel_time_constant_s, rel=0.15), name
+        assert fit.lag_s[2] < 0.06, name
+        assert fit.drag_per_s == pytest.approx(ref.drag_per_s, rel=0.15), name
+        assert min(fit.explained) > 0.8, name
     est = fit_estimate(ulog)
     assert est is not None and est.samples > 1000  # SIH's truth is in the ULog
     push_report(f"identify, PX4 SITL ULog estimate error: position p99 {max(est.position_p99_m):.3f} m, velocity p99 "

@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from companion.cli import main
 from companion.control.setpoints import ACCEL_ONLY_MASK
 from companion.identify.fit import FitError, fit_actuation
-from companion.identify.flight_log import FlightLogError, read_flight_log
+from companion.identify.flight_log import ULOG_TOPICS, FlightLogError, read_flight_log
 
 DEAD_S, LAGS_S, DRAG, BIAS = 0.08, (0.30, 0.22, 0.03), 1.0, (0.1, -0.05, 0.2)
 
@@ -123,5 +123,14 @@ def test_commands_logged_too_seldom_to_time_the_response_are_refused(tmp_path):
     _fly(tmp_path / "f.tlog", seconds=20.0)
     log = read_flight_log(tmp_path / "f.tlog")
     every_10th = dataclasses.replace(log, t_cmd_s=log.t_cmd_s[::10], u_ned=log.u_ned[::10])
-    with pytest.raises(FitError, match="logged every 200 ms"):
+    with pytest.raises(FitError, match="logged every 200 ms.*--px4-logger-topics"):
         fit_actuation(every_10th)
+
+
+def test_identify_prints_the_px4_logger_topics_it_reads_at_full_rate(capsys):
+    """PX4's logger_topics.txt format: one `<topic> <interval ms>` per line, 0 for every sample."""
+    assert main(["identify", "--px4-logger-topics"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [f"{name} 0" for name in ULOG_TOPICS] and "trajectory_setpoint 0" in lines
+    assert main(["identify"]) == 2
+    assert "needs a LOG" in capsys.readouterr().err

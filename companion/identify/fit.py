@@ -107,7 +107,8 @@ def fit_actuation(log: FlightLog) -> ActuationFit:
     if period > MAX_COMMAND_PERIOD_S:
         raise FitError(f"{log.source}: the acceleration commands are logged every {period * 1e3:.0f} ms, too seldom to "
                        "time the vehicle's response (PX4's default logger profile logs trajectory_setpoint at 5 Hz): fit "
-                       "the daemon's tlog of the same flight, or have PX4 log trajectory_setpoint at its full rate")
+                       "the daemon's tlog of the same flight, or have PX4 log it at its full rate (`safer-splat "
+                       "identify --px4-logger-topics` prints the etc/logging/logger_topics.txt to put on its SD card)")
     stretches = _stretches(log)
     scored = sum(len(s.starts) for s in stretches) * WINDOW_S
     if scored < MIN_SCORED_S:

@@ -103,13 +103,24 @@ def from_tlog(path: Path, component_id: int = 191) -> FlightLog:
                      sigma_p_m=np.array(sig_p)[order], sigma_v_mps=np.array(sig_v)[order])
 
 
+#: The ULog topics identify reads (the groundtruth one exists in simulation only).
+ULOG_TOPICS = ("trajectory_setpoint", "vehicle_local_position", "vehicle_land_detected",
+               "vehicle_local_position_groundtruth")
+
+
+def px4_logger_topics() -> str:
+    """The lines of PX4's etc/logging/logger_topics.txt (on the SD card; in SITL under the build's rootfs) that log
+    ULOG_TOPICS at their full rate (interval 0). PX4's default profile logs trajectory_setpoint every 200 ms, too
+    seldom to time a response. The file replaces the logger's whole topic set while it exists."""
+    return "".join(f"{name} 0\n" for name in ULOG_TOPICS)
+
+
 def from_ulog(path: Path) -> FlightLog:
     """The FlightLog of a PX4 ULog."""
     from pyulog import ULog
 
     try:
-        log = ULog(str(path), ["trajectory_setpoint", "vehicle_local_position", "vehicle_local_position_groundtruth",
-                               "vehicle_land_detected"])
+        log = ULog(str(path), list(ULOG_TOPICS))
     except Exception as exc:  # noqa: BLE001 - pyulog raises several kinds on a corrupt file
         raise FlightLogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from exc
     topics = {d.name: d.data for d in log.data_list if d.multi_id == 0}
