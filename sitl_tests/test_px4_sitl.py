@@ -114,13 +114,16 @@ def test_identify_recovers_px4_sih_from_the_daemon_tlog_and_from_its_ulog(tmp_pa
         fly(EXCITATION, Px4FlightVehicle(sitl), push_s=30.0, workdir=tmp_path / "daemon")
     ref = PROFILES["px4_sih"]
     ulog = read_flight_log(_newest_ulog(build_dir(), started))
-    for name, log in (("tlog", read_flight_log(tmp_path / "daemon" / "daemon.tlog")), ("ULog", ulog)):
-        fit = fit_actuation(log)
+    fits = {}
+    for name, log in (("ULog", ulog), ("tlog", read_flight_log(tmp_path / "daemon" / "daemon.tlog"))):
+        fit = fits[name] = fit_actuation(log)
         push_report(f"identify, PX4 SITL {name}: dead time {fit.dead_time_s:.3f} s, lag {fit.lag_s[0]:.3f} / "
                     f"{fit.lag_s[1]:.3f} / {fit.lag_s[2]:.3f} s, drag {fit.drag_per_s:.3f} /s, explained "
                     f"{' / '.join(f'{e:.3f}' for e in fit.explained)}")
-        # The ULog times the command when PX4 takes it, the tlog when the daemon sends it: the link's time apart.
-        assert fit.dead_time_s == pytest.approx(ref.latency_s, abs=0.015), name
+        if name == "ULog":  # timed when PX4 takes the command
+            assert fit.dead_time_s == pytest.approx(ref.latency_s, abs=0.015), name
+        else:  # timed when the daemon sends it: also the link and PX4's MAVLink receiver (10-15 ms here)
+            assert -0.005 <= fit.dead_time_s - fits["ULog"].dead_time_s <= 0.025, name
         assert max(fit.lag_s[:2]) == pytest.approx(ref.accel_time_constant_s, rel=0.15), name
         assert fit.lag_s[2] < 0.06, name
         assert fit.drag_per_s == pytest.approx(ref.drag_per_s, rel=0.15), name
