@@ -122,9 +122,12 @@ def test_identify_recovers_px4_sih_from_the_daemon_tlog_and_from_its_ulog(tmp_pa
                     f"{' / '.join(f'{e:.3f}' for e in fit.explained)}")
         if name == "ULog":  # timed when PX4 takes the command
             assert fit.dead_time_s == pytest.approx(ref.latency_s, abs=0.015), name
-        else:  # timed when the daemon sends it: also the link and PX4's MAVLink receiver (10-15 ms here)
+            assert max(fit.lag_s[:2]) == pytest.approx(ref.accel_time_constant_s, rel=0.15), name
+        else:  # timed when the daemon sends it: also the link and PX4's MAVLink receiver (15 ms here), which the
+            # fit takes partly out of the lag (0.16 s): their sum is what it pins down
             assert -0.005 <= fit.dead_time_s - fits["ULog"].dead_time_s <= 0.025, name
-        assert max(fit.lag_s[:2]) == pytest.approx(ref.accel_time_constant_s, rel=0.15), name
+            assert fit.dead_time_s + max(fit.lag_s[:2]) == pytest.approx(ref.latency_s + ref.accel_time_constant_s,
+                                                                         rel=0.1), name
         assert fit.lag_s[2] < 0.06, name
         assert fit.drag_per_s == pytest.approx(ref.drag_per_s, rel=0.15), name
         assert min(fit.explained) > 0.8, name
