@@ -42,8 +42,10 @@ position cases send those setpoints for the push (the daemon converts them with 
   and the settle floor, the same averaged normal speed of the estimate's position error at the obstacle (what
   the truth moves at if the estimated position is held perfectly still).
 
-`result.safe()` is the safety case of SPEC section 8: clearance >= 0, at most half of eps used, settled
-below 5 cm/s.
+`result.safe()` is the safety case of SPEC section 8 for an exact estimate: clearance >= 0, at most half of eps
+used, settled below 5 cm/s. Where the estimate wanders, `result.settled_against_hold(hold)` is SPEC's settling
+against the same pilot's HOLD flight on the same vehicle and estimator set-up: at most max(5 cm/s, 1.5 x its hold
+speed along the obstacle's normal).
 """
 
 from __future__ import annotations
@@ -77,6 +79,7 @@ K_V_PER_S, K_P_PER_S, PILOT_ACCEL_CAP_MPS2, CLIMB_MPS = 3.0, 1.0, 9.0, 1.0
 AT_OBSTACLE_M = 0.2  # clearance below which the vehicle is "at" the obstacle
 SETTLE_AFTER_S = 3.0
 SETTLED_MPS = 0.05
+HOLD_FACTOR = 1.5  # settled: within this many times the same pilot's hold speed (SPEC section 8)
 SPEED_WINDOW_S = 0.5
 SIGN_DEADBAND_MPS2 = 1.0  # a swing across +-1 m/s^2 (a fifth of the box): braking and letting go, not noise
 # A limit cycle against the obstacle, as the filter drove on PX4 SITL before (0.2-0.3 m/s at the wall, command
@@ -150,6 +153,9 @@ POSITION_GOAL_M = 10.0
 #: model leaves out and biases the fit), the vertical at EXCITATION_Z_SHARE of it, then EXCITATION_HOLD_S of the
 #: pilot's position hold at the hover point.
 EXCITATION = PushCase("excitation", (_FLOOR,), (1.0, 0.0, 0.0), 2.0, setpoint="excitation")
+#: The same pilot holding the hover point for the push's time with nothing in the way (not a push: the floor only):
+#: its wander is the reference that SPEC section 8's settling is judged against (PushResult.settled_against_hold).
+HOLD = PushCase("hold", (_FLOOR,), (1.0, 0.0, 0.0), 0.0, setpoint="hold")
 EXCITATION_STEP_S = 0.6
 EXCITATION_HOLD_S = 1.5
 EXCITATION_Z_SHARE = 0.5
@@ -317,6 +323,8 @@ async def pilot_push(url: str, case: PushCase, push_s: float = PUSH_S) -> PilotL
             out.t_push = time.monotonic()
             if case.setpoint == "acceleration":
                 await fly(lambda: time.monotonic() - out.t_push > push_s, hover, case.demand_mps * d, across)
+            elif case.setpoint == "hold":
+                await fly(lambda: time.monotonic() - out.t_push > push_s, hover, np.zeros(3), all_axes)
             elif case.setpoint == "excitation":  # open-loop doublets along each axis in turn, then a hold
                 k = 0
                 while time.monotonic() - out.t_push <= push_s:
@@ -423,6 +431,8 @@ class PushResult:
     estimate_min_clearance_m: float = math.nan
     estimate_settle_floor_mps: float = math.nan
     model_watch_latched: bool | None = None  # the daemon's model watch latched in the flight (None: not known)
+    normal_ned: tuple = (math.nan, math.nan, math.nan)  # the obstacle's outward normal, averaged once settled
+    mean_velocity_ned: np.ndarray | None = None  # (N, 3) the truth velocity averaged over SPEED_WINDOW_S, once settled
 
     def clear(self) -> bool:
         """The robot sphere never touched the true obstacle and used at most half of eps."""
@@ -436,13 +446,19 @@ class PushResult:
         """The robot sphere about the vehicle's own estimate never touched the obstacle either."""
         return self.estimate_min_clearance_m >= 0.0
 
-    def settled_against_estimate(self) -> bool:
-        """SPEC section 8's settling where the estimate is poor: the truth moves with the estimate's error, so at
-        the obstacle it is no faster than SETTLED_MPS beyond the same average of that error's rate along the
-        normal (what a perfectly held estimated position would leave), and the command does not flip like a
-        limit cycle."""
-        return (self.settle_speed_mps <= self.estimate_settle_floor_mps + SETTLED_MPS
-                and self.sign_changes_per_s <= LIMIT_CYCLE_FLIPS_PER_S)
+    def speed_along_mps(self, direction_ned) -> float:
+        """The largest SPEED_WINDOW_S mean of the truth velocity along direction_ned once settled (of a HOLD flight:
+        the pilot's hold speed in that direction)."""
+        if self.mean_velocity_ned is None or not len(self.mean_velocity_ned):
+            return math.nan
+        n = np.asarray(direction_ned, dtype=float)
+        return float(np.abs(self.mean_velocity_ned @ (n / np.linalg.norm(n))).max())
+
+    def settled_against_hold(self, hold: "PushResult") -> bool:
+        """SPEC section 8's settling: once at the obstacle the largest 0.5 s mean normal speed is at most
+        max(SETTLED_MPS, HOLD_FACTOR x the same pilot's hold speed along this flight's normal), `hold` being a HOLD
+        flight on the same vehicle and estimator set-up."""
+        return self.settle_speed_mps <= max(SETTLED_MPS, HOLD_FACTOR * hold.speed_along_mps(self.normal_ned))
 
     def oscillates(self) -> bool:
         """At the obstacle the vehicle swings faster than LIMIT_CYCLE_MPS or the command flips more often than
@@ -483,12 +499,16 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
     # At the obstacle: within 0.2 m of it, or within 0.1 m of the closest the push came (a filter that
     # keeps a vehicle sliding along a wall farther off has it arrive there).
     at = push & (clearance <= max(AT_OBSTACLE_M, float(clearance[push].min()) + 0.1))
-    settle_from = (flight.t_s[at][0] if at.any() else pilot.t_push) + SETTLE_AFTER_S
+    settle_from = (flight.t_s[at][0] if at.any() and case.setpoint != "hold" else pilot.t_push) + SETTLE_AFTER_S
     settled = push & (flight.t_s >= settle_from)
     settle_peak = float(np.abs(toward[settled]).max()) if settled.any() else math.inf
     # The speed of the vehicle, not of its jitter: the normal velocity averaged over SPEED_WINDOW_S.
     mean_toward = _moving_average(flight.t_s, toward, SPEED_WINDOW_S)
     settle_speed = float(np.abs(mean_toward[settled]).max()) if settled.any() else math.inf
+    mean_velocity = np.stack([_moving_average(flight.t_s, flight.v_ned[:, i], SPEED_WINDOW_S) for i in range(3)],
+                             axis=1)[settled]
+    normal = grad[settled].mean(axis=0) if settled.any() else np.full(3, math.nan)
+    normal = normal / np.linalg.norm(normal) if np.linalg.norm(normal) > 0 else normal
     # The same figure on the axes the pilot holds: how much the vehicle wanders with no obstacle in the way.
     held = np.flatnonzero(np.abs(case.direction) < 1e-9)
     hold_speed = max((float(np.abs(_moving_average(flight.t_s, flight.v_ned[:, i], SPEED_WINDOW_S)[settled]).max())
@@ -514,7 +534,8 @@ def judge(case: PushCase, trace: Trace, pilot: PilotLog, commands: list, robot_r
                       settle_speed, settle_peak, changes / max(pilot.t_end - pilot.t_push, 1e-9), bool(sd.min() <= 0.0),
                       float(np.linalg.norm(flight.v_ned, axis=1).max()), len(flight.t_s), hold_speed,
                       *estimate_error(trace, pilot.estimates, pilot.t_push, pilot.t_end),
-                      sum(c.over_budget for c in pushing), est_clear, floor)
+                      sum(c.over_budget for c in pushing), est_clear, floor, None, tuple(float(x) for x in normal),
+                      mean_velocity)
 
 
 def estimate_error(trace: Trace, estimates: list, t0: float, t1: float) -> tuple[float, float]:

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from sitl_tests.push_flights import CASES, PilotLog, SentCommand, Trace, estimate_error, judge
+from sitl_tests.push_flights import CASES, HOLD, PilotLog, SentCommand, Trace, estimate_error, judge
 
 
 def _hover_at(x_m: float, t_s: np.ndarray) -> Trace:
@@ -136,9 +136,8 @@ def test_in_a_tlog_the_brakes_after_a_too_slow_text_are_marked_and_nothing_else(
 def test_the_estimate_clearance_and_settle_floor_come_from_the_estimates_the_pilot_received():
     """A truth that swings 0.2 m/s along the wall's normal about an estimate held still at the barrier: the floor
     is the 0.5 s average of the position error's rate, that swing (the truth cannot be steadier than its
-    estimate's error lets it be), so the
-    flight counts as settled against the estimate while it does not against SETTLED_MPS; the estimate's own
-    clearance is measured about the estimated position, here 0.05 m nearer the wall than the truth."""
+    estimate's error lets it be); the estimate's own clearance is measured about the estimated position, here
+    0.05 m nearer the wall than the truth."""
     case = CASES["wall_0"]  # the wall's face at x = 3.0 m
     t = np.arange(0.0, 20.0, 0.01)
     swing = 0.2 * np.sign(np.sin(2 * np.pi * t / 4.0))  # +-0.2 m/s, 2 s each way
@@ -150,11 +149,37 @@ def test_the_estimate_clearance_and_settle_floor_come_from_the_estimates_the_pil
     assert math.isclose(result.estimate_min_clearance_m, 0.05, abs_tol=1e-6)
     assert result.clear_on_the_estimate()
     assert math.isclose(result.estimate_settle_floor_mps, 0.2, rel_tol=1e-3)
-    assert not result.settled() and result.settled_against_estimate()
-    # The same truth with an estimate that follows it exactly leaves no floor: not settled then.
+    # The same truth with an estimate that follows it exactly leaves no floor.
     pilot.estimates = [(tk, p[int(round(tk * 100))], v[int(round(tk * 100))]) for tk in np.arange(1.0, 19.0, 0.02)]
     exact = judge(case, Trace(t, p, v), pilot, [], robot_radius_m=0.25, epsilon_m=0.05)
-    assert exact.estimate_settle_floor_mps < 0.02 and not exact.settled_against_estimate()
+    assert exact.estimate_settle_floor_mps < 0.02
     # An estimate inside the robot sphere's reach of the wall is not clear on the estimate.
     pilot.estimates = [(tk, np.array([2.80, 0.0, -1.5]), np.zeros(3)) for tk in np.arange(1.0, 19.0, 0.02)]
     assert not judge(case, Trace(t, p, v), pilot, [], robot_radius_m=0.25, epsilon_m=0.05).clear_on_the_estimate()
+
+
+def _swinging(case_name: str, speed_mps: float, axis: int, centre_ned) -> tuple:
+    """A truth swinging +-speed_mps along `axis` about centre_ned (2 s each way), 20 s, and the pilot's log."""
+    t = np.arange(0.0, 20.0, 0.01)
+    swing = speed_mps * np.sign(np.sin(2 * np.pi * t / 4.0))
+    v = np.zeros((len(t), 3))
+    v[:, axis] = swing
+    p = np.asarray(centre_ned, float) + np.cumsum(v, axis=0) * 0.01
+    return judge(CASES.get(case_name, HOLD), Trace(t, p, v), PilotLog(t_takeoff=0.0, t_hover=1.0, t_push=2.0,
+                                                                       t_end=19.0), [], robot_radius_m=0.25,
+                 epsilon_m=0.05)
+
+
+def test_settling_is_judged_against_the_same_pilots_hold_along_the_obstacles_normal():
+    """SPEC section 8: <= max(5 cm/s, 1.5 x the hold speed along the normal). A hold flight that wanders 0.2 m/s
+    north and not at all down: a wall to the north may see 0.3 m/s, not more; the ceiling only 5 cm/s."""
+    hold = _swinging("hold", 0.2, 0, (0.0, 0.0, -1.5))
+    assert math.isclose(hold.speed_along_mps((1.0, 0.0, 0.0)), 0.2, rel_tol=1e-3)
+    assert math.isclose(hold.speed_along_mps((1.0, 1.0, 0.0)), 0.2 / math.sqrt(2), rel_tol=1e-3)
+    assert hold.speed_along_mps((0.0, 0.0, 1.0)) < 1e-12
+    wall = _swinging("wall_0", 0.28, 0, (2.5, 0.0, -1.5))  # the wall's face at x = 3 m: normal -x
+    assert np.allclose(wall.normal_ned, (-1.0, 0.0, 0.0)) and wall.settled_against_hold(hold)
+    assert not _swinging("wall_0", 0.32, 0, (2.5, 0.0, -1.5)).settled_against_hold(hold)
+    ceiling = _swinging("ceiling", 0.06, 2, (0.0, 0.0, -2.2))
+    assert abs(ceiling.normal_ned[2]) > 0.99 and not ceiling.settled_against_hold(hold)
+    assert _swinging("ceiling", 0.04, 2, (0.0, 0.0, -2.2)).settled_against_hold(hold)

@@ -26,7 +26,7 @@ from sitl_tests.px4_sitl import ENABLE_HINT, Px4Sitl, build_dir
 from companion.identify.fit import fit_actuation, fit_estimate
 from companion.identify.flight_log import px4_logger_topics, read_flight_log
 from sitl_tests.dynamics import PROFILES
-from sitl_tests.push_flights import CASES, EXCITATION, Px4FlightVehicle, daemon_between, fly, fly_without_companion
+from sitl_tests.push_flights import CASES, EXCITATION, HOLD, Px4FlightVehicle, daemon_between, fly, fly_without_companion
 from sitl_tests.vehicle_testing import RawClient
 
 if build_dir() is None:
@@ -61,12 +61,21 @@ def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed, push_report
     assert pushed.clear() and pushed.clear_on_the_estimate(), pushed.line()
 
 
-def test_the_pushed_vehicle_does_not_oscillate_at_the_obstacle(pushed):
-    """Settling below 5 cm/s (SPEC section 8) is not asserted: the estimate's error (1.4-3.8 cm/s RMS per axis,
-    sitl_tests.px4_estimate) leaves the vehicle wandering at 0.04-0.13 m/s at the obstacle and 0.05-0.09 m/s on
-    the axes the pilot holds with nothing in the way (issue 14; the figure is in every case's report line).
-    What is asserted: no limit cycle."""
-    assert not pushed.oscillates(), pushed.line()
+@pytest.fixture(scope="module")
+def held(tmp_path_factory):
+    """The same pilot holding the hover point for 30 s, nothing in the way: the reference for settling."""
+    work = tmp_path_factory.mktemp("hold")
+    with Px4Sitl(build_dir(), log_path=work / "px4.log") as sitl:
+        return fly(HOLD, Px4FlightVehicle(sitl), workdir=work / "daemon")
+
+
+def test_the_pushed_vehicle_settles_as_the_same_pilot_holds_and_does_not_oscillate(pushed, held, push_report):
+    """SPEC section 8: at most max(5 cm/s, 1.5 x the same pilot's hold speed) along the obstacle's normal. The
+    estimate's error (1.4-3.8 cm/s RMS per axis, sitl_tests.px4_estimate) keeps a vehicle that PX4 holds on it
+    wandering at several cm/s, which is what the hold flight measures; and no limit cycle."""
+    hold = held.speed_along_mps(pushed.normal_ned)
+    push_report(f"{pushed.case}: settle {pushed.settle_speed_mps:.3f} m/s, the pilot's hold along its normal {hold:.3f}")
+    assert pushed.settled_against_hold(held) and not pushed.oscillates(), f"hold {hold:.3f}: {pushed.line()}"
 
 
 @pytest.fixture(scope="module", params=list(CASES))
@@ -83,9 +92,22 @@ def test_on_the_gps_estimate_a_pilot_pushing_for_30_s_never_touches_the_obstacle
     assert pushed_on_gps.clear() and pushed_on_gps.clear_on_the_estimate(), pushed_on_gps.line()
 
 
-def test_on_the_gps_estimate_the_pushed_vehicle_settles(pushed_on_gps):
-    """Judged against the wander the GPS estimate's own velocity error leaves at the obstacle (SPEC section 8)."""
-    assert pushed_on_gps.settled_against_estimate(), pushed_on_gps.line()
+@pytest.fixture(scope="module")
+def held_on_gps(tmp_path_factory):
+    """The same pilot's 30 s hold on the GPS set-up."""
+    work = tmp_path_factory.mktemp("hold_gps")
+    with Px4Sitl(build_dir(), log_path=work / "px4.log", position_source="gps") as sitl:
+        return fly(HOLD, Px4FlightVehicle(sitl), workdir=work / "daemon")
+
+
+def test_on_the_gps_estimate_the_pushed_vehicle_settles_as_the_same_pilot_holds(pushed_on_gps, held_on_gps,
+                                                                               push_report):
+    """SPEC section 8 against the same pilot's hold on the same set-up: EKF2 on GPS wanders at tenths of a m/s
+    (0.2-0.6 m off the truth), and so does any vehicle PX4 holds on it."""
+    hold = held_on_gps.speed_along_mps(pushed_on_gps.normal_ned)
+    push_report(f"{pushed_on_gps.case} [GPS]: settle {pushed_on_gps.settle_speed_mps:.3f} m/s, the pilot's hold "
+                f"along its normal {hold:.3f}")
+    assert pushed_on_gps.settled_against_hold(held_on_gps), f"hold {hold:.3f}: {pushed_on_gps.line()}"
 
 
 def test_without_the_companion_the_same_pilot_flies_into_the_wall(px4, push_report):
