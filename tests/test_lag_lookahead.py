@@ -20,9 +20,10 @@ WALL_X_M = 6.0
 
 
 def _push(dead_s: float, lag_s: float, lag_z_s: float, decide_on_lookahead: bool = True, seconds: float = 8.0,
-          demand=(5.0, 0.0, 0.0), **filter_config) -> float:
+          demand=(5.0, 0.0, 0.0), vehicle=None, **filter_config) -> float:
     """A pilot demanding `demand` (m/s^2) from rest 6 m off the wall; the vehicle: dead time, lag per axis, drag 1 /s,
-    configured exactly. Returns the robot sphere's least clearance to the wall plane on the vehicle's true state (m)."""
+    configured exactly, or `vehicle` (dead time, lag, lag z) if it is another. Returns the robot sphere's least
+    clearance to the wall plane on the vehicle's true state (m)."""
     control = SimpleNamespace(actuation_dead_time_s=dead_s, actuation_lag_s=lag_s, actuation_lag_z_s=lag_z_s,
                               actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0)
     config = FilterConfig(**filter_config)
@@ -32,6 +33,7 @@ def _push(dead_s: float, lag_s: float, lag_z_s: float, decide_on_lookahead: bool
     core.map_ready = True
     if not decide_on_lookahead:
         core.predictor.lookahead = core.predictor.predict
+    dead_s, lag_s, lag_z_s = vehicle or (dead_s, lag_s, lag_z_s)
     tau = np.array([lag_s, lag_s, lag_z_s])
     p, v, a = np.array([0.0, 0.0, -1.0]), np.zeros(3), np.zeros(3)
     sent, clearance = [(0.0, np.zeros(3))], np.inf
@@ -68,3 +70,13 @@ def test_without_the_lookahead_a_half_second_lag_goes_into_the_wall_unless_the_g
     """The same push deciding on the predicted position and velocity: the default gains (3 /s), chosen for a loop
     stable with PX4's 0.18 s lag, hold even this 0.5 s vehicle here; at 5 /s the lag carries it into the wall."""
     assert _push(0.15, 0.5, 0.5, decide_on_lookahead=False, alpha=5.0, beta=5.0) < 0.0
+
+
+@pytest.mark.parametrize("configured, vehicle", [((0.08, 0.5, 0.5), (0.08, 0.18, 0.0)), ((0.15, 0.5, 0.5), (0.05, 0.1, 0.0)),
+                                                 ((0.08, 0.18, 0.0), (0.08, 0.3, 0.3)), ((0.08, 0.18, 0.0), (0.15, 0.18, 0.0))])
+@pytest.mark.parametrize("gain", [3.0, 5.0])
+def test_a_vehicle_faster_or_slower_than_configured_stays_out_of_the_wall(configured, vehicle, gain):
+    """The lookahead is exact only for the configured lag. A faster vehicle (less lag or dead time than configured)
+    or a moderately slower one is not carried into the wall: it enters the barrier by up to 2.2 cm at 5 /s (the
+    barrier 0.068 m), not the wall. What a much slower one does is the model watch's to notice."""
+    assert _push(*configured, vehicle=vehicle, alpha=gain, beta=gain) > 0.0
