@@ -23,9 +23,10 @@ meet instead of one that is already L old when it arrives (a Smith predictor for
 Integration is exact for piecewise-constant commands on a grid of `step_s` (5 ms); the horizon is rounded to it.
 
 The lag: the lookahead point. The rows of Eq. (11) hold for a double integrator, and a vehicle that reaches its
-commanded acceleration only through the lag is not one: a barrier held on its position lets it overshoot by about
-tau |v|, and no gain fixes that at tau = 0.5 s. `lookahead` gives the filter, per axis with that axis's tau, the
-point q and its velocity w (from the predicted a, v, p and the disturbance d)
+commanded acceleration only through the lag is not one: with the lag left in the loop, a barrier held on the
+position holds only for gains slow enough for that loop (at 5 /s a 0.5 s lag goes into a wall,
+tests/test_lag_lookahead.py). `lookahead` gives the filter, per axis with that axis's tau, the point q and its
+velocity w (from the predicted a, v, p and the disturbance d)
 
     q = p + tau v,      w = (1 - tau k) v + tau (a + d),
 

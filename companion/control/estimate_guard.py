@@ -14,14 +14,15 @@ into the barrier (the steady state of a measurement-robust CBF, Cosner et al., 2
     margin = E_p + (alpha + beta) E_v / (alpha beta)                        (filter.error_margin_m)
 
 keeps the true robot sphere out of the surface. The filter decides on the lag's lookahead point q = p + tau v
-(filter.actuation), whose error is e_p + tau e_v, with its velocity's (1 - tau k) e_v: the margin takes tau E_v
-more (tau: the longest lag, `lookahead_s`), beyond the configured floors too. The bounds come from the vehicle's own report of its uncertainty,
-as standard deviations: PX4's ODOMETRY carries EKF2's position and velocity variances (pose_covariance[0, 6, 11],
-velocity_covariance[0, 6, 11]; NaN where unknown), ESTIMATOR_STATUS its horizontal and vertical position accuracy
-(pos_horiz_accuracy covers both horizontal axes, and EKF2 raises it while dead-reckoning). Taken isotropically
-(the robot is inflated the same way in every direction), E_p = k max(sigma_p), E_v = k max(sigma_v), k =
-`estimate.sigmas` (3 by default). The configured filter.estimate_error_m / estimate_velocity_error_mps are floors:
-each step the filter gets the part of the margin beyond what they already keep.
+(filter.actuation), whose error is e_p + tau e_v, with its velocity's (1 - tau k) e_v: the margin takes tau E_v more
+(tau: the longest lag, `lookahead_s`), beyond the configured floors too. The bounds come from the vehicle's own
+report of its uncertainty, as standard deviations: PX4's ODOMETRY carries EKF2's position and velocity variances
+(pose_covariance[0, 6, 11], velocity_covariance[0, 6, 11]; NaN where unknown), ESTIMATOR_STATUS its horizontal and
+vertical position accuracy (pos_horiz_accuracy covers both horizontal axes, and EKF2 raises it while dead-
+reckoning). Taken isotropically (the robot is inflated the same way in every direction), E_p = k max(sigma_p), E_v =
+k max(sigma_v), k = `estimate.sigmas` (3 by default). The configured filter.estimate_error_m /
+estimate_velocity_error_mps are floors: each step the filter gets the part of the margin beyond what they already
+keep.
 
 An estimator's sigma is not a bound on its error against the world: on PX4 SITL's GPS set-up EKF2 reported 0.21 m
 and 0.10 m/s per axis while it was 0.24-0.26 m RMS (0.57 m at most) and 0.10-0.26 m/s RMS (0.76 m/s at most) off
