@@ -18,9 +18,9 @@ keeps the true robot sphere out of the surface. The filter decides on the lag's 
 (tau: the longest lag, `lookahead_s`), beyond the configured floors too. The bounds come from the vehicle's own
 report of its uncertainty, as standard deviations: PX4's ODOMETRY carries EKF2's position and velocity variances
 (pose_covariance[0, 6, 11], velocity_covariance[0, 6, 11]; NaN where unknown), ESTIMATOR_STATUS its horizontal and
-vertical position accuracy (pos_horiz_accuracy covers both horizontal axes, and EKF2 raises it while dead-
-reckoning). Taken isotropically (the robot is inflated the same way in every direction), E_p = k max(sigma_p), E_v =
-k max(sigma_v), k = `estimate.sigmas` (3 by default). The configured filter.estimate_error_m /
+vertical position accuracy (pos_horiz_accuracy covers both horizontal axes, and EKF2 raises it while
+dead-reckoning). Taken isotropically (the robot is inflated the same way in every direction), E_p = k max(sigma_p),
+E_v = k max(sigma_v), k = `estimate.sigmas` (3 by default). The configured filter.estimate_error_m /
 estimate_velocity_error_mps are floors: each step the filter gets the part of the margin beyond what they already
 keep.
 
