@@ -31,7 +31,8 @@ from pydantic import BeforeValidator, Field, PlainValidator, TypeAdapter, Valida
 
 from filter import FilterConfig
 
-from companion.control.settings import ControlConfig, EstimateConfig, ModelWatchConfig, PolicyConfig, UnseenSpaceConfig
+from companion.control.settings import (AutopilotConfig, ControlConfig, EstimateConfig, ModelWatchConfig, PolicyConfig,
+                                       UnseenSpaceConfig)
 from companion.link.settings import (KEY_SOURCES, CompanionConfig, GroundStationConfig, SigningConfig, VehicleConfig,
                                      named_stations)
 from companion.link.url import LinkUrl
@@ -123,6 +124,7 @@ class DaemonConfig:
     unseen_space: Section[UnseenSpaceConfig] = Field(default_factory=UnseenSpaceConfig)
     estimate: Section[EstimateConfig] = Field(default_factory=EstimateConfig)
     model_watch: Section[ModelWatchConfig] = Field(default_factory=ModelWatchConfig)
+    autopilot: Section[AutopilotConfig] = Field(default_factory=AutopilotConfig)
 
     def __post_init__(self):
         _check_cross_fields(self)

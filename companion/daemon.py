@@ -53,6 +53,7 @@ from filter import STATUS_OVER_BUDGET, EllipsoidSet, SafetyFilter
 
 from companion.config import DaemonConfig
 from companion.control import telemetry
+from companion.control.autopilot_setup import Limits, SetupCheck
 from companion.control.consistent_velocity import ConsistentVelocity
 from companion.control.core import Command, ControlCore, ControlGains, state_predictor
 from companion.control.estimate_guard import EstimateGuard
@@ -83,6 +84,8 @@ log = structlog.get_logger("safer_splat")
 VEHICLE = "vehicle"
 _STATE_MESSAGES = ("ODOMETRY", "LOCAL_POSITION_NED", "ATTITUDE")
 _GLOBAL_REFERENCE_MESSAGES = ("GPS_GLOBAL_ORIGIN", "HOME_POSITION")
+#: Messages that carry the autopilot's time_boot_ms (a reboot sets it back: companion.control.autopilot_setup).
+_BOOT_CLOCK_MESSAGES = ("ATTITUDE", "SYSTEM_TIME")
 #: How often the daemon asks the vehicle for GPS_GLOBAL_ORIGIN and HOME_POSITION: while unknown, once known.
 GLOBAL_REFERENCE_REQUEST_S = (2.0, 10.0)
 _THROTTLE_PERIOD_S = 1.0
@@ -118,6 +121,8 @@ class DaemonCounters:
     transitions: int = 0
     shutdown_steps_failed: dict = field(default_factory=dict)  # per step name (Daemon.run)
     task_failures: dict = field(default_factory=dict)  # per task name: raised and restarted (Daemon.run)
+    autopilot_setup_differs: int = 0  # PX4 parameters that differ from what the margins assume (autopilot_setup)
+    autopilot_setup_unread: int = 0  # PX4 parameters the check asked for and never got
 
 
 class Daemon:
@@ -196,6 +201,9 @@ class Daemon:
         self._unseen_said = None  # the guard state last announced
         self._estimate_said: str | None = None  # the estimate verdict's state last announced
         self._model_watch_said = False
+        a = cfg.autopilot
+        self.autopilot_setup = SetupCheck(Limits(f.accel_limit_mps2, a.max_offboard_loss_s, a.max_ekf2_delay_ms,
+                                                 a.max_ekf2_tau_vel_s)) if a.check_setup else None
         # The speed limits (unseen space, the estimate, the model watch, the map's lag) shape the demand through it.
         self.core.governor = SpeedGovernor(c.reveal_distance_m, f.robot_radius_m + f.epsilon_m, f.accel_limit_mps2,
                                                c.speed_governor_gain_per_s, c.min_speed_limit_mps)
@@ -267,11 +275,18 @@ class Daemon:
             self.global_ref.update(msg)
         elif kind == "EXTENDED_SYS_STATE":
             self.intake.landed_state = int(msg.landed_state)
+        elif kind == "PARAM_VALUE" and self.autopilot_setup is not None:
+            self.autopilot_setup.on_param_value(msg)
+        if self.autopilot_setup is not None and kind in _BOOT_CLOCK_MESSAGES:
+            if self.autopilot_setup.on_boot_ms(int(msg.time_boot_ms)):
+                log.warning("autopilot_rebooted", advice="its set-up is read back again")
         elif kind == "HEARTBEAT":
             self.vehicle_seen.set()
             self._autopilot_heartbeat.set()
             armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             arming, self.vehicle_armed = armed and not self.vehicle_armed, armed
+            if arming:
+                self._say_autopilot_setup()
             if arming and self.unseen.mode != "ignore":
                 try:
                     self._free_takeoff_column()
@@ -557,6 +572,43 @@ class Daemon:
             known = self.global_ref.origin is not None and self.global_ref.home_down_m is not None
             await asyncio.sleep(GLOBAL_REFERENCE_REQUEST_S[known])
 
+    async def _check_autopilot_setup(self) -> None:
+        """Read back the PX4 parameters the margins assume and say, once per autopilot boot, what differs
+        (companion.control.autopilot_setup)."""
+        check = self.autopilot_setup
+        await self.vehicle_seen.wait()
+        while True:
+            now = self.clock()
+            for name in check.due(now):
+                self._send_own(mavlink.MAVLink_param_request_read_message(*self._target_autopilot(), name.encode(), -1),
+                               VEHICLE)
+            outcome = check.verdict(now)
+            if outcome is not None:
+                differ, unread = outcome
+                self.counters.autopilot_setup_differs += len(differ)
+                self.counters.autopilot_setup_unread += len(unread)
+                for f in differ:
+                    log.warning("autopilot_setup_differs", parameter=f.name, detail=f.detail)
+                if unread:
+                    log.warning("autopilot_setup_unread", parameters=unread,
+                                advice="the daemon cannot vouch for these; check them on the autopilot")
+                if not differ and not unread:
+                    log.info("autopilot_setup_as_assumed", parameters=dict(check.values))
+                self._say_autopilot_setup()
+            await asyncio.sleep(0.2)
+
+    def _say_autopilot_setup(self) -> None:
+        """The autopilot set-up check's verdict to the ground stations (nothing before it is reached)."""
+        if self.autopilot_setup is None or self.autopilot_setup.outcome is None:
+            return
+        differ, unread = self.autopilot_setup.outcome
+        for f in differ:
+            self.say(f.text, "warning")
+        if unread:
+            self.say(f"SafeSplat: {len(unread)} autopilot params unread", "warning")
+        if not differ and not unread:
+            self.say("SafeSplat: autopilot set-up as assumed")
+
     def _target_autopilot(self) -> tuple[int, int]:
         return self.cfg.vehicle.system_id, self.cfg.vehicle.autopilot_component_id
 
@@ -670,6 +722,8 @@ class Daemon:
                  ("log_counters", self._log_counters), ("loop_watch", self._watch_loop)]
         if self.cfg.control.enabled and self.cfg.policy.global_setpoints == "convert":
             loops.append(("global_reference", self._request_global_reference))
+        if self.autopilot_setup is not None:
+            loops.append(("autopilot_setup", self._check_autopilot_setup))
         if self.perception.enabled:
             loops.append(("perception", lambda: self.perception.run(self.say, lambda m: self._send_own(m, VEHICLE))))
         tasks = [asyncio.create_task(self._supervised(name, loop), name=name) for name, loop in loops]

@@ -367,6 +367,23 @@ model_watch:
   # The window the two models are compared over, s, in [1, 120].
   compare_window_s: 10.0
 
+# PX4's set-up the filter counts on, read back at start and after each autopilot reboot, never written
+# (companion.control.autopilot_setup): the tilt and thrust limits against filter.accel_limit_mps2 (a vehicle
+# PX4 lets tilt less, or climb or descend slower, cannot brake as planned), the offboard-loss timeout and
+# EKF2's horizon and output filter against the bounds below. Each difference is said once (STATUSTEXT
+# warning), logged and counted; the filter runs on regardless.
+autopilot:
+  # true or false.
+  check_setup: true
+  # COM_OF_LOSS_T at most this, s, in [0, 60] (0: not checked): how long PX4 flies a silent companion's
+  # last setpoint.
+  max_offboard_loss_s: 1.0
+  # EKF2_DELAY_MAX at most this, ms, in [0, 1000] (0: not checked): the estimate margins were measured
+  # with EKF2 set up for the VIO (filter.estimate_error_m).
+  max_ekf2_delay_ms: 20.0
+  # EKF2_TAU_VEL at most this, s, in [0, 10] (0: not checked).
+  max_ekf2_tau_vel_s: 0.1
+
 # Telemetry to the ground stations.
 telemetry:
   # Rate of NAMED_VALUE_FLOAT (h_min, intervention size, map size, map age), Hz, in (0, 50].

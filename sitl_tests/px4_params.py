@@ -33,6 +33,14 @@ def default_params() -> dict[str, Param]:
         "MPC_MAN_Y_MAX": Param(150.0, False),
         "MPC_HOLD_DZ": Param(0.1, False),
         "COM_RC_LOSS_T": Param(0.5, False),
+        # The tilt and thrust limits of PX4's acceleration path (its defaults), and EKF2 set up for the VIO
+        # as the harness sets PX4 SITL up (sitl_tests.px4_sitl.VISION_PARAMS): what the daemon reads back.
+        "MPC_TILTMAX_AIR": Param(45.0, False),
+        "MPC_THR_MAX": Param(1.0, False),
+        "MPC_THR_MIN": Param(0.12, False),
+        "MPC_THR_HOVER": Param(0.5, False),
+        "EKF2_DELAY_MAX": Param(20.0, False),
+        "EKF2_TAU_VEL": Param(0.1, False),
         # PX4's default is 60 m; indoors the sim climbs only to 3 m before returning.
         "RTL_RETURN_ALT": Param(3.0, False),
         "SYS_HITL": Param(0, True),

@@ -56,13 +56,16 @@ def daemon_running(cfg, start_map):
 
 
 @contextmanager
-def loopback(tmp_path, scene="wall", gcs_signing=None, client_key=None, **daemon_overrides):
+def loopback(tmp_path, scene="wall", gcs_signing=None, client_key=None, vehicle_params=None, **daemon_overrides):
     """Simulated vehicle + daemon + a RawClient on the daemon's GCS port. gcs_signing: the GCS
-    endpoint's `signing` section; client_key: the client signs (and checks signatures) with it."""
+    endpoint's `signing` section; client_key: the client signs (and checks signatures) with it;
+    vehicle_params: PX4 parameter values the vehicle has before the daemon starts."""
     vehicle = SimVehicle(VehicleConfig(
         mavlink_url="udpin:127.0.0.1:0", log_path=str(tmp_path / "truth.csv"), scene_name=scene,
         initial_position_ned_m=(0.0, 0.0, -1.5), start_armed=True, disarm_preflight_s=0.0,
     )).start()
+    for name, value in (vehicle_params or {}).items():
+        vehicle.params.set(name, value)
     gcs_port = _free_udp_port()
     cfg = config_from_dict({
         "vehicle": {"url": f"udpout:127.0.0.1:{vehicle.port}"},
@@ -324,3 +327,31 @@ def test_a_global_position_setpoint_flies_to_the_place_it_names_through_the_filt
         assert daemon.counters.refused.get("global_setpoint", 0) == 0
     log = read_log(tmp_path / "truth.csv")
     assert np.nanmin(log["clearance_m"]) >= 0.0
+
+
+def test_the_daemon_reads_back_the_autopilot_set_up_and_says_what_differs(tmp_path):
+    """PX4's parameters the margins rest on: as assumed, one info line; a tilt limit that cuts the braking the
+    filter plans with and PX4's default EKF2 horizon, one warning each, counted, said again at arming; nothing
+    written."""
+    def armed_again(client, daemon):
+        since = client.mark()
+        assert client.disarm(force=True).result == mavlink.MAV_RESULT_ACCEPTED
+        wait_until(lambda: daemon.vehicle_armed is False, timeout_s=5)  # its HEARTBEAT said so
+        wait_until(lambda: client.arm().result == mavlink.MAV_RESULT_ACCEPTED, timeout_s=10)  # once it has landed
+        return since
+
+    with loopback(tmp_path) as (vehicle, daemon, client):
+        wait_until(lambda: daemon.autopilot_setup.outcome is not None, timeout_s=20)
+        since = armed_again(client, daemon)
+        client.wait_msg("STATUSTEXT", lambda m: m.text == "SafeSplat: autopilot set-up as assumed", since, 10)
+        assert daemon.counters.autopilot_setup_differs == 0 and daemon.counters.autopilot_setup_unread == 0
+    with loopback(tmp_path, vehicle_params={"MPC_TILTMAX_AIR": 20.0, "EKF2_DELAY_MAX": 200.0}) as (vehicle, daemon,
+                                                                                                  client):
+        wait_until(lambda: daemon.autopilot_setup.outcome is not None, timeout_s=20)
+        assert daemon.counters.autopilot_setup_differs == 2
+        since = armed_again(client, daemon)
+        tilt = client.wait_msg("STATUSTEXT", lambda m: m.text == "SafeSplat: MPC_TILTMAX_AIR 20 cuts braking", since, 10)
+        assert tilt.severity == mavlink.MAV_SEVERITY_WARNING
+        client.wait_msg("STATUSTEXT", lambda m: m.text == "SafeSplat: EKF2_DELAY_MAX 200 > 20 ms", since, 10)
+        assert not any(m.text.startswith("SafeSplat: autopilot set-up") for m in client.messages("STATUSTEXT"))
+        assert vehicle.params.value("MPC_TILTMAX_AIR") == 20.0

@@ -2,7 +2,7 @@
 
 MAVSDK pilots push at walls, a corner, a ceiling and the floor for 30 s (sitl_tests.push_flights); MAVSDK's
 action take-off and landing, an offboard take-off on velocity setpoints, a mission uploaded and downloaded but
-refused at its start; `safer-splat identify` on an excitation flight's tlog and ULog; MAVProxy and a raw pymavlink
+refused at its start; the daemon's read-back of PX4's set-up (vision and GPS); `safer-splat identify` on an excitation flight's tlog and ULog; MAVProxy and a raw pymavlink
 ground station (the autopilot found as 1:1, every parameter, mode changes), each compared with the same
 client straight to PX4. Every test starts a fresh PX4 (airframe defaults). Needs a PX4 SITL build
 (PX4_SITL_BUILD, README 'Real PX4 SITL'); `make test-px4` runs only these.
@@ -198,6 +198,22 @@ def _takeoff_and_land(url: str, px4: Px4Sitl, altitude_m: float) -> dict:
 
 def _param(px4: Px4Sitl, name: str) -> float:
     return float(re.search(rf"{name} \[[^\]]*\] : ([-0-9.]+)", px4.shell("param", "show", name)).group(1))
+
+
+@pytest.mark.parametrize("source, differ", [("vision", []), ("gps", ["EKF2_DELAY_MAX", "EKF2_TAU_VEL"])])
+def test_the_daemon_reads_px4s_set_up_back_and_names_what_differs(tmp_path, source, differ):
+    """The harness's vision set-up is what the margins assume; PX4's defaults (the GPS set-up) fuse 200 ms back
+    and filter the output over 0.25 s: both named. The tilt and thrust limits are PX4's defaults: not named."""
+    with Px4Sitl(build_dir(), log_path=tmp_path / "px4.log", position_source=source) as sitl:
+        with daemon_between(sitl.ports.companion_url, HOLD.map(), None) as (daemon, _):
+            deadline = time.monotonic() + 30.0
+            while daemon.autopilot_setup.outcome is None and time.monotonic() < deadline:
+                time.sleep(0.1)
+            outcome = daemon.autopilot_setup.outcome
+    assert outcome is not None, "no verdict in 30 s"
+    found, unread = outcome
+    assert unread == [] and [f.name for f in found] == differ, outcome
+    assert daemon.counters.autopilot_setup_differs == len(differ)
 
 
 @pytest.mark.parametrize("through_daemon", [False, True], ids=["direct", "through_daemon"])

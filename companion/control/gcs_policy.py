@@ -117,8 +117,8 @@ def _local_setpoint(msg, ctx: Context) -> Verdict:
 
 
 #: PX4 parameters the safety case rests on, refused always (by prefix): their value
-#: holds into the next flight and the daemon does not read them back, so a value set on the ground is as
-#: dangerous as one set in the air. Set them over a direct link (USB) or in the airframe file.
+#: holds into the next flight and the daemon reads back only a few of them (companion.control.autopilot_setup),
+#: so a value set on the ground is as dangerous as one set in the air. Set them over a direct link (USB) or in the airframe file.
 PROTECTED_PARAMETERS = (
     "COM_",  # commander: offboard / data-link / RC loss failsafes and their timeouts, arming checks, modes
     "NAV_",  # navigator: failsafe actions (NAV_DLL_ACT, NAV_RCL_ACT)

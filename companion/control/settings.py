@@ -97,3 +97,14 @@ class ModelWatchConfig:
     speed_limit_mps: Real = num(1.0, 0.0, 10.0, lo_open=True, unit="m/s")
     slower_lag_s: Real = num(0.3, 0.0, 2.0, unit="s")
     compare_window_s: Real = num(10.0, 1.0, 120.0, unit="s")
+
+
+@section
+class AutopilotConfig:
+    """The autopilot's set-up the daemon reads back and checks (companion.control.autopilot_setup); 0: not
+    checked."""
+
+    check_setup: Bool = True
+    max_offboard_loss_s: Real = num(1.0, 0.0, 60.0, unit="s; 0: not checked")
+    max_ekf2_delay_ms: Real = num(20.0, 0.0, 1000.0, unit="ms; 0: not checked")
+    max_ekf2_tau_vel_s: Real = num(0.1, 0.0, 10.0, unit="s; 0: not checked")
