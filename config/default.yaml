@@ -187,7 +187,9 @@ control:
   # Age of the state estimate when its ODOMETRY arrives (estimator delay and transport), s, in [0, 0.5].
   odometry_latency_s: 0.012
   # The vehicle's extra acceleration (PX4's hover-thrust error, attitude trim, drift) estimated from its
-  # velocity, taken by the filter's rows: the estimate's low-pass time constant, s, in [0, 60] (0: off).
+  # velocity, taken by the filter's rows, s, in [0, 60] (0: off). A sample every odometry message over the
+  # last 0.3 s, blended with weight 0.3 / this: the estimate follows within this x (odometry interval / 0.3 s),
+  # 67 ms at 50 Hz (filter/actuation.py).
   disturbance_time_constant_s: 1.0
   # The bound of the estimate per axis, m/s^2, in [0, 5].
   disturbance_limit_mps2: 1.0

@@ -12,9 +12,14 @@ What the model leaves out (PX4's hover-thrust estimate error, an attitude trim, 
 wind, a model that does not fit) acts as an extra acceleration d:  dv/dt = a - k v + d. With an observer
 time constant T, `StatePredictor.observe` estimates it from the measured velocities: over a baseline of at
 least `observer_baseline_s` the model predicts the velocity change from the commands sent, the measured
-change differs by d times the interval, and that difference is low-passed with T and bounded by
-`observer_limit_mps2` per axis (a wrong estimate is bounded; the filter's rows take it as the vehicle's
-extra acceleration, see SafetyFilter.filter).
+change differs by d times the interval, and that difference is blended in with weight interval / T and bounded
+by `observer_limit_mps2` per axis (a wrong estimate is bounded; the filter's rows take it as the vehicle's
+extra acceleration, see SafetyFilter.filter). A sample is taken at every measured state, over the newest
+interval of at least the baseline that ends there, so the intervals overlap and the estimate's time constant is
+T x (the interval between states / the baseline): 67 ms for T = 1 s, a 0.3 s baseline and 50 Hz odometry, not T.
+That speed is what takes up PX4's drift across a command (filter.tracking_error_mps2 was measured with it); it
+also carries the estimate's velocity noise and a model error into the rows and the prediction (issue 23's
+note of stop 31 has the measurements of a slower one).
 
 `StatePredictor` keeps the commands sent and the model's acceleration a, and predicts the state at the
 moment a command chosen now starts to act (now + L) from a measured state (p, v) of an earlier moment:

@@ -170,6 +170,26 @@ def test_the_observer_finds_a_constant_extra_acceleration_and_bounds_it():
         np.testing.assert_allclose(sp.disturbance, expect, atol=0.05)
 
 
+def test_the_observer_follows_a_step_disturbance_within_t_times_the_state_interval_over_the_baseline():
+    """A vehicle hovering under zero commands that starts getting d at t = 0, measured at 50 Hz: a sample at every
+    measured state once the baseline is covered, each blended with weight baseline / T (reference: that discrete
+    filter, n = the states since the first full baseline), so the estimate follows within T x 0.02 / 0.3 s."""
+    T, baseline, d = 1.0, 0.3, 0.5
+    sp = StatePredictor(ActuationModel(0.0, 0.0, 0.0, 0.0), observer_time_constant_s=T, observer_limit_mps2=1.0,
+                        observer_baseline_s=baseline)
+    sp.command(0.0, (0.0, 0.0, 0.0))
+    seen = {}
+    for k in range(1, 51):
+        t = round(k * 0.02, 2)
+        sp.observe(t, (d * t, 0.0, 0.0))
+        seen[t] = sp.disturbance[0]
+    assert seen[0.3] == 0.0  # the first interval (from 0.02 s) is not yet a baseline long
+    for t in (0.32, 0.4, 0.5):
+        n = round((t - 0.32) / 0.02) + 1
+        assert seen[t] == pytest.approx(d * (1 - (1 - baseline / T) ** n), rel=1e-3), t
+    assert seen[1.0] > 0.99 * d  # 0.7 s after the first sample: long before T
+
+
 def test_without_an_observer_time_constant_the_estimate_stays_zero():
     sp = StatePredictor(MODEL)
     for k in range(100):
