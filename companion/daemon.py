@@ -277,9 +277,6 @@ class Daemon:
             self.intake.landed_state = int(msg.landed_state)
         elif kind == "PARAM_VALUE" and self.autopilot_setup is not None:
             self.autopilot_setup.on_param_value(msg)
-        if self.autopilot_setup is not None and kind in _BOOT_CLOCK_MESSAGES:
-            if self.autopilot_setup.on_boot_ms(int(msg.time_boot_ms)):
-                log.warning("autopilot_rebooted", advice="its set-up is read back again")
         elif kind == "HEARTBEAT":
             self.vehicle_seen.set()
             self._autopilot_heartbeat.set()
@@ -292,6 +289,9 @@ class Daemon:
                     self._free_takeoff_column()
                 except Exception as exc:  # noqa: BLE001 - the take-off stays limited to what was observed
                     log.error("takeoff_column_failed", error=f"{type(exc).__name__}: {exc}", exc_info=True)
+        if self.autopilot_setup is not None and kind in _BOOT_CLOCK_MESSAGES:
+            if self.autopilot_setup.on_boot_ms(int(msg.time_boot_ms)):
+                log.warning("autopilot_rebooted", advice="its set-up is read back again")
         if kind in ("ODOMETRY", "TIMESYNC"):
             reply = self.perception.on_vehicle_message(msg, now)
             if reply is not None:
