@@ -187,12 +187,22 @@ control:
   # Age of the state estimate when its ODOMETRY arrives (estimator delay and transport), s, in [0, 0.5].
   odometry_latency_s: 0.012
   # The vehicle's extra acceleration (PX4's hover-thrust error, attitude trim, drift) estimated from its
-  # velocity, taken by the filter's rows, s, in [0, 60] (0: off). A sample every odometry message over the
-  # last 0.3 s, blended with weight 0.3 / this: the estimate follows within this x (odometry interval / 0.3 s),
-  # 67 ms at 50 Hz (filter/actuation.py).
+  # velocity, s, in [0, 60] (0: off). A sample every odometry message over the last 0.3 s, blended with
+  # weight 0.3 / this: the estimate follows within this x (odometry interval / 0.3 s), 67 ms at 50 Hz
+  # (filter/actuation.py). The velocity tracking law cancels it; the model watch judges what it leaves.
   disturbance_time_constant_s: 1.0
   # The bound of the estimate per axis, m/s^2, in [0, 5].
   disturbance_limit_mps2: 1.0
+  # The filter's rows, its prediction and lookahead take the estimate's steady part (wind, a thrust or
+  # trim error): the estimate low-passed with this time constant, s, in [0, 60] (0: the estimate itself),
+  # plus whatever of the estimate lies more than the band below off it.
+  disturbance_barrier_time_constant_s: 5.0
+  # So they are never more than this band off the estimate, m/s^2, in [0, 5] (0: the estimate itself): a
+  # gust larger than the band reaches them at once, less the band, and the estimate's scatter within it
+  # (its velocity noise, the vehicle's response to the filter's own commands, which kept it moving at a
+  # ceiling or a floor) stays out of the filter's loop. The band is the tracking error's share
+  # (filter.tracking_error_mps2).
+  disturbance_barrier_band_mps2: 0.2
   # With online mapping (a sensors: source), hold the pilot's speed to what the map's lag L allows:
   # a surface first seen reveal_distance_m ahead must reach the filter before the vehicle needs
   # more than the acceleration limit to stop short of it, v L + v^2 / (2 a) <= D - (r + eps).

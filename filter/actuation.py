@@ -17,9 +17,21 @@ by `observer_limit_mps2` per axis (a wrong estimate is bounded; the filter's row
 extra acceleration, see SafetyFilter.filter). A sample is taken at every measured state, over the newest
 interval of at least the baseline that ends there, so the intervals overlap and the estimate's time constant is
 T x (the interval between states / the baseline): 67 ms for T = 1 s, a 0.3 s baseline and 50 Hz odometry, not T.
-That speed is what takes up PX4's drift across a command (filter.tracking_error_mps2 was measured with it); it
-also carries the estimate's velocity noise and a model error into the rows and the prediction (issue 23's
-note of stop 31 has the measurements of a slower one).
+That speed is what takes up PX4's drift across a command: the velocity tracking law cancels this estimate, and the
+model watch judges the vehicle by what it leaves (filter.tracking_error_mps2 was measured with it). It also
+carries the estimate's velocity noise and whatever the model misses of the vehicle's response to the filter's own
+commands, inside the filter's loop: fed to the rows and the prediction it kept PX4 SITL's vehicle moving at a
+ceiling and a floor (0.09-0.11 m/s against a hold's 0.06). So the prediction, the lookahead and the filter's
+rows take `barrier_disturbance`: the steady part s of d, d low-passed with a time constant T_b (`barrier_time_constant_s`,
+blended at each sample with weight (time since the last sample) / T_b), plus whatever of d lies more than a band
+w (`barrier_band_mps2`) off it, per axis
+
+    d_b = s + sign(d - s) max(|d - s| - w, 0),
+
+so |d_b - d| <= w at all times: the estimate's scatter within the band stays out of the loop, and a step of d
+(a gust) larger than w reaches the rows as fast as d does, less w. w = 0 is d itself; w = infinity the low-pass
+alone (a 0.5 m/s^2 gust at the barrier then carries the vehicle into the wall before s has taken it up). The w
+left over is the tracking error's share (filter.tracking_error_mps2 bounds it).
 
 `StatePredictor` keeps the commands sent and the model's acceleration a, and predicts the state at the
 moment a command chosen now starts to act (now + L) from a measured state (p, v) of an earlier moment:
@@ -142,7 +154,8 @@ class StatePredictor:
 
     def __init__(self, model: ActuationModel, step_s: float = 0.005, max_age_s: float = 0.5,
                  observer_time_constant_s: float = 0.0, observer_limit_mps2: float = 1.0,
-                 observer_baseline_s: float = 0.3):
+                 observer_baseline_s: float = 0.3, barrier_time_constant_s: float = 0.0,
+                 barrier_band_mps2: float = math.inf):
         if not (step_s > 0 and math.isfinite(step_s)):
             raise ValueError(f"step_s={step_s!r}: must be a finite number > 0")
         self.model = model
@@ -151,8 +164,15 @@ class StatePredictor:
         self.observer_time_constant_s = observer_time_constant_s
         self.observer_limit_mps2 = observer_limit_mps2
         self.observer_baseline_s = observer_baseline_s
+        self.barrier_time_constant_s = barrier_time_constant_s
+        self.barrier_band_mps2 = barrier_band_mps2
+        self._steady = np.zeros(3)  # d low-passed over barrier_time_constant_s
         #: The estimated extra acceleration d, m/s^2 NED (zero without the observer).
         self.disturbance = np.zeros(3)
+        #: d's steady part, and within barrier_band_mps2 of d (module docstring), m/s^2 NED: what the
+        #: prediction, the lookahead and the filter's rows take.
+        self.barrier_disturbance = np.zeros(3)
+        self._sampled_s = math.nan  # the time of the observer's last sample
         #: The observer's last sample less the estimate before it (m/s^2 NED): what neither the model nor d
         #: explains over the last interval, and that interval's length (s); NaN before the first sample.
         self.residual = np.full(3, np.nan)
@@ -220,7 +240,7 @@ class StatePredictor:
         x = self._predicted(position_ned, velocity_ned, t_state_s, now_s)
         a, v, p = x[:, 0], x[:, 1], x[:, 2]
         tau = self.lags_s
-        return p + tau * v, (1.0 - tau * self.model.drag_per_s) * v + tau * (a + self.disturbance)
+        return p + tau * v, (1.0 - tau * self.model.drag_per_s) * v + tau * (a + self.barrier_disturbance)
 
     @property
     def lags_s(self) -> np.ndarray:
@@ -239,7 +259,7 @@ class StatePredictor:
         t = max(min(t_state_s, now_s), now_s - self.max_age_s)
         a = self._accel_at(t)
         x = np.stack([a, v, p], axis=1)  # (axis, state)
-        d = self.disturbance
+        d = self.barrier_disturbance
         for _ in range(int(round((now_s + m.dead_time_s - t) / dt))):  # to within half a step
             x = self._step.advance(x, self._command_at(t - m.dead_time_s))
             x[:, 2] += d * self._gd_p
@@ -249,7 +269,8 @@ class StatePredictor:
 
     def observe(self, t_state_s: float, velocity_ned) -> np.ndarray:
         """Take a measured velocity (m/s NED) of time t_state_s; update and return the disturbance
-        estimate (module docstring). Without an observer time constant it stays zero."""
+        estimate, and update barrier_disturbance (module docstring). Without an observer time constant both
+        stay zero."""
         v = np.asarray(velocity_ned, dtype=np.float64).reshape(3)
         T = self.observer_time_constant_s
         if T <= 0 or not np.isfinite(v).all():
@@ -279,6 +300,12 @@ class StatePredictor:
         lim = self.observer_limit_mps2
         self.disturbance = np.clip(self.disturbance + w * (sample - self.disturbance), -lim, lim)
         self._measured.popleft()  # the next sample starts a new interval
+        Tb, since = self.barrier_time_constant_s, t_state_s - (t0 if math.isnan(self._sampled_s) else self._sampled_s)
+        wb = 1.0 if Tb <= 0 or since >= Tb else max(since, 0.0) / Tb
+        self._steady = self._steady + wb * (self.disturbance - self._steady)
+        off = self.disturbance - self._steady
+        self.barrier_disturbance = self._steady + np.sign(off) * np.maximum(np.abs(off) - self.barrier_band_mps2, 0.0)
+        self._sampled_s = t_state_s
         return self.disturbance
 
     def _accel_at(self, t_s: float) -> np.ndarray:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from sitl_tests.push_flights import CASES, SimFlightVehicle, fly, fly_without_companion, sim_vehicle
+from sitl_tests.push_flights import CASES, HOLD, SimFlightVehicle, fly, fly_without_companion, sim_vehicle
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -36,15 +36,26 @@ def test_a_pilot_pushing_for_30_s_never_touches_the_obstacle(pushed, push_report
     assert pushed.clear(), pushed.line()
 
 
-def test_the_pushed_vehicle_does_not_oscillate_at_the_obstacle(pushed):
-    """Settling below 5 cm/s (SPEC section 8) is not asserted: this vehicle reports its state with PX4 SITL's
-    estimate error (1.4-3.8 cm/s RMS per axis, correlated over 0.17 s), which leaves it wandering at 0.05-0.09
-    m/s at the obstacle and 0.06-0.08 m/s on the axes the pilot holds with nothing in the way, as PX4 SITL
-    does (issue 14; the figure is in every case's report line). What is asserted: no limit cycle. The brakes of
-    filter steps over their time budget, which a starved CI host causes (the daemon runs in this process here),
-    are not flips of the control law: they are left out of the count and reported in the line, and what they do
-    to the vehicle is in its settle speed."""
-    assert not pushed.oscillates(), pushed.line()
+@pytest.fixture(scope="module")
+def held(tmp_path_factory):
+    """The same pilot holding its hover point for 30 s with nothing in the way: the reference for settling."""
+    vehicle = sim_vehicle(tmp_path_factory.mktemp("hold"), "px4_sih")
+    try:
+        return fly(HOLD, SimFlightVehicle(vehicle, "px4_sih"))
+    finally:
+        vehicle.stop()
+
+
+def test_the_pushed_vehicle_settles_as_the_same_pilot_holds_and_does_not_oscillate(pushed, held, push_report):
+    """SPEC section 8: at most max(5 cm/s, 1.5 x the same pilot's hold speed) along the obstacle's normal. This
+    vehicle reports its state with PX4 SITL's estimate error (1.4-3.8 cm/s RMS per axis, correlated over 0.17 s),
+    which keeps a vehicle held on it wandering at several cm/s: the hold flight measures that. And no limit cycle.
+    The brakes of filter steps over their time budget, which a starved CI host causes (the daemon runs in this
+    process here), are not flips of the control law: they are left out of the count and reported in the line,
+    and what they do to the vehicle is in its settle speed."""
+    hold = held.speed_along_mps(pushed.normal_ned)
+    push_report(f"{pushed.case}: settle {pushed.settle_speed_mps:.3f} m/s, the pilot's hold along its normal {hold:.3f}")
+    assert pushed.settled_against_hold(held) and not pushed.oscillates(), f"hold {hold:.3f}: {pushed.line()}"
 
 
 def test_on_the_ideal_vehicle_the_same_push_holds(tmp_path, push_report):

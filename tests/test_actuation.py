@@ -190,6 +190,88 @@ def test_the_observer_follows_a_step_disturbance_within_t_times_the_state_interv
     assert seen[1.0] > 0.99 * d  # 0.7 s after the first sample: long before T
 
 
+def test_the_prediction_and_the_lookahead_take_the_barrier_disturbance_not_the_fast_one():
+    """Against the fine-step reference with the barrier estimate as the constant d; the fast estimate, set
+    far off, must not enter."""
+    sp = StatePredictor(SLOW, observer_time_constant_s=1.0, barrier_time_constant_s=5.0)
+    now, d = 0.9, np.array([0.3, -0.2, 0.4])
+    for t, u in COMMANDS:
+        if t <= now:
+            sp.command(t, u)
+    sp.disturbance, sp.barrier_disturbance = np.array([3.0, 3.0, -3.0]), d
+    p0, v0 = np.array([1.0, -2.0, -1.5]), np.array([0.7, -0.3, 0.2])
+    trace = []
+    _reference(SLOW, [c for c in COMMANDS if c[0] <= now], p0, v0, now, now + SLOW.dead_time_s, d=d, trace=trace)
+    _, a, v, p, _ = trace[-1]
+    np.testing.assert_allclose(sp.predict(p0, v0, now, now)[0], p, atol=0.003)
+    tau, k = np.array([0.5, 0.5, 0.2]), SLOW.drag_per_s
+    q, w = sp.lookahead(p0, v0, now, now)
+    np.testing.assert_allclose(q, p + tau * v, atol=0.01)
+    np.testing.assert_allclose(w, (1.0 - tau * k) * v + tau * (a + d), atol=0.03)
+
+
+def _hover_with_a_step(barrier_time_constant_s: float, noise_mps: float, seconds: float, d: float = 0.5,
+                       band_mps2: float = math.inf):
+    """An ideal vehicle under zero commands that gets d along x from t = 0, its velocity measured at 50 Hz with
+    white noise: (sample times, fast estimates, barrier estimates) along x, one per observer sample."""
+    sp = StatePredictor(ActuationModel(0.0, 0.0, 0.0, 0.0), observer_time_constant_s=1.0,
+                        barrier_time_constant_s=barrier_time_constant_s, barrier_band_mps2=band_mps2)
+    sp.command(0.0, (0.0, 0.0, 0.0))
+    rng = np.random.default_rng(3)
+    rows = []
+    for k in range(1, int(seconds / 0.02) + 1):
+        t = k * 0.02
+        taken = sp.samples
+        sp.observe(t, (d * t + noise_mps * rng.standard_normal(), 0.0, 0.0))
+        if sp.samples != taken:
+            rows.append((t, sp.disturbance[0], sp.barrier_disturbance[0]))
+    return (np.array(c) for c in zip(*rows))
+
+
+def _low_passed(t, x, time_constant_s):
+    """The continuous first-order low-pass of x (held between its samples at t), solved exactly; the first
+    interval starts at the first measurement (0.02 s)."""
+    out, y = [], 0.0
+    for i in range(len(t)):
+        y += (1.0 - math.exp(-(t[i] - (t[i - 1] if i else 0.02)) / time_constant_s)) * (x[i] - y)
+        out.append(y)
+    return np.array(out)
+
+
+def test_the_barrier_disturbance_without_a_band_is_the_estimate_low_passed_over_its_time_constant():
+    """Reference: _low_passed; T_b = 0 (or a band of 0) is the fast estimate itself."""
+    for Tb, band in ((0.0, math.inf), (5.0, 0.0)):
+        t, fast, barrier = _hover_with_a_step(Tb, 0.0, 2.0, band_mps2=band)
+        np.testing.assert_allclose(barrier, fast, rtol=0, atol=1e-12)
+    t, fast, barrier = _hover_with_a_step(5.0, 0.0, 12.0)
+    np.testing.assert_allclose(barrier, _low_passed(t, fast, 5.0), atol=0.003)
+    assert barrier[t <= 5.4][-1] == pytest.approx(0.5 * (1 - math.exp(-1)), abs=0.02)  # ~T_b after the step
+    assert fast[t <= 1.0][-1] > 0.99 * 0.5  # the fast one has long arrived
+
+
+@pytest.mark.parametrize("band", [0.1, 0.2])
+def test_with_a_band_the_barrier_disturbance_stays_within_it_of_the_estimate_and_follows_a_step_at_once(band):
+    """A step of 0.5 m/s^2: the barrier estimate is the low-pass plus the fast estimate's excess over the band,
+    so it is never more than the band off the fast one and is within it as soon as the fast one arrives."""
+    t, fast, barrier = _hover_with_a_step(5.0, 0.0, 12.0, band_mps2=band)
+    steady = _low_passed(t, fast, 5.0)
+    off = fast - steady
+    np.testing.assert_allclose(barrier, steady + np.sign(off) * np.maximum(np.abs(off) - band, 0.0), atol=0.003)
+    assert np.all(np.abs(barrier - fast) <= band + 1e-12)
+    assert barrier[t <= 1.0][-1] > 0.5 - band - 0.01
+
+
+@pytest.mark.parametrize("band", [math.inf, 0.2])
+def test_the_barrier_disturbance_sheds_the_estimates_velocity_noise(band):
+    """Velocity noise of 3 cm/s (an EKF's) on a constant d: the barrier estimate keeps d and a fraction of the
+    fast one's scatter (~0.06 m/s^2 here, so the band of 0.2 holds nearly all of it)."""
+    t, fast, barrier = _hover_with_a_step(5.0, 0.03, 60.0, band_mps2=band)
+    late = t > 30.0
+    assert abs(barrier[late].mean() - 0.5) < 0.02
+    assert fast[late].std() > 0.05
+    assert barrier[late].std() < 0.25 * fast[late].std()
+
+
 def test_without_an_observer_time_constant_the_estimate_stays_zero():
     sp = StatePredictor(MODEL)
     for k in range(100):

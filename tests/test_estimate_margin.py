@@ -252,7 +252,9 @@ def _watched_flight(true_lag_s: float, seconds: float = 40.0, noise_mps: float =
     control core feeds them (every command sent, every measured velocity at 30 Hz with white noise). Returns the
     watch, the time it latched (None: never) and the largest rival_z seen."""
     control = SimpleNamespace(actuation_dead_time_s=0.08, actuation_lag_s=0.18, actuation_lag_z_s=0.18,
-                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0)
+                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0,
+                              disturbance_barrier_time_constant_s=5.0,
+                              disturbance_barrier_band_mps2=0.2)
     configured = state_predictor(control)
     watch = ModelWatch(0.45, 2.0, 0.2, 1.0, state_predictor(control, 0.3), 10.0)
     rng = np.random.default_rng(seed)
@@ -300,7 +302,9 @@ def test_the_core_feeds_the_watch_only_in_the_air():
     """On the ground the vehicle does not follow its model (a take-off's first seconds pushed the excess to 3 m/s^2
     on PX4's GPS set-up and latched the watch): residuals count only while PX4 says it is in the air."""
     control = SimpleNamespace(actuation_dead_time_s=0.08, actuation_lag_s=0.18, actuation_lag_z_s=0.0,
-                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0)
+                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0,
+                              disturbance_barrier_time_constant_s=5.0,
+                              disturbance_barrier_band_mps2=0.2)
     counts = {}
     for landed in (mavlink.MAV_LANDED_STATE_ON_GROUND, mavlink.MAV_LANDED_STATE_IN_AIR):
         watch = ModelWatch(0.45, 2.0, 0.2, 1.0)

@@ -3,6 +3,7 @@ loop through the control core with a vehicle simulated apart from the predictor 
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -20,12 +21,14 @@ WALL_X_M = 6.0
 
 
 def _push(dead_s: float, lag_s: float, lag_z_s: float, decide_on_lookahead: bool = True, seconds: float = 8.0,
-          demand=(5.0, 0.0, 0.0), vehicle=None, **filter_config) -> float:
+          demand=(5.0, 0.0, 0.0), vehicle=None, gust=(0.0, 0.0), band_mps2: float = 0.2, **filter_config) -> float:
     """A pilot demanding `demand` (m/s^2) from rest 6 m off the wall; the vehicle: dead time, lag per axis, drag 1 /s,
-    configured exactly, or `vehicle` (dead time, lag, lag z) if it is another. Returns the robot sphere's least
-    clearance to the wall plane on the vehicle's true state (m)."""
+    configured exactly, or `vehicle` (dead time, lag, lag z) if it is another; gust: an extra acceleration towards the
+    wall (m/s^2) from a time (s) on. Returns the robot sphere's least clearance to the wall plane on the vehicle's true
+    state (m)."""
     control = SimpleNamespace(actuation_dead_time_s=dead_s, actuation_lag_s=lag_s, actuation_lag_z_s=lag_z_s,
-                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0)
+                              actuation_drag_per_s=1.0, disturbance_time_constant_s=1.0, disturbance_limit_mps2=1.0,
+                              disturbance_barrier_time_constant_s=5.0, disturbance_barrier_band_mps2=band_mps2)
     config = FilterConfig(**filter_config)
     core = ControlCore(SafetyFilter(combine(wall(WALL_X_M, (-3, 3), (-3, 1))), config), SafetyStateMachine(0.5, 0.2, 1.5),
                        StateIntake(), ControlGains(2.0, 1.0, 2.0, config.accel_limit_mps2),
@@ -47,7 +50,7 @@ def _push(dead_s: float, lag_s: float, lag_z_s: float, decide_on_lookahead: bool
             sent.append((t, np.asarray(u, float)))
         acting = next(c for ts, c in reversed(sent) if ts <= t - dead_s + 1e-9) if t >= dead_s else np.zeros(3)
         a = np.where(tau > 0, a + 0.001 * (acting - a) / np.where(tau > 0, tau, 1.0), acting)
-        v = v + 0.001 * (a - 1.0 * v)
+        v = v + 0.001 * (a - 1.0 * v + (np.array([gust[0], 0.0, 0.0]) if t >= gust[1] and gust[0] else 0.0))
         p = p + 0.001 * v
         clearance = min(clearance, WALL_X_M - p[0] - config.robot_radius_m)
     return clearance
@@ -80,3 +83,11 @@ def test_a_vehicle_faster_or_slower_than_configured_stays_out_of_the_wall(config
     or a moderately slower one is not carried into the wall: it enters the barrier by up to 2.2 cm at 5 /s (the
     barrier 0.068 m), not the wall. What a much slower one does is the model watch's to notice."""
     assert _push(*configured, vehicle=vehicle, alpha=gain, beta=gain) > 0.0
+
+
+def test_a_gust_at_the_barrier_reaches_the_rows_in_time_to_keep_the_vehicle_out_of_the_wall():
+    """0.5 m/s^2 towards the wall from 6 s on, the pushed vehicle holding at the barrier by then: the disturbance
+    estimate's excess over the band reaches the rows within ~0.1 s (filter.actuation) and the vehicle stays out of
+    the wall; the 5 s low-pass alone (no band) lets the same gust carry it in."""
+    assert _push(0.08, 0.18, 0.0, seconds=12.0, gust=(0.5, 6.0)) > 0.0
+    assert _push(0.08, 0.18, 0.0, seconds=12.0, gust=(0.5, 6.0), band_mps2=math.inf) < 0.0

@@ -43,7 +43,9 @@ def state_predictor(control, extra_lag_s: float = 0.0) -> StatePredictor:
     model = ActuationModel(control.actuation_dead_time_s, control.actuation_lag_s + extra_lag_s,
                            control.actuation_lag_z_s + extra_lag_s, control.actuation_drag_per_s)
     return StatePredictor(model, observer_time_constant_s=control.disturbance_time_constant_s,
-                          observer_limit_mps2=control.disturbance_limit_mps2)
+                          observer_limit_mps2=control.disturbance_limit_mps2,
+                          barrier_time_constant_s=control.disturbance_barrier_time_constant_s,
+                          barrier_band_mps2=control.disturbance_barrier_band_mps2)
 
 
 @dataclass(frozen=True)
@@ -202,14 +204,15 @@ class ControlCore:
                             self._watch(t_state)
                         # The filter decides on the lookahead point, where the lag is gone (filter.actuation).
                         p, v = self.predictor.lookahead(p, v, t_state, now_s)
-                        d = self.predictor.disturbance
+                        d = self.predictor.barrier_disturbance  # the steady part (filter.actuation)
                         if local_setpoint_kind(setpoint.type_mask) != "acceleration_setpoint":
                             # The tracking law is the velocity loop now (PX4 runs none under acceleration
                             # setpoints): it cancels the modelled drag and the vehicle's estimated extra
                             # acceleration, as PX4's own velocity integrator would, so a velocity setpoint
                             # is reached (gain k and drag c alone reach k / (k + c) of it: 2/3 on PX4 SIH)
                             # and a zero one holds.
-                            u_des = u_des + self.predictor.model.drag_per_s * vs.velocity_ned - d
+                            u_des = (u_des + self.predictor.model.drag_per_s * vs.velocity_ned
+                                     - self.predictor.disturbance)
                     # Resting (not known to be in the air): no push-out off the surface it rests on.
                     resting = self.intake.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR
                     if self.intake.estimator_resets != self._resets_seen:

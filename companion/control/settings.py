@@ -29,6 +29,8 @@ class ControlConfig:
     odometry_latency_s: Real = num(0.012, 0.0, 0.5, unit="s")
     disturbance_time_constant_s: Real = num(1.0, 0.0, 60.0, unit="s")
     disturbance_limit_mps2: Real = num(1.0, 0.0, 5.0, unit="m/s^2")
+    disturbance_barrier_time_constant_s: Real = num(5.0, 0.0, 60.0, unit="s")
+    disturbance_barrier_band_mps2: Real = num(0.2, 0.0, 5.0, unit="m/s^2")
     speed_governor: Bool = True
     reveal_distance_m: Real = num(2.0, 0.0, 50.0, lo_open=True, unit="m")
     speed_governor_gain_per_s: Real = num(2.0, 0.0, 100.0, lo_open=True, unit="1/s")
