@@ -22,9 +22,9 @@ model watch judges the vehicle by what it leaves (filter.tracking_error_mps2 was
 carries the estimate's velocity noise and whatever the model misses of the vehicle's response to the filter's own
 commands, inside the filter's loop: fed to the rows and the prediction it kept PX4 SITL's vehicle moving at a
 ceiling and a floor (0.09-0.11 m/s against a hold's 0.06). So the prediction, the lookahead and the filter's
-rows take `barrier_disturbance`: the steady part s of d, d low-passed with a time constant T_b (`barrier_time_constant_s`,
-blended at each sample with weight (time since the last sample) / T_b), plus whatever of d lies more than a band
-w (`barrier_band_mps2`) off it, per axis
+rows take `barrier_disturbance`: the steady part s of d, d low-passed with a time constant T_b
+(`barrier_time_constant_s`, blended at each sample with weight (time since the last sample) / T_b), plus
+whatever of d lies more than a band w (`barrier_band_mps2`) off it, per axis
 
     d_b = s + sign(d - s) max(|d - s| - w, 0),
 
